@@ -1,0 +1,18 @@
+//! The scene graph: plain Rust data, no tensors.
+//!
+//! - [`assignment`]: scipy-compatible linear sum assignment (used by the mapper and the
+//!   evaluator).
+//! - [`mapper`]: the online place bank + object memory bank, one frame at a time.
+//! - [`scene_graph`]: exports of a mapper state (node-link JSON, the published
+//!   `results.json`, GraphML, hloc `pairs.txt`) and the order-preserving JSON map type.
+
+pub mod assignment;
+pub mod mapper;
+pub mod scene_graph;
+
+pub use assignment::{linear_sum_assignment, AssignmentError};
+pub use mapper::{
+    bbox_to_original, Appearance, DetectionAssignment, DetectionInput, FrameInput, GraphDelta,
+    Mapper, MapperConfig, MapperError, ObjectTrack, PlaceEdge, PlaceEdgeDelta, PlaceNode,
+};
+pub use scene_graph::{OrderedMap, ResultsDetection, ResultsJson};

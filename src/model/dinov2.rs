@@ -1,0 +1,378 @@
+//! DINOv2 (ViT-S/B/L/G, patch 14) with Hugging Face `Dinov2Model` tensor names, matching
+//! transformers 4.32 numerics: LayerNorm eps from the config (1e-6), exact erf GELU,
+//! layer scale, SwiGLU FFN for giant, and the bicubic position-embedding interpolation
+//! with the `(n + 0.1) / 37` scale-factor rule the published checkpoint was trained with.
+
+use candle_core::{DType, Device, Module, Result, Tensor, D};
+use candle_nn::{LayerNorm, Linear, VarBuilder};
+use std::collections::HashMap;
+use std::sync::Mutex;
+
+use super::bicubic::interpolate_bicubic_scale_factor;
+
+/// The fields of a Hugging Face DINOv2 `config.json` this implementation reads.
+#[derive(Clone, Debug, PartialEq, serde::Deserialize, serde::Serialize)]
+pub struct Dinov2Config {
+    pub hidden_size: usize,
+    pub num_hidden_layers: usize,
+    pub num_attention_heads: usize,
+    #[serde(default = "default_patch")]
+    pub patch_size: usize,
+    #[serde(default = "default_image_size")]
+    pub image_size: usize,
+    #[serde(default = "default_channels")]
+    pub num_channels: usize,
+    #[serde(default = "default_eps")]
+    pub layer_norm_eps: f64,
+    #[serde(default = "default_mlp_ratio")]
+    pub mlp_ratio: f64,
+    #[serde(default = "default_true")]
+    pub qkv_bias: bool,
+    #[serde(default)]
+    pub use_swiglu_ffn: bool,
+    #[serde(default = "default_act")]
+    pub hidden_act: String,
+}
+
+fn default_patch() -> usize {
+    14
+}
+fn default_image_size() -> usize {
+    518
+}
+fn default_channels() -> usize {
+    3
+}
+fn default_eps() -> f64 {
+    1e-6
+}
+fn default_mlp_ratio() -> f64 {
+    4.0
+}
+fn default_true() -> bool {
+    true
+}
+fn default_act() -> String {
+    "gelu".into()
+}
+
+impl Dinov2Config {
+    pub fn head_dim(&self) -> usize {
+        self.hidden_size / self.num_attention_heads
+    }
+
+    /// Side of the square grid of learned position embeddings (37 for image_size 518).
+    pub fn position_grid(&self) -> usize {
+        self.image_size / self.patch_size
+    }
+
+    /// Checks the combinations the forward pass relies on, so a bad config fails at load.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if self.hidden_size == 0 || self.num_attention_heads == 0 || self.num_hidden_layers == 0 {
+            return Err("hidden_size, num_attention_heads and num_hidden_layers must be > 0".into());
+        }
+        if self.hidden_size % self.num_attention_heads != 0 {
+            return Err(format!(
+                "hidden_size {} is not divisible by num_attention_heads {}",
+                self.hidden_size, self.num_attention_heads
+            ));
+        }
+        if self.patch_size == 0 || self.image_size < self.patch_size {
+            return Err(format!("bad patch_size {} / image_size {}", self.patch_size, self.image_size));
+        }
+        if !self.use_swiglu_ffn && self.hidden_act != "gelu" {
+            return Err(format!("hidden_act {:?} is not supported (only \"gelu\")", self.hidden_act));
+        }
+        Ok(())
+    }
+
+    fn mlp_hidden(&self) -> usize {
+        (self.hidden_size as f64 * self.mlp_ratio) as usize
+    }
+
+    /// HF `Dinov2SwiGLUFFN`: `round_up_8(int(mlp_hidden * 2/3))`.
+    fn swiglu_hidden(&self) -> usize {
+        ((self.mlp_hidden() as f64 * 2.0 / 3.0) as usize).div_ceil(8) * 8
+    }
+}
+
+/// Every tensor name and shape the model reads, for complete error reports at load.
+pub fn expected_tensors(cfg: &Dinov2Config) -> Vec<(String, Vec<usize>)> {
+    let d = cfg.hidden_size;
+    let p = cfg.patch_size;
+    let g = cfg.position_grid();
+    let mut v = vec![
+        ("embeddings.cls_token".to_string(), vec![1, 1, d]),
+        ("embeddings.position_embeddings".to_string(), vec![1, 1 + g * g, d]),
+        ("embeddings.patch_embeddings.projection.weight".to_string(), vec![d, cfg.num_channels, p, p]),
+        ("embeddings.patch_embeddings.projection.bias".to_string(), vec![d]),
+        ("layernorm.weight".to_string(), vec![d]),
+        ("layernorm.bias".to_string(), vec![d]),
+    ];
+    for i in 0..cfg.num_hidden_layers {
+        let l = format!("encoder.layer.{i}");
+        for n in ["norm1", "norm2"] {
+            v.push((format!("{l}.{n}.weight"), vec![d]));
+            v.push((format!("{l}.{n}.bias"), vec![d]));
+        }
+        for n in ["query", "key", "value"] {
+            v.push((format!("{l}.attention.attention.{n}.weight"), vec![d, d]));
+            if cfg.qkv_bias {
+                v.push((format!("{l}.attention.attention.{n}.bias"), vec![d]));
+            }
+        }
+        v.push((format!("{l}.attention.output.dense.weight"), vec![d, d]));
+        v.push((format!("{l}.attention.output.dense.bias"), vec![d]));
+        v.push((format!("{l}.layer_scale1.lambda1"), vec![d]));
+        v.push((format!("{l}.layer_scale2.lambda1"), vec![d]));
+        if cfg.use_swiglu_ffn {
+            let h = cfg.swiglu_hidden();
+            v.push((format!("{l}.mlp.weights_in.weight"), vec![2 * h, d]));
+            v.push((format!("{l}.mlp.weights_in.bias"), vec![2 * h]));
+            v.push((format!("{l}.mlp.weights_out.weight"), vec![d, h]));
+            v.push((format!("{l}.mlp.weights_out.bias"), vec![d]));
+        } else {
+            let h = cfg.mlp_hidden();
+            v.push((format!("{l}.mlp.fc1.weight"), vec![h, d]));
+            v.push((format!("{l}.mlp.fc1.bias"), vec![h]));
+            v.push((format!("{l}.mlp.fc2.weight"), vec![d, h]));
+            v.push((format!("{l}.mlp.fc2.bias"), vec![d]));
+        }
+    }
+    v
+}
+
+struct PatchEmbeddings {
+    /// Conv weight flattened to (D, C*P*P) so a patch projection is one GEMM.
+    weight_t: Tensor,
+    bias: Tensor,
+    patch: usize,
+    channels: usize,
+}
+
+impl PatchEmbeddings {
+    fn new(vb: VarBuilder, cfg: &Dinov2Config) -> Result<Self> {
+        let p = cfg.patch_size;
+        let w = vb.get((cfg.hidden_size, cfg.num_channels, p, p), "projection.weight")?;
+        let bias = vb.get(cfg.hidden_size, "projection.bias")?;
+        let weight_t = w.reshape((cfg.hidden_size, cfg.num_channels * p * p))?.t()?.contiguous()?;
+        Ok(Self { weight_t, bias, patch: p, channels: cfg.num_channels })
+    }
+
+    /// (B, C, H, W) -> (B, hp*wp, D); like a stride-P conv, trailing pixels are dropped.
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, c, h, w) = x.dims4()?;
+        let p = self.patch;
+        let (hp, wp) = (h / p, w / p);
+        let x = if hp * p != h || wp * p != w { x.narrow(2, 0, hp * p)?.narrow(3, 0, wp * p)? } else { x.clone() };
+        let patches = x
+            .reshape((b, c, hp, p, wp, p))?
+            .permute((0, 2, 4, 1, 3, 5))?
+            .contiguous()?
+            .reshape((b * hp * wp, self.channels * p * p))?;
+        let out = patches.matmul(&self.weight_t)?.broadcast_add(&self.bias)?;
+        out.reshape((b, hp * wp, ()))
+    }
+}
+
+struct Attention {
+    /// q, k, v packed as one (D, 3D) projection: one GEMM instead of three.
+    qkv_t: Tensor,
+    qkv_bias: Option<Tensor>,
+    out: Linear,
+    heads: usize,
+    head_dim: usize,
+}
+
+impl Attention {
+    fn new(vb: VarBuilder, cfg: &Dinov2Config) -> Result<Self> {
+        let d = cfg.hidden_size;
+        let a = vb.pp("attention");
+        let (mut ws, mut bs) = (Vec::new(), Vec::new());
+        for name in ["query", "key", "value"] {
+            ws.push(a.get((d, d), &format!("{name}.weight"))?);
+            if cfg.qkv_bias {
+                bs.push(a.get(d, &format!("{name}.bias"))?);
+            }
+        }
+        let qkv_t = Tensor::cat(&ws, 0)?.t()?.contiguous()?;
+        let qkv_bias = if cfg.qkv_bias { Some(Tensor::cat(&bs, 0)?) } else { None };
+        let out = candle_nn::linear(d, d, vb.pp("output").pp("dense"))?;
+        Ok(Self { qkv_t, qkv_bias, out, heads: cfg.num_attention_heads, head_dim: cfg.head_dim() })
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, n, d) = x.dims3()?;
+        let mut qkv = x.reshape((b * n, d))?.matmul(&self.qkv_t)?;
+        if let Some(bias) = &self.qkv_bias {
+            qkv = qkv.broadcast_add(bias)?;
+        }
+        let qkv = qkv.reshape((b, n, 3, self.heads, self.head_dim))?.permute((2, 0, 3, 1, 4))?;
+        let q = qkv.get(0)?.contiguous()?;
+        let k = qkv.get(1)?.contiguous()?;
+        let v = qkv.get(2)?.contiguous()?;
+        let scale = 1.0 / (self.head_dim as f64).sqrt();
+        let scores = (q.matmul(&k.t()?)? * scale)?;
+        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+        let ctx = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))?;
+        self.out.forward(&ctx)
+    }
+}
+
+enum Ffn {
+    Mlp { fc1: Linear, fc2: Linear },
+    SwiGlu { weights_in: Linear, weights_out: Linear },
+}
+
+impl Ffn {
+    fn new(vb: VarBuilder, cfg: &Dinov2Config) -> Result<Self> {
+        let d = cfg.hidden_size;
+        if cfg.use_swiglu_ffn {
+            let h = cfg.swiglu_hidden();
+            let vb = vb.pp("mlp");
+            Ok(Ffn::SwiGlu {
+                weights_in: candle_nn::linear(d, 2 * h, vb.pp("weights_in"))?,
+                weights_out: candle_nn::linear(h, d, vb.pp("weights_out"))?,
+            })
+        } else {
+            let vb = vb.pp("mlp");
+            let hidden = cfg.mlp_hidden();
+            Ok(Ffn::Mlp { fc1: candle_nn::linear(d, hidden, vb.pp("fc1"))?, fc2: candle_nn::linear(hidden, d, vb.pp("fc2"))? })
+        }
+    }
+
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        match self {
+            Ffn::Mlp { fc1, fc2 } => fc2.forward(&fc1.forward(x)?.gelu_erf()?),
+            Ffn::SwiGlu { weights_in, weights_out } => {
+                let h = weights_in.forward(x)?;
+                let half = h.dim(D::Minus1)? / 2;
+                let x1 = h.narrow(D::Minus1, 0, half)?;
+                let x2 = h.narrow(D::Minus1, half, half)?;
+                weights_out.forward(&(candle_nn::ops::silu(&x1)? * x2)?)
+            }
+        }
+    }
+}
+
+struct Layer {
+    norm1: LayerNorm,
+    attention: Attention,
+    scale1: Tensor,
+    norm2: LayerNorm,
+    ffn: Ffn,
+    scale2: Tensor,
+}
+
+fn layer_norm(d: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
+    candle_nn::layer_norm(d, candle_nn::LayerNormConfig { eps, ..Default::default() }, vb)
+}
+
+impl Layer {
+    fn new(vb: VarBuilder, cfg: &Dinov2Config) -> Result<Self> {
+        let d = cfg.hidden_size;
+        Ok(Self {
+            norm1: layer_norm(d, cfg.layer_norm_eps, vb.pp("norm1"))?,
+            attention: Attention::new(vb.pp("attention"), cfg)?,
+            scale1: vb.get(d, "layer_scale1.lambda1")?,
+            norm2: layer_norm(d, cfg.layer_norm_eps, vb.pp("norm2"))?,
+            ffn: Ffn::new(vb.clone(), cfg)?,
+            scale2: vb.get(d, "layer_scale2.lambda1")?,
+        })
+    }
+
+    fn forward(&self, h: &Tensor) -> Result<Tensor> {
+        let a = self.attention.forward(&self.norm1.forward(h)?)?;
+        let h = (h + a.broadcast_mul(&self.scale1)?)?;
+        let m = self.ffn.forward(&self.norm2.forward(&h)?)?;
+        h + m.broadcast_mul(&self.scale2)?
+    }
+}
+
+pub struct Dinov2 {
+    cfg: Dinov2Config,
+    patch: PatchEmbeddings,
+    cls_token: Tensor,
+    /// (1, 1 + G*G, D) as stored; interpolated per patch grid on demand.
+    position_embeddings: Tensor,
+    layers: Vec<Layer>,
+    layernorm: LayerNorm,
+    /// Interpolated position embeddings per (rows, cols) patch grid: computing them is a
+    /// bicubic pass over the whole table, so it is done once per input size.
+    pos_cache: Mutex<HashMap<(usize, usize), Tensor>>,
+}
+
+impl Dinov2 {
+    pub fn new(vb: VarBuilder, cfg: &Dinov2Config) -> Result<Self> {
+        cfg.validate().map_err(candle_core::Error::msg)?;
+        let d = cfg.hidden_size;
+        let g = cfg.position_grid();
+        let emb = vb.pp("embeddings");
+        let patch = PatchEmbeddings::new(emb.pp("patch_embeddings"), cfg)?;
+        let cls_token = emb.get((1, 1, d), "cls_token")?;
+        let position_embeddings = emb.get((1, 1 + g * g, d), "position_embeddings")?;
+        let enc = vb.pp("encoder").pp("layer");
+        let layers = (0..cfg.num_hidden_layers).map(|i| Layer::new(enc.pp(i), cfg)).collect::<Result<Vec<_>>>()?;
+        let layernorm = layer_norm(d, cfg.layer_norm_eps, vb.pp("layernorm"))?;
+        Ok(Self { cfg: cfg.clone(), patch, cls_token, position_embeddings, layers, layernorm, pos_cache: Mutex::new(HashMap::new()) })
+    }
+
+    pub fn config(&self) -> &Dinov2Config {
+        &self.cfg
+    }
+
+    pub fn dtype(&self) -> DType {
+        self.cls_token.dtype()
+    }
+
+    pub fn device(&self) -> &Device {
+        self.cls_token.device()
+    }
+
+    /// Position embeddings for an input of `height` x `width` pixels, (1, 1 + hp*wp, D).
+    fn position_embeddings_for(&self, height: usize, width: usize) -> Result<Tensor> {
+        let p = self.cfg.patch_size;
+        let (hp, wp) = (height / p, width / p);
+        let g = self.cfg.position_grid();
+        if hp == g && wp == g {
+            return Ok(self.position_embeddings.clone());
+        }
+        let mut cache = self.pos_cache.lock().unwrap_or_else(|e| e.into_inner());
+        if let Some(t) = cache.get(&(hp, wp)) {
+            return Ok(t.clone());
+        }
+        let d = self.cfg.hidden_size;
+        let table = self.position_embeddings.to_dtype(DType::F32)?.squeeze(0)?;
+        let cls = table.narrow(0, 0, 1)?;
+        let grid: Vec<f32> = table.narrow(0, 1, g * g)?.flatten_all()?.to_vec1()?;
+        // transformers 4.32: scale_factor = (hp + 0.1) / sqrt(N) per axis, computed in f64.
+        let sh = (hp as f64 + 0.1) / g as f64;
+        let sw = (wp as f64 + 0.1) / g as f64;
+        let (rows, cols, data) = interpolate_bicubic_scale_factor(&grid, g, g, d, sh, sw);
+        if rows != hp || cols != wp {
+            candle_core::bail!("position embedding interpolation gave {rows}x{cols}, expected {hp}x{wp}");
+        }
+        let patch = Tensor::from_vec(data, (rows * cols, d), &Device::Cpu)?;
+        let full = Tensor::cat(&[cls, patch], 0)?
+            .unsqueeze(0)?
+            .to_dtype(self.dtype())?
+            .to_device(self.device())?;
+        cache.insert((hp, wp), full.clone());
+        Ok(full)
+    }
+
+    /// `last_hidden_state` after the final layernorm: (B, 1 + hp*wp, D), CLS first, then
+    /// patches row-major.
+    pub fn forward(&self, pixel_values: &Tensor) -> Result<Tensor> {
+        let (b, _c, h, w) = pixel_values.dims4()?;
+        let x = pixel_values.to_dtype(self.dtype())?;
+        let patches = self.patch.forward(&x)?;
+        let cls = self.cls_token.broadcast_as((b, 1, self.cfg.hidden_size))?;
+        let tokens = Tensor::cat(&[&cls, &patches], 1)?;
+        let mut hidden = tokens.broadcast_add(&self.position_embeddings_for(h, w)?)?;
+        for layer in &self.layers {
+            hidden = layer.forward(&hidden)?;
+        }
+        self.layernorm.forward(&hidden)
+    }
+}

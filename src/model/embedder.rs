@@ -1,0 +1,170 @@
+//! From preprocessed frames to place and object vectors: the backbone, RoI features and
+//! the head of the chosen mode, batched.
+
+use candle_core::{DType, Device, Result, Tensor};
+
+use super::aomsg::{Aomsg, FrameObjects, FrameVectors};
+use super::dinov2::Dinov2;
+use super::preprocess::{enlarge_box, MODEL_SIZE};
+use super::roi_align::{roi_align, FeatureMap, RoiAlignParams};
+
+/// Box enlargement before RoIAlign, as the published code uses.
+pub const BOX_ENLARGE: f32 = 1.1;
+
+/// How object and place vectors are made.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Mode {
+    /// The trained AoMSG decoder over DINOv2 tokens (the published model).
+    Aomsg,
+    /// SepMSG-Direct: CLS token as place vector, DINOv2 on each 224x224 box crop.
+    Direct,
+}
+
+impl std::str::FromStr for Mode {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "aomsg" => Ok(Mode::Aomsg),
+            "direct" => Ok(Mode::Direct),
+            other => Err(format!("unknown mode {other:?} (expected \"aomsg\" or \"direct\")")),
+        }
+    }
+}
+
+impl std::fmt::Display for Mode {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Mode::Aomsg => "aomsg",
+            Mode::Direct => "direct",
+        })
+    }
+}
+
+/// A frame ready for the model: normalised 3 x 224 x 224 pixels (planar) and its boxes in
+/// 224 space (un-enlarged).
+#[derive(Clone, Debug)]
+pub struct PreparedFrame {
+    pub pixels: Vec<f32>,
+    pub boxes_224: Vec<[f32; 4]>,
+}
+
+pub enum Head {
+    Aomsg(Aomsg),
+    Direct,
+}
+
+pub struct Embedder {
+    pub backbone: Dinov2,
+    pub head: Head,
+    /// Crops per backbone call in direct mode.
+    pub crop_batch: usize,
+}
+
+fn pixel_batch(frames: &[&[f32]], device: &Device) -> Result<Tensor> {
+    let n = frames.len();
+    let mut data = Vec::with_capacity(n * 3 * MODEL_SIZE * MODEL_SIZE);
+    for f in frames {
+        if f.len() != 3 * MODEL_SIZE * MODEL_SIZE {
+            candle_core::bail!("frame has {} pixel values, expected 3x{MODEL_SIZE}x{MODEL_SIZE}", f.len());
+        }
+        data.extend_from_slice(f);
+    }
+    Tensor::from_vec(data, (n, 3, MODEL_SIZE, MODEL_SIZE), device)
+}
+
+impl Embedder {
+    pub fn mode(&self) -> Mode {
+        match self.head {
+            Head::Aomsg(_) => Mode::Aomsg,
+            Head::Direct => Mode::Direct,
+        }
+    }
+
+    pub fn output_dim(&self) -> usize {
+        match &self.head {
+            Head::Aomsg(a) => a.config().output_dim,
+            Head::Direct => self.backbone.config().hidden_size,
+        }
+    }
+
+    /// The backbone's `last_hidden_state` for a batch of frames: (B, 257, D).
+    pub fn tokens(&self, frames: &[PreparedFrame]) -> Result<Tensor> {
+        let px: Vec<&[f32]> = frames.iter().map(|f| f.pixels.as_slice()).collect();
+        self.backbone.forward(&pixel_batch(&px, self.backbone.device())?)
+    }
+
+    /// Place and object vectors for a batch of frames, in input order.
+    pub fn embed(&self, frames: &[PreparedFrame]) -> Result<Vec<FrameVectors>> {
+        if frames.is_empty() {
+            return Ok(Vec::new());
+        }
+        let tokens = self.tokens(frames)?;
+        match &self.head {
+            Head::Aomsg(decoder) => {
+                let rois = roi_features(&tokens, frames)?;
+                let objs: Vec<FrameObjects> = frames
+                    .iter()
+                    .zip(&rois)
+                    .map(|(f, r)| FrameObjects { boxes_224: &f.boxes_224, roi_features: r })
+                    .collect();
+                decoder.forward(&tokens, &objs)
+            }
+            Head::Direct => self.direct(&tokens, frames),
+        }
+    }
+
+    fn direct(&self, tokens: &Tensor, frames: &[PreparedFrame]) -> Result<Vec<FrameVectors>> {
+        let cls: Vec<Vec<f32>> = tokens.narrow(1, 0, 1)?.squeeze(1)?.to_dtype(DType::F32)?.to_vec2()?;
+        let params = RoiAlignParams { out_h: MODEL_SIZE, out_w: MODEL_SIZE, spatial_scale: 1.0, sampling_ratio: -1, aligned: false };
+        let mut crops: Vec<Vec<f32>> = Vec::new();
+        for f in frames {
+            let map = FeatureMap::chw(&f.pixels, 3, MODEL_SIZE, MODEL_SIZE);
+            for b in &f.boxes_224 {
+                crops.push(roi_align(&map, enlarge_box(*b, BOX_ENLARGE), &params));
+            }
+        }
+        let mut object_vecs: Vec<Vec<f32>> = Vec::with_capacity(crops.len());
+        for chunk in crops.chunks(self.crop_batch.max(1)) {
+            let refs: Vec<&[f32]> = chunk.iter().map(|c| c.as_slice()).collect();
+            let t = self.backbone.forward(&pixel_batch(&refs, self.backbone.device())?)?;
+            let n = t.dim(1)?;
+            let mean = t.narrow(1, 1, n - 1)?.mean(1)?.to_dtype(DType::F32)?;
+            object_vecs.extend(mean.to_vec2::<f32>()?);
+        }
+        let mut it = object_vecs.into_iter();
+        Ok(frames
+            .iter()
+            .zip(cls)
+            .map(|(f, place)| FrameVectors { place, objects: it.by_ref().take(f.boxes_224.len()).collect() })
+            .collect())
+    }
+}
+
+/// 1x1 RoIAlign of each frame's enlarged boxes over its patch-token map (spatial scale
+/// grid/224), the AoMSG object features.
+pub fn roi_features(tokens: &Tensor, frames: &[PreparedFrame]) -> Result<Vec<Vec<Vec<f32>>>> {
+    let (b, l, d) = tokens.dims3()?;
+    let side = ((l - 1) as f64).sqrt() as usize;
+    if side * side != l - 1 {
+        candle_core::bail!("{} patch tokens do not form a square grid", l - 1);
+    }
+    let params = RoiAlignParams {
+        out_h: 1,
+        out_w: 1,
+        spatial_scale: (side as f64 / MODEL_SIZE as f64) as f32,
+        sampling_ratio: -1,
+        aligned: false,
+    };
+    let mut out = Vec::with_capacity(b);
+    for (i, f) in frames.iter().enumerate() {
+        if f.boxes_224.is_empty() {
+            out.push(Vec::new());
+            continue;
+        }
+        let patches: Vec<f32> = tokens.get(i)?.narrow(0, 1, l - 1)?.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
+        let map = FeatureMap::hwc(&patches, d, side, side);
+        out.push(f.boxes_224.iter().map(|bx| roi_align(&map, enlarge_box(*bx, BOX_ENLARGE), &params)).collect());
+    }
+    Ok(out)
+}

@@ -1,0 +1,11 @@
+//! Pure inference: preprocessing, DINOv2, RoIAlign, the AoMSG decoder, weight loading.
+//! No HTTP, no sessions.
+
+pub mod aomsg;
+pub mod bicubic;
+pub mod dinov2;
+pub mod embedder;
+pub mod preprocess;
+pub mod pth;
+pub mod roi_align;
+pub mod weights;
