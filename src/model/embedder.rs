@@ -168,3 +168,49 @@ pub fn roi_features(tokens: &Tensor, frames: &[PreparedFrame]) -> Result<Vec<Vec
     }
     Ok(out)
 }
+
+impl Embedder {
+    /// Loads the models a mode needs: DINOv2 from `dinov2_dir`, and for AoMSG the decoder
+    /// checkpoint (either form).
+    pub fn load(
+        mode: Mode,
+        dinov2_dir: &std::path::Path,
+        aomsg_file: Option<&std::path::Path>,
+        device: &Device,
+        dtype: DType,
+    ) -> std::result::Result<Self, super::weights::WeightsError> {
+        use super::weights::{load_aomsg, load_dinov2, WeightsError};
+        let backbone = load_dinov2(dinov2_dir, device, dtype)?;
+        let head = match mode {
+            Mode::Direct => Head::Direct,
+            Mode::Aomsg => {
+                let file = aomsg_file.ok_or_else(|| WeightsError::Config {
+                    path: dinov2_dir.to_path_buf(),
+                    msg: "mode aomsg needs an AoMSG checkpoint (--aomsg)".into(),
+                })?;
+                let decoder = load_aomsg(file, device, dtype)?;
+                let width = backbone.config().hidden_size;
+                if decoder.config().feature_dim != width {
+                    return Err(WeightsError::Config {
+                        path: file.to_path_buf(),
+                        msg: format!(
+                            "decoder takes {}-wide features but the DINOv2 in {} gives {width}",
+                            decoder.config().feature_dim,
+                            dinov2_dir.display()
+                        ),
+                    });
+                }
+                Head::Aomsg(decoder)
+            }
+        };
+        Ok(Self { backbone, head, crop_batch: 16 })
+    }
+}
+
+/// The published similarity thresholds of a mode, `(place, object)`.
+pub fn published_thresholds(mode: Mode) -> (f32, f32) {
+    match mode {
+        Mode::Aomsg => (0.3, 0.2),
+        Mode::Direct => (0.5, 0.3),
+    }
+}

@@ -1,6 +1,8 @@
 //! Helpers shared by the integration tests.
 #![allow(dead_code)]
 
+pub mod tiny_weights;
+
 use std::path::PathBuf;
 
 /// The `../shared` folder (fixtures and real data) beside the repository, or `MSG_SHARED_DIR`.

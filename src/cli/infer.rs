@@ -1,0 +1,107 @@
+//! `msg-server infer`: the published inference over a dataset folder, writing
+//! `<out>/<video>/results.json` and `<out>/<video>/embeddings.safetensors`.
+
+use anyhow::{Context, Result};
+use std::path::PathBuf;
+
+use super::video::{read_detections_file, run_video, DetectionSource};
+use super::Precision;
+use crate::eval::dataset::{video_dirs, GtVideo};
+use crate::graph::mapper::MapperConfig;
+use crate::graph::scene_graph::results_json;
+use crate::model::embedder::{published_thresholds, Embedder, Mode};
+
+#[derive(clap::Args, Debug)]
+pub struct InferArgs {
+    /// MSG-format dataset folder: one subfolder per video with refine_topo_gt.json.
+    #[arg(long)]
+    pub dataset: PathBuf,
+    /// DINOv2 folder (config.json + model.safetensors). dinov2-base for AoMSG, dinov2-small
+    /// for the direct baseline.
+    #[arg(long)]
+    pub dinov2: PathBuf,
+    /// AoMSG checkpoint (.pth as published, or .safetensors); needed for --mode aomsg.
+    #[arg(long)]
+    pub aomsg: Option<PathBuf>,
+    #[arg(long, default_value = "aomsg")]
+    pub mode: Mode,
+    /// Place similarity threshold (strict); default: the mode's published value.
+    #[arg(long)]
+    pub pp_threshold: Option<f32>,
+    /// Object similarity threshold (strict); default: the mode's published value.
+    #[arg(long)]
+    pub object_threshold: Option<f32>,
+    /// Detector boxes instead of GT: a folder with `<video>/results.json` (or
+    /// `eval_results.json`) in results.json format.
+    #[arg(long)]
+    pub detections: Option<PathBuf>,
+    /// Frames per model batch.
+    #[arg(long, default_value_t = 8)]
+    pub batch: usize,
+    #[arg(long, value_enum, default_value = "f32")]
+    pub precision: Precision,
+    /// Output folder.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
+pub fn mapper_config(mode: Mode, pp: Option<f32>, obj: Option<f32>) -> MapperConfig {
+    let (dp, dobj) = published_thresholds(mode);
+    MapperConfig { pp_threshold: pp.unwrap_or(dp), object_threshold: obj.unwrap_or(dobj) }
+}
+
+/// `<dir>/<video>/results.json`, or the published detector's `eval_results.json`.
+pub fn prediction_file(dir: &std::path::Path, video: &str) -> Result<PathBuf> {
+    for name in ["results.json", "eval_results.json"] {
+        let p = dir.join(video).join(name);
+        if p.is_file() {
+            return Ok(p);
+        }
+    }
+    anyhow::bail!("{}: no results.json or eval_results.json for video {video}", dir.join(video).display())
+}
+
+pub fn run(args: InferArgs) -> Result<()> {
+    let device = super::device()?;
+    let embedder = Embedder::load(args.mode, &args.dinov2, args.aomsg.as_deref(), &device, args.precision.dtype())?;
+    let config = mapper_config(args.mode, args.pp_threshold, args.object_threshold);
+    let dirs = video_dirs(&args.dataset)?;
+    if dirs.is_empty() {
+        anyhow::bail!("{}: no video folders with refine_topo_gt.json", args.dataset.display());
+    }
+    let mut written = 0;
+    for dir in dirs {
+        let gt = GtVideo::load(&dir)?;
+        let frames_dir = gt.frame_path("x");
+        let frames_dir = frames_dir.parent().unwrap_or(&dir);
+        if !frames_dir.is_dir() {
+            // Annotation-only videos (as in the released mini-val) have no frames to run on.
+            tracing::warn!(video = %gt.video_id, "skipped: no frames folder {}", frames_dir.display());
+            continue;
+        }
+        written += 1;
+        let source = match &args.detections {
+            None => DetectionSource::GroundTruth,
+            Some(d) => DetectionSource::Detector(read_detections_file(&prediction_file(d, &gt.video_id)?)?),
+        };
+        let run = run_video(&embedder, &gt, &|f| gt.frame_path(f), &source, config, args.batch)?;
+        let out = args.out.join(&gt.video_id);
+        std::fs::create_dir_all(&out).with_context(|| format!("{}: cannot create", out.display()))?;
+        let results = results_json(&run.mapper, &gt.video_id, true);
+        let path = out.join("results.json");
+        std::fs::write(&path, serde_json::to_vec(&results)?).with_context(|| format!("{}: cannot write", path.display()))?;
+        run.embeddings.save(&out.join("embeddings.safetensors"), embedder.output_dim())?;
+        tracing::info!(
+            video = %gt.video_id,
+            frames = run.frames,
+            objects = run.mapper.objects().len(),
+            seconds = run.seconds,
+            frames_per_s = run.frames as f64 / run.seconds.max(1e-9),
+            "wrote {}", out.display()
+        );
+    }
+    if written == 0 {
+        anyhow::bail!("{}: no video has a frames folder (<vid>_frames/lowres_wide)", args.dataset.display());
+    }
+    Ok(())
+}

@@ -1,0 +1,108 @@
+//! `msg-server serve` flags (each with an `MSG_*` environment twin) and the limits the
+//! handlers enforce.
+
+use std::net::SocketAddr;
+
+use crate::model::embedder::Mode;
+use crate::model::hub::{DEFAULT_AOMSG, DEFAULT_DINOV2};
+use crate::model::embedder::published_thresholds;
+
+#[derive(clap::Args, Clone, Debug)]
+pub struct ServeArgs {
+    /// Address to listen on.
+    #[arg(long, env = "MSG_HOST", default_value = "0.0.0.0")]
+    pub host: String,
+    #[arg(long, env = "MSG_PORT", default_value_t = 8080)]
+    pub port: u16,
+    /// DINOv2 backbone: a local folder (config.json + model.safetensors) or a Hugging Face model id.
+    #[arg(long, env = "MSG_DINOV2", default_value = DEFAULT_DINOV2)]
+    pub dinov2: String,
+    /// AoMSG checkpoint: a local file (.pth or .safetensors) or a hub file spec.
+    #[arg(long, env = "MSG_AOMSG", default_value = DEFAULT_AOMSG)]
+    pub aomsg: String,
+    /// The one model this server runs: `aomsg` (published) or `direct` (SepMSG-Direct baseline).
+    #[arg(long, env = "MSG_MODE", default_value = "aomsg")]
+    pub mode: Mode,
+    /// Default place-place threshold for new sessions (published default for the mode if unset).
+    #[arg(long, env = "MSG_PP_THRESHOLD")]
+    pub pp_threshold: Option<f32>,
+    /// Default object-association threshold for new sessions (published default if unset).
+    #[arg(long, env = "MSG_OBJECT_THRESHOLD")]
+    pub object_threshold: Option<f32>,
+    /// Most frames per model call; frames of different sessions share a batch.
+    #[arg(long, env = "MSG_MAX_BATCH", default_value_t = 8)]
+    pub max_batch: usize,
+    /// Most frames queued or running at once; beyond it requests get 429 at once.
+    #[arg(long, env = "MSG_QUEUE_CAPACITY", default_value_t = 128)]
+    pub queue_capacity: usize,
+    /// Largest request body (multipart / JSON frames) and largest NDJSON or WebSocket message.
+    #[arg(long, env = "MSG_MAX_BODY_BYTES", default_value_t = 64 * 1024 * 1024)]
+    pub max_body_bytes: usize,
+    /// Largest image, in pixels (checked from the header, before decoding).
+    #[arg(long, env = "MSG_MAX_PIXELS", default_value_t = 4096 * 4096)]
+    pub max_pixels: u64,
+    /// Most detections per frame.
+    #[arg(long, env = "MSG_MAX_BOXES", default_value_t = 256)]
+    pub max_boxes: usize,
+    /// Most live sessions.
+    #[arg(long, env = "MSG_MAX_SESSIONS", default_value_t = 1024)]
+    pub max_sessions: usize,
+    /// Graph deltas kept per session for `/events` resumption (Last-Event-ID).
+    #[arg(long, env = "MSG_EVENT_BUFFER", default_value_t = 1024)]
+    pub event_buffer: usize,
+    /// `cpu`, `cuda` or `cuda:N` (CUDA needs the `cuda` build feature).
+    #[arg(long, env = "MSG_DEVICE", default_value = "cpu")]
+    pub device: String,
+}
+
+/// What the request handlers need to know about configuration.
+#[derive(Clone, Debug)]
+pub struct Limits {
+    pub mode: Mode,
+    pub pp_threshold: f32,
+    pub object_threshold: f32,
+    pub max_body_bytes: usize,
+    pub max_pixels: u64,
+    pub max_boxes: usize,
+    pub max_sessions: usize,
+    pub event_buffer: usize,
+}
+
+impl Limits {
+    /// Limits for `mode` with the published thresholds and the flags' defaults.
+    pub fn for_mode(mode: Mode) -> Limits {
+        let (pp, obj) = published_thresholds(mode);
+        Limits {
+            mode,
+            pp_threshold: pp,
+            object_threshold: obj,
+            max_body_bytes: 64 * 1024 * 1024,
+            max_pixels: 4096 * 4096,
+            max_boxes: 256,
+            max_sessions: 1024,
+            event_buffer: 1024,
+        }
+    }
+}
+
+impl ServeArgs {
+    pub fn limits(&self) -> Limits {
+        let (pp, obj) = published_thresholds(self.mode);
+        Limits {
+            mode: self.mode,
+            pp_threshold: self.pp_threshold.unwrap_or(pp),
+            object_threshold: self.object_threshold.unwrap_or(obj),
+            max_body_bytes: self.max_body_bytes,
+            max_pixels: self.max_pixels,
+            max_boxes: self.max_boxes,
+            max_sessions: self.max_sessions,
+            event_buffer: self.event_buffer.max(1),
+        }
+    }
+
+    pub fn addr(&self) -> anyhow::Result<SocketAddr> {
+        let host = self.host.trim_start_matches('[').trim_end_matches(']');
+        let ip: std::net::IpAddr = host.parse().map_err(|e| anyhow::anyhow!("--host {:?}: {e}", self.host))?;
+        Ok(SocketAddr::new(ip, self.port))
+    }
+}

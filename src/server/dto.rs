@@ -1,0 +1,320 @@
+//! Request and response bodies, with their OpenAPI schemas. Kept separate from the graph
+//! and model types so the wire format is stated in one place.
+
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
+
+use crate::graph::mapper::GraphDelta;
+use crate::model::embedder::Mode;
+use crate::model::preprocess::BoxSource;
+use crate::pipeline::Detection;
+
+/// Every error body.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct ErrorBody {
+    /// What went wrong, for people.
+    pub error: String,
+    /// Stable snake_case kind, for programs (e.g. `session_not_found`, `overloaded`).
+    pub error_type: String,
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum ModeName {
+    Aomsg,
+    Direct,
+}
+
+impl From<ModeName> for Mode {
+    fn from(m: ModeName) -> Mode {
+        match m {
+            ModeName::Aomsg => Mode::Aomsg,
+            ModeName::Direct => Mode::Direct,
+        }
+    }
+}
+
+impl From<Mode> for ModeName {
+    fn from(m: Mode) -> ModeName {
+        match m {
+            Mode::Aomsg => ModeName::Aomsg,
+            Mode::Direct => ModeName::Direct,
+        }
+    }
+}
+
+#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "snake_case")]
+pub enum BoxSourceName {
+    /// Boxes from a detector: scaled to model space as floats.
+    Detector,
+    /// Ground-truth boxes: scaled and truncated to integers, like the published loader.
+    GroundTruth,
+}
+
+impl From<BoxSourceName> for BoxSource {
+    fn from(b: BoxSourceName) -> BoxSource {
+        match b {
+            BoxSourceName::Detector => BoxSource::Detector,
+            BoxSourceName::GroundTruth => BoxSource::GroundTruth,
+        }
+    }
+}
+
+impl From<BoxSource> for BoxSourceName {
+    fn from(b: BoxSource) -> BoxSourceName {
+        match b {
+            BoxSource::Detector => BoxSourceName::Detector,
+            BoxSource::GroundTruth => BoxSourceName::GroundTruth,
+        }
+    }
+}
+
+/// Body of `POST /v1/sessions`; every field is optional.
+#[derive(Debug, Default, Deserialize, Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CreateSession {
+    /// Must be the server's mode (`GET /info`); another mode is refused with 422.
+    pub mode: Option<ModeName>,
+    /// Place-place cosine threshold (strict `>`); default: the server's, else the published one for the mode.
+    pub pp_threshold: Option<f32>,
+    /// Object association threshold (strict `>`).
+    pub object_threshold: Option<f32>,
+    /// Default `detector`.
+    pub box_source: Option<BoxSourceName>,
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct SessionCreated {
+    pub id: String,
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct SessionConfigOut {
+    pub mode: ModeName,
+    pub pp_threshold: f32,
+    pub object_threshold: f32,
+    pub box_source: BoxSourceName,
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct SessionCounts {
+    /// Place nodes (= frames applied).
+    pub places: usize,
+    /// Place-place edges, each counted once.
+    pub place_edges: usize,
+    pub objects: usize,
+    /// Detections applied (place-object edges).
+    pub detections: u64,
+    /// Frames accepted but not yet applied.
+    pub pending_frames: usize,
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct SessionTimings {
+    /// Unix milliseconds.
+    pub created_at_ms: u64,
+    pub updated_at_ms: Option<u64>,
+    /// Sums over the session's frames.
+    pub model_ms_total: f64,
+    pub queued_ms_total: f64,
+    pub mapper_ms_total: f64,
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct SessionInfo {
+    pub id: String,
+    pub config: SessionConfigOut,
+    pub counts: SessionCounts,
+    pub timings: SessionTimings,
+    /// Id of the newest event (`/events`), if any frame was applied.
+    pub last_event_id: Option<u64>,
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct SessionList {
+    pub sessions: Vec<SessionInfo>,
+}
+
+/// A detection in original-image pixels.
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct DetectionIn {
+    /// `[x1, y1, x2, y2]`, inside the image, x1 <= x2, y1 <= y2.
+    pub bbox: [f32; 4],
+    /// Class index (see the published class list).
+    #[serde(default)]
+    pub label: Option<i64>,
+    #[serde(default)]
+    pub score: Option<f32>,
+    /// `"<class>:<source id>"`, kept through to `results.json`.
+    #[serde(default)]
+    pub uniq: Option<String>,
+}
+
+impl From<DetectionIn> for Detection {
+    fn from(d: DetectionIn) -> Detection {
+        Detection { bbox: d.bbox, label: d.label, score: d.score, uniq: d.uniq }
+    }
+}
+
+/// One frame as JSON (also one NDJSON line of `/stream` and one WebSocket message).
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FrameIn {
+    /// Unique within the session.
+    pub frame_id: String,
+    /// PNG or JPEG bytes, standard base64.
+    pub image_base64: String,
+    /// Omit (or leave empty) for a place-only frame.
+    #[serde(default)]
+    pub detections: Vec<DetectionIn>,
+}
+
+/// Body of `POST /v1/sessions/{id}/frames` as JSON.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FramesRequest {
+    /// Applied in this order.
+    pub frames: Vec<FrameIn>,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct PlaceEdgeOut {
+    /// Place index of the earlier place the new one links to.
+    pub other_index: usize,
+    pub other_frame_id: String,
+    /// Cosine similarity of the place vectors (above the session's pp_threshold).
+    pub similarity: f32,
+}
+
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct AssignmentOut {
+    /// Index of the detection in the frame's list.
+    pub detection: usize,
+    pub object_id: usize,
+    /// True when the detection started a new object.
+    pub created: bool,
+    /// Similarity to the object's bank vector, when it was matched.
+    pub similarity: Option<f32>,
+}
+
+/// What one frame changed in the graph.
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct FrameDelta {
+    /// Event id of this delta in the session (`/events`, Last-Event-ID); 1, 2, ... in apply order.
+    pub seq: u64,
+    pub frame_id: String,
+    /// Index of the new place node.
+    pub place_index: usize,
+    pub place_edges: Vec<PlaceEdgeOut>,
+    /// One entry per detection, in detection order.
+    pub assignments: Vec<AssignmentOut>,
+    pub objects_created: Vec<usize>,
+    pub objects_extended: Vec<usize>,
+    /// Time the frame waited for the model.
+    pub queued_ms: f64,
+    /// Duration of the model batch it ran in.
+    pub model_ms: f64,
+    /// Frames in that batch, all sessions.
+    pub batch_frames: usize,
+}
+
+impl FrameDelta {
+    pub fn new(seq: u64, d: GraphDelta, queued_ms: f64, model_ms: f64, batch_frames: usize) -> FrameDelta {
+        FrameDelta {
+            seq,
+            frame_id: d.frame_id,
+            place_index: d.place_index,
+            place_edges: d
+                .place_edges
+                .into_iter()
+                .map(|e| PlaceEdgeOut { other_index: e.other_index, other_frame_id: e.other_frame_id, similarity: e.similarity })
+                .collect(),
+            assignments: d
+                .assignments
+                .into_iter()
+                .map(|a| AssignmentOut { detection: a.detection, object_id: a.object_id, created: a.created, similarity: a.similarity })
+                .collect(),
+            objects_created: d.objects_created,
+            objects_extended: d.objects_extended,
+            queued_ms,
+            model_ms,
+            batch_frames,
+        }
+    }
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct FramesResponse {
+    pub session_id: String,
+    /// One delta per frame, in the order given.
+    pub frames: Vec<FrameDelta>,
+}
+
+/// An NDJSON / WebSocket line for a frame that was not applied. The stream goes on.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct StreamError {
+    /// 1-based line (or message) number of the input.
+    pub line: usize,
+    pub frame_id: Option<String>,
+    pub error: String,
+    pub error_type: String,
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct Health {
+    /// Always `ok` while the process serves HTTP.
+    pub status: String,
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct Ready {
+    pub ready: bool,
+    /// `ready`, `loading` or `failed: <reason>`.
+    pub status: String,
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct ModelOut {
+    pub mode: ModeName,
+    /// Spec of the backbone as given (--dinov2).
+    pub dinov2: String,
+    /// Spec of the decoder as given (--aomsg), aomsg mode only.
+    pub aomsg: Option<String>,
+    pub output_dim: usize,
+    pub backbone_hidden_size: usize,
+    pub backbone_layers: usize,
+    pub backbone_heads: usize,
+    pub patch_size: usize,
+    pub decoder_hidden_dim: Option<usize>,
+    pub decoder_layers: Option<usize>,
+    pub decoder_heads: Option<usize>,
+    pub load_ms: u64,
+    pub warmup_ms: u64,
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct LimitsOut {
+    pub max_batch: usize,
+    pub queue_capacity: usize,
+    pub max_body_bytes: usize,
+    pub max_pixels: u64,
+    pub max_boxes: usize,
+    pub max_sessions: usize,
+    pub event_buffer: usize,
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct Info {
+    pub name: String,
+    pub version: String,
+    /// Version of the HTTP API (the `/v1` prefix).
+    pub api_version: String,
+    /// Model details; null until the model is loaded.
+    pub model: Option<ModelOut>,
+    pub mode: ModeName,
+    pub default_pp_threshold: f32,
+    pub default_object_threshold: f32,
+    pub limits: LimitsOut,
+    pub device: String,
+}

@@ -1,0 +1,143 @@
+//! From uploaded frames to applied graph deltas, shared by every upload route:
+//! 1. `check_frames`: decode every image and validate every box of the request (on the
+//!    blocking pool, off the async workers) before anything is queued, so one bad frame
+//!    leaves the session unchanged;
+//! 2. `submit`: reserve the frame ids (duplicates -> 409) and queue the frames as one
+//!    engine job;
+//! 3. the job's completion, on the engine thread in queue order, applies the frames to the
+//!    session's mapper and publishes the deltas.
+
+use std::collections::HashSet;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+
+use tokio::sync::oneshot;
+
+use crate::engine::{CancelFlag, EngineError, JobOutput};
+use crate::graph::mapper::MapperError;
+use crate::model::embedder::PreparedFrame;
+use crate::model::preprocess::{decode_image, BoxSource};
+use crate::pipeline::{mapper_input, validate_detections, Detection, FrameSubmission};
+use crate::server::config::Limits;
+use crate::server::dto::{FrameDelta, FrameIn};
+use crate::server::error::ApiError;
+use crate::server::state::{SessionEntry, SharedState};
+
+/// A frame as uploaded: encoded image bytes and detections in original pixels.
+pub struct RawFrame {
+    pub frame_id: String,
+    pub image: Vec<u8>,
+    pub detections: Vec<Detection>,
+}
+
+impl RawFrame {
+    pub fn from_json(frame: FrameIn) -> Result<RawFrame, ApiError> {
+        use base64::Engine as _;
+        let image = base64::engine::general_purpose::STANDARD
+            .decode(frame.image_base64.trim())
+            .map_err(|e| ApiError::InvalidRequest(format!("frame {:?}: image_base64 is not valid base64: {e}", frame.frame_id)))?;
+        Ok(RawFrame { frame_id: frame.frame_id, image, detections: frame.detections.into_iter().map(Detection::from).collect() })
+    }
+}
+
+/// A validated frame: what the mapper needs afterwards, and the model input.
+pub struct CheckedFrame {
+    pub frame_id: String,
+    pub image_size: (u32, u32),
+    pub detections: Vec<Detection>,
+    pub prepared: PreparedFrame,
+}
+
+fn check_one(raw: RawFrame, limits: &Limits, box_source: BoxSource) -> Result<CheckedFrame, ApiError> {
+    let image = decode_image(&raw.image, limits.max_pixels).map_err(|e| ApiError::from_image(&raw.frame_id, e))?;
+    validate_detections(&raw.detections, image.width, image.height, limits.max_boxes).map_err(|e| ApiError::from_detections(&raw.frame_id, e))?;
+    let submission = FrameSubmission { frame_id: raw.frame_id, image, detections: raw.detections, box_source };
+    let prepared = submission.prepare();
+    Ok(CheckedFrame { image_size: submission.image_size(), frame_id: submission.frame_id, detections: submission.detections, prepared })
+}
+
+fn check_ids(frames: &[RawFrame]) -> Result<(), ApiError> {
+    let mut seen = HashSet::new();
+    for f in frames {
+        if f.frame_id.is_empty() {
+            return Err(ApiError::InvalidRequest("frame_id must not be empty".into()));
+        }
+        if !seen.insert(f.frame_id.as_str()) {
+            return Err(ApiError::DuplicateFrame(f.frame_id.clone()));
+        }
+    }
+    Ok(())
+}
+
+/// Decodes and validates every frame of a request (all or nothing), off the async runtime.
+pub async fn check_frames(limits: &Limits, box_source: BoxSource, frames: Vec<RawFrame>) -> Result<Vec<CheckedFrame>, ApiError> {
+    if frames.is_empty() {
+        return Err(ApiError::InvalidRequest("no frames in the request".into()));
+    }
+    check_ids(&frames)?;
+    let limits = limits.clone();
+    tokio::task::spawn_blocking(move || frames.into_iter().map(|f| check_one(f, &limits, box_source)).collect())
+        .await
+        .map_err(|e| ApiError::Internal(format!("frame validation task failed: {e}")))?
+}
+
+/// What a submitted job resolves to.
+pub type Applied = Result<Vec<FrameDelta>, ApiError>;
+
+/// Reserves the frame ids and queues the frames; the receiver yields the applied deltas.
+/// Dropping the receiver before the model runs abandons the frames (nothing is applied).
+pub fn submit(state: &SharedState, entry: &Arc<SessionEntry>, frames: Vec<CheckedFrame>, cancel: Option<CancelFlag>) -> Result<oneshot::Receiver<Applied>, ApiError> {
+    let mut live = entry.lock();
+    if let Some(dup) = frames.iter().find(|f| live.session.contains_frame(&f.frame_id) || live.pending.contains(&f.frame_id)) {
+        return Err(ApiError::DuplicateFrame(dup.frame_id.clone()));
+    }
+    let ids: Vec<String> = frames.iter().map(|f| f.frame_id.clone()).collect();
+    let mut prepared = Vec::with_capacity(frames.len());
+    let mut metas = Vec::with_capacity(frames.len());
+    for f in frames {
+        // The mapper needs the model-space boxes after the pixels have gone to the engine.
+        let boxes = PreparedFrame { pixels: Vec::new(), boxes_224: f.prepared.boxes_224.clone() };
+        prepared.push(f.prepared);
+        metas.push((f.frame_id, f.image_size, f.detections, boxes));
+    }
+    let app = state.clone();
+    let target = entry.clone();
+    // Enqueue under the session lock: reservation and queue position are taken together,
+    // so the queue order of this session's jobs is the order they were accepted in.
+    let rx = state.engine.submit(prepared, cancel, move |result| apply(&app, &target, metas, result))?;
+    live.pending.extend(ids);
+    Ok(rx)
+}
+
+type FrameMeta = (String, (u32, u32), Vec<Detection>, PreparedFrame);
+
+/// Runs on the engine thread, once per job, in queue order.
+fn apply(state: &SharedState, entry: &SessionEntry, metas: Vec<FrameMeta>, result: Result<JobOutput, EngineError>) -> Applied {
+    let mut live = entry.lock();
+    for (id, ..) in &metas {
+        live.pending.remove(id);
+    }
+    let out = result?;
+    if out.vectors.len() != metas.len() {
+        return Err(ApiError::Internal(format!("model returned {} results for {} frames", out.vectors.len(), metas.len())));
+    }
+    let inputs = metas
+        .iter()
+        .zip(out.vectors)
+        .map(|((id, size, dets, boxes), v)| mapper_input(id, *size, dets, boxes, v))
+        .collect();
+    let deltas = live.session.apply(inputs).map_err(|e| match e {
+        MapperError::DuplicateFrame { frame_id } => ApiError::DuplicateFrame(frame_id),
+        other => ApiError::Model(other.to_string()),
+    })?;
+    let n = deltas.len() as f64;
+    live.session.stats.model_ms_total += out.model_ms * n;
+    live.session.stats.queued_ms_total += out.queued_ms * n;
+    state.metrics.frames_applied.fetch_add(deltas.len() as u64, Ordering::Relaxed);
+    Ok(deltas.into_iter().map(|d| entry.events.push(|seq| FrameDelta::new(seq, d, out.queued_ms, out.model_ms, out.batch_frames))).collect())
+}
+
+/// Waits for a submitted job.
+pub async fn applied(rx: oneshot::Receiver<Applied>) -> Applied {
+    rx.await.unwrap_or_else(|_| Err(ApiError::NotReady("the engine stopped".into())))
+}

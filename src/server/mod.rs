@@ -1,0 +1,154 @@
+//! The HTTP service (`msg-server serve`): axum routes over the session registry and the
+//! engine. Layers: routes -> ingest (validation) -> engine (model thread) -> session.
+
+pub mod config;
+pub mod dto;
+pub mod error;
+pub mod events;
+pub mod frame_stream;
+pub mod ingest;
+pub mod metrics;
+pub mod openapi;
+pub mod routes;
+pub mod state;
+
+use std::future::Future;
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use anyhow::Context;
+use candle_core::{DType, Device};
+use tokio::net::TcpListener;
+
+pub use config::{Limits, ServeArgs};
+pub use routes::router;
+pub use state::{AppState, ModelSpecs, SharedState};
+
+use crate::engine::{Engine, EngineConfig, Loader};
+use crate::model::embedder::{Embedder, Head, Mode};
+use crate::model::weights::{load_aomsg, load_dinov2};
+
+/// Local weight paths for one model.
+#[derive(Clone, Debug)]
+pub struct ModelPaths {
+    pub dinov2_dir: PathBuf,
+    /// Required in aomsg mode, unused in direct mode.
+    pub aomsg_file: Option<PathBuf>,
+    pub mode: Mode,
+}
+
+pub fn parse_device(spec: &str) -> anyhow::Result<Device> {
+    match spec {
+        "cpu" => Ok(Device::Cpu),
+        "cuda" => Device::new_cuda(0).context("--device cuda"),
+        s => match s.strip_prefix("cuda:").and_then(|n| n.parse::<usize>().ok()) {
+            Some(n) => Device::new_cuda(n).with_context(|| format!("--device {s}")),
+            None => anyhow::bail!("--device {s:?}: expected cpu, cuda or cuda:N"),
+        },
+    }
+}
+
+/// Loads the backbone and the head for the mode, in f32 (the published numerics).
+pub fn load_embedder(paths: &ModelPaths, device: &Device) -> anyhow::Result<Embedder> {
+    let backbone = load_dinov2(&paths.dinov2_dir, device, DType::F32)?;
+    let head = match paths.mode {
+        Mode::Aomsg => {
+            let file = paths.aomsg_file.as_ref().context("aomsg mode needs an AoMSG checkpoint (--aomsg)")?;
+            Head::Aomsg(load_aomsg(file, device, DType::F32)?)
+        }
+        Mode::Direct => Head::Direct,
+    };
+    Ok(Embedder { backbone, head, crop_batch: 32 })
+}
+
+/// A loader for local paths (tests, or weights already resolved).
+pub fn local_loader(paths: ModelPaths, device: Device) -> Loader {
+    Box::new(move || load_embedder(&paths, &device))
+}
+
+/// A loader that resolves the specs (local path or Hugging Face id; downloads happen on the
+/// engine thread, while /health already answers) and then loads.
+fn hub_loader(dinov2: String, aomsg: String, mode: Mode, device: Device) -> Loader {
+    Box::new(move || {
+        let dinov2_dir = crate::model::hub::resolve_dinov2(&dinov2)?;
+        let aomsg_file = match mode {
+            Mode::Aomsg => Some(crate::model::hub::resolve_aomsg(&aomsg)?),
+            Mode::Direct => None,
+        };
+        load_embedder(&ModelPaths { dinov2_dir, aomsg_file, mode }, &device)
+    })
+}
+
+/// Serves `router(state)` on an already bound listener until `shutdown` resolves, then
+/// lets open requests finish.
+pub async fn serve_on(listener: TcpListener, state: SharedState, shutdown: impl Future<Output = ()> + Send + 'static) -> std::io::Result<()> {
+    let app = router(state);
+    axum::serve(listener, app).with_graceful_shutdown(shutdown).await
+}
+
+/// Resolves on Ctrl-C or SIGTERM.
+pub async fn shutdown_signal() {
+    let ctrl_c = async {
+        if let Err(e) = tokio::signal::ctrl_c().await {
+            tracing::error!(error = %e, "cannot listen for Ctrl-C");
+            std::future::pending::<()>().await;
+        }
+    };
+    #[cfg(unix)]
+    let term = async {
+        match tokio::signal::unix::signal(tokio::signal::unix::SignalKind::terminate()) {
+            Ok(mut s) => {
+                s.recv().await;
+            }
+            Err(e) => {
+                tracing::error!(error = %e, "cannot listen for SIGTERM");
+                std::future::pending::<()>().await;
+            }
+        }
+    };
+    #[cfg(not(unix))]
+    let term = std::future::pending::<()>();
+    tokio::select! {
+        _ = ctrl_c => {},
+        _ = term => {},
+    }
+    tracing::info!("shutdown signal received; finishing open requests");
+}
+
+/// `msg-server serve`: listen at once (so /health answers while weights load), load and
+/// warm up the model on the engine thread, flip /ready, serve until SIGTERM/Ctrl-C.
+/// Fails if the model cannot be loaded.
+pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
+    let device = parse_device(&args.device)?;
+    let limits = args.limits();
+    let engine_config = EngineConfig { max_batch: args.max_batch, queue_capacity: args.queue_capacity };
+    let engine = Arc::new(Engine::start(hub_loader(args.dinov2.clone(), args.aomsg.clone(), args.mode, device), engine_config)?);
+    let specs = ModelSpecs {
+        dinov2: args.dinov2.clone(),
+        aomsg: (args.mode == Mode::Aomsg).then(|| args.aomsg.clone()),
+        device: args.device.clone(),
+    };
+    let state = AppState::new(limits, engine.clone(), specs);
+    let addr = args.addr()?;
+    let listener = TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
+    tracing::info!(addr = %listener.local_addr()?, mode = %args.mode, max_batch = args.max_batch, queue_capacity = args.queue_capacity, "listening; loading the model");
+    let mut server = tokio::spawn(serve_on(listener, state, shutdown_signal()));
+    tokio::select! {
+        ready = engine.wait_ready() => match ready {
+            Ok(info) => tracing::info!(mode = %info.mode, output_dim = info.output_dim, load_ms = info.load_ms, warmup_ms = info.warmup_ms, "ready"),
+            Err(e) => {
+                server.abort();
+                anyhow::bail!("the model could not be loaded: {e}");
+            }
+        },
+        served = &mut server => {
+            served.context("server task")?.context("serving")?;
+            return Ok(());
+        }
+    }
+    server.await.context("server task")?.context("serving")?;
+    // Let the model thread finish what is queued (callers have gone, so mostly skips).
+    tokio::task::spawn_blocking(move || engine.shutdown()).await.context("engine shutdown")?;
+    tracing::info!("stopped");
+    Ok(())
+}

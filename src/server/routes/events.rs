@@ -1,0 +1,100 @@
+//! `GET /v1/sessions/{id}/events`: Server-Sent Events of graph deltas. Each event's id is
+//! the delta's `seq`; reconnecting with `Last-Event-ID` (or `?last_event_id=`) replays the
+//! stored events after it (the newest --event-buffer per session) and then follows live.
+
+use std::collections::VecDeque;
+use std::convert::Infallible;
+use std::sync::Arc;
+use std::time::Duration;
+
+use axum::extract::{Path, Query, State};
+use axum::http::HeaderMap;
+use axum::response::sse::{Event as SseEvent, KeepAlive, Sse};
+use axum::response::{IntoResponse, Response};
+use futures_util::Stream;
+use tokio::sync::broadcast::error::RecvError;
+
+use crate::server::dto::{ErrorBody, FrameDelta};
+use crate::server::error::ApiError;
+use crate::server::events::Event;
+use crate::server::state::{SessionEntry, SharedState};
+
+#[derive(Debug, serde::Deserialize, utoipa::IntoParams)]
+pub struct EventsQuery {
+    /// Same as the `Last-Event-ID` header (the header wins).
+    pub last_event_id: Option<u64>,
+}
+
+struct Follow {
+    entry: Arc<SessionEntry>,
+    backlog: VecDeque<Event>,
+    live: Option<tokio::sync::broadcast::Receiver<Event>>,
+    last_sent: u64,
+}
+
+fn sse(e: &Event) -> SseEvent {
+    SseEvent::default().id(e.id.to_string()).event("delta").data(&*e.data)
+}
+
+fn follow(entry: Arc<SessionEntry>, after: Option<u64>) -> impl Stream<Item = Result<SseEvent, Infallible>> {
+    let sub = entry.events.subscribe(after);
+    if sub.gap {
+        tracing::warn!(session = %entry.id, ?after, "events requested are older than the ring holds; replaying what is kept");
+    }
+    let state = Follow { backlog: sub.backlog.into(), live: sub.live, last_sent: after.unwrap_or(0), entry };
+    futures_util::stream::unfold(state, |mut s| async move {
+        loop {
+            if let Some(e) = s.backlog.pop_front() {
+                s.last_sent = e.id;
+                return Some((Ok(sse(&e)), s));
+            }
+            let rx = s.live.as_mut()?;
+            match rx.recv().await {
+                // The backlog and the live feed overlap by construction; skip what was sent.
+                Ok(e) if e.id <= s.last_sent => continue,
+                Ok(e) => {
+                    s.last_sent = e.id;
+                    return Some((Ok(sse(&e)), s));
+                }
+                // Too slow for the live feed: refill from the ring after the last one sent.
+                Err(RecvError::Lagged(_)) => {
+                    let sub = s.entry.events.subscribe(Some(s.last_sent));
+                    s.backlog = sub.backlog.into();
+                    s.live = sub.live;
+                }
+                Err(RecvError::Closed) => return None,
+            }
+        }
+    })
+}
+
+/// Follow a session's graph deltas (`text/event-stream`, event name `delta`, data a
+/// `FrameDelta`, id its `seq`).
+#[utoipa::path(get, path = "/v1/sessions/{id}/events", tag = "frames",
+    params(("id" = String, Path, description = "Session id"), EventsQuery,
+        ("Last-Event-ID" = Option<u64>, Header, description = "Resume after this event id")),
+    responses(
+        (status = 200, description = "Event stream of deltas", content((FrameDelta = "text/event-stream"))),
+        (status = 400, body = ErrorBody),
+        (status = 404, body = ErrorBody),
+    ))]
+pub async fn events(
+    State(state): State<SharedState>,
+    Path(id): Path<String>,
+    headers: HeaderMap,
+    query: Result<Query<EventsQuery>, axum::extract::rejection::QueryRejection>,
+) -> Result<Response, ApiError> {
+    let entry = state.session(&id)?;
+    let query = query.map_err(|e| ApiError::InvalidRequest(e.body_text()))?;
+    let header = match headers.get("last-event-id") {
+        Some(v) => Some(
+            v.to_str()
+                .ok()
+                .and_then(|s| s.trim().parse::<u64>().ok())
+                .ok_or_else(|| ApiError::InvalidRequest("Last-Event-ID must be an event id (a number)".into()))?,
+        ),
+        None => None,
+    };
+    let after = header.or(query.last_event_id);
+    Ok(Sse::new(follow(entry, after)).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))).into_response())
+}

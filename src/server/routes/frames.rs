@@ -1,0 +1,125 @@
+//! `POST /v1/sessions/{id}/frames`: one or many frames per request, multipart or JSON.
+//! The whole request is validated before anything is queued; frames are applied in the
+//! order given; the reply carries one delta per frame.
+
+use std::collections::HashMap;
+
+use axum::extract::{FromRequest, Multipart, Path, Request, State};
+use axum::http::header::CONTENT_TYPE;
+use axum::Json;
+use utoipa::ToSchema;
+
+use crate::pipeline::Detection;
+use crate::server::dto::{DetectionIn, ErrorBody, FramesRequest, FramesResponse};
+use crate::server::error::ApiError;
+use crate::server::ingest::{self, RawFrame};
+use crate::server::routes::body_bytes;
+use crate::server::state::SharedState;
+
+/// The multipart form: one binary part per frame, named by its frame id (part order is
+/// apply order), and an optional `detections` part.
+#[derive(ToSchema)]
+#[allow(dead_code)]
+pub struct FramesMultipart {
+    /// JSON `{frame_id: [{bbox: [x1, y1, x2, y2], label?, score?, uniq?}]}` in original
+    /// pixels. Frames without an entry build place nodes only.
+    detections: Option<String>,
+    /// Image parts (PNG/JPEG), any other name: the part name is the frame id.
+    #[schema(value_type = String, format = Binary)]
+    frame_id: Vec<u8>,
+}
+
+fn multipart_error(limit: usize) -> impl Fn(axum::extract::multipart::MultipartError) -> ApiError {
+    move |e| {
+        if e.status() == axum::http::StatusCode::PAYLOAD_TOO_LARGE {
+            ApiError::PayloadTooLarge { limit }
+        } else {
+            ApiError::MalformedMultipart(e.body_text())
+        }
+    }
+}
+
+async fn read_multipart(mut mp: Multipart, limit: usize) -> Result<Vec<RawFrame>, ApiError> {
+    let err = multipart_error(limit);
+    let mut images: Vec<(String, Vec<u8>)> = Vec::new();
+    let mut detections: Option<HashMap<String, Vec<DetectionIn>>> = None;
+    while let Some(field) = mp.next_field().await.map_err(&err)? {
+        let name = field.name().map(str::to_string).ok_or_else(|| ApiError::MalformedMultipart("a part has no name".into()))?;
+        let data = field.bytes().await.map_err(&err)?;
+        if name == "detections" {
+            if detections.is_some() {
+                return Err(ApiError::InvalidRequest("more than one detections part".into()));
+            }
+            detections = Some(serde_json::from_slice(&data).map_err(ApiError::from_json)?);
+        } else {
+            images.push((name, data.to_vec()));
+        }
+    }
+    let mut detections = detections.unwrap_or_default();
+    let frames: Vec<RawFrame> = images
+        .into_iter()
+        .map(|(frame_id, image)| {
+            let dets = detections.remove(&frame_id).unwrap_or_default();
+            RawFrame { frame_id, image, detections: dets.into_iter().map(Detection::from).collect() }
+        })
+        .collect();
+    if let Some(orphan) = detections.keys().next() {
+        return Err(ApiError::InvalidRequest(format!("detections given for frame {orphan:?}, which has no image part")));
+    }
+    Ok(frames)
+}
+
+fn is_json(content_type: &str) -> bool {
+    let essence = content_type.split(';').next().unwrap_or("").trim().to_ascii_lowercase();
+    essence == "application/json" || essence.ends_with("+json")
+}
+
+/// Add frames to a session.
+///
+/// A frame id may be added once per session: a request naming an id the session already
+/// has (or one twice) fails with 409 and changes nothing. Any invalid frame fails the whole
+/// request, before any frame is applied.
+#[utoipa::path(post, path = "/v1/sessions/{id}/frames", tag = "frames",
+    params(("id" = String, Path, description = "Session id")),
+    request_body(description = "Frames in apply order", content(
+        (FramesRequest = "application/json"),
+        (FramesMultipart = "multipart/form-data"),
+    )),
+    responses(
+        (status = 200, description = "One delta per frame, in order", body = FramesResponse),
+        (status = 400, description = "Malformed JSON/multipart, undecodable image, bad base64", body = ErrorBody),
+        (status = 404, description = "Unknown session", body = ErrorBody),
+        (status = 409, description = "Frame id already in the session or repeated", body = ErrorBody),
+        (status = 413, description = "Body over --max-body-bytes, image over --max-pixels, more frames than the queue", body = ErrorBody),
+        (status = 415, description = "Neither JSON nor multipart", body = ErrorBody),
+        (status = 422, description = "Bad boxes (non-finite, inverted, outside the image, over --max-boxes)", body = ErrorBody),
+        (status = 429, description = "Queue full", body = ErrorBody),
+        (status = 503, description = "Model not ready", body = ErrorBody),
+    ))]
+pub async fn post_frames(State(state): State<SharedState>, Path(id): Path<String>, req: Request) -> Result<Json<FramesResponse>, ApiError> {
+    let entry = state.session(&id)?;
+    if state.engine.model_info().is_none() {
+        return Err(ApiError::from(crate::engine::SubmitError::NotReady));
+    }
+    let limit = state.limits.max_body_bytes;
+    let content_type = req.headers().get(CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
+    let raw = if is_json(&content_type) {
+        let bytes = body_bytes(axum::body::Bytes::from_request(req, &()).await, limit)?;
+        let body: FramesRequest = serde_json::from_slice(&bytes).map_err(ApiError::from_json)?;
+        body.frames.into_iter().map(RawFrame::from_json).collect::<Result<Vec<_>, _>>()?
+    } else if content_type.to_ascii_lowercase().starts_with("multipart/form-data") {
+        let mp = Multipart::from_request(req, &()).await.map_err(|e| ApiError::MalformedMultipart(e.body_text()))?;
+        read_multipart(mp, limit).await?
+    } else {
+        return Err(ApiError::UnsupportedMediaType(content_type));
+    };
+    let box_source = entry.lock().session.config.box_source;
+    let checked = ingest::check_frames(&state.limits, box_source, raw).await?;
+    let n = checked.len();
+    // If this request is dropped (client gone) before the model runs, dropping `rx`
+    // abandons the job and nothing is applied.
+    let rx = ingest::submit(&state, &entry, checked, None)?;
+    let frames = ingest::applied(rx).await?;
+    tracing::debug!(session = %id, frames = n, "frames applied");
+    Ok(Json(FramesResponse { session_id: id, frames }))
+}

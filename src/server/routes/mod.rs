@@ -1,0 +1,62 @@
+//! The HTTP routes, one module per resource, and the router that mounts them.
+
+pub mod events;
+pub mod frames;
+pub mod graph;
+pub mod sessions;
+pub mod stream;
+pub mod system;
+
+use axum::body::Bytes;
+use axum::extract::rejection::BytesRejection;
+use axum::extract::DefaultBodyLimit;
+use axum::http::{StatusCode, Uri};
+use axum::routing::{get, post};
+use axum::{middleware, Router};
+use tower_http::trace::TraceLayer;
+
+use crate::server::error::ApiError;
+use crate::server::metrics;
+use crate::server::state::SharedState;
+
+/// A buffered body, with axum's rejections (notably the body limit) turned into ApiError.
+pub fn body_bytes(body: Result<Bytes, BytesRejection>, limit: usize) -> Result<Bytes, ApiError> {
+    body.map_err(|e| {
+        if e.status() == StatusCode::PAYLOAD_TOO_LARGE {
+            ApiError::PayloadTooLarge { limit }
+        } else {
+            ApiError::InvalidRequest(e.body_text())
+        }
+    })
+}
+
+async fn not_found(uri: Uri) -> ApiError {
+    ApiError::RouteNotFound(uri.path().to_string())
+}
+
+async fn method_not_allowed() -> ApiError {
+    ApiError::MethodNotAllowed
+}
+
+pub fn router(state: SharedState) -> Router {
+    Router::new()
+        .route("/health", get(system::health))
+        .route("/ready", get(system::ready))
+        .route("/info", get(system::info))
+        .route("/metrics", get(system::prometheus))
+        .route("/v1/openapi.json", get(system::openapi_json))
+        .route("/v1/sessions", post(sessions::create_session).get(sessions::list_sessions))
+        .route("/v1/sessions/{id}", get(sessions::get_session).delete(sessions::delete_session))
+        .route("/v1/sessions/{id}/frames", post(frames::post_frames))
+        .route("/v1/sessions/{id}/stream", post(stream::post_stream))
+        .route("/v1/sessions/{id}/events", get(events::events))
+        .route("/v1/sessions/{id}/ws", get(stream::websocket))
+        .route("/v1/sessions/{id}/graph", get(graph::get_graph))
+        // route_layer: runs after routing, so the metric is labelled with the route template.
+        .route_layer(middleware::from_fn_with_state(state.clone(), metrics::track))
+        .fallback(not_found)
+        .method_not_allowed_fallback(method_not_allowed)
+        .layer(DefaultBodyLimit::max(state.limits.max_body_bytes))
+        .layer(TraceLayer::new_for_http())
+        .with_state(state)
+}

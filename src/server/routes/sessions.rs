@@ -1,0 +1,111 @@
+//! Session lifecycle: create, list, inspect, delete.
+
+use axum::body::Bytes;
+use axum::extract::{Path, State};
+use axum::http::StatusCode;
+use axum::Json;
+
+use crate::server::dto::{CreateSession, ErrorBody, SessionConfigOut, SessionCounts, SessionCreated, SessionInfo, SessionList, SessionTimings};
+use crate::server::error::ApiError;
+use crate::server::routes::body_bytes;
+use crate::server::state::{SessionEntry, SharedState};
+use crate::session::SessionConfig;
+use crate::model::embedder::Mode;
+use crate::model::preprocess::BoxSource;
+
+fn check_threshold(name: &str, v: f32) -> Result<f32, ApiError> {
+    if v.is_finite() && (-1.0..=1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(ApiError::InvalidConfig(format!("{name} {v} must be a cosine similarity in [-1, 1]")))
+    }
+}
+
+fn session_config(state: &SharedState, req: CreateSession) -> Result<SessionConfig, ApiError> {
+    let server_mode = state.limits.mode;
+    if let Some(requested) = req.mode.map(Mode::from) {
+        if requested != server_mode {
+            return Err(ApiError::ModeMismatch { server: server_mode.to_string(), requested: requested.to_string() });
+        }
+    }
+    Ok(SessionConfig {
+        mode: server_mode,
+        pp_threshold: check_threshold("pp_threshold", req.pp_threshold.unwrap_or(state.limits.pp_threshold))?,
+        object_threshold: check_threshold("object_threshold", req.object_threshold.unwrap_or(state.limits.object_threshold))?,
+        box_source: req.box_source.map_or(BoxSource::Detector, BoxSource::from),
+    })
+}
+
+pub fn session_info(entry: &SessionEntry) -> SessionInfo {
+    let live = entry.lock();
+    let s = &live.session;
+    let mapper = s.mapper();
+    let place_edges = mapper.places().iter().map(|p| p.edges.len()).sum::<usize>() / 2;
+    SessionInfo {
+        id: s.id.clone(),
+        config: SessionConfigOut {
+            mode: s.config.mode.into(),
+            pp_threshold: s.config.pp_threshold,
+            object_threshold: s.config.object_threshold,
+            box_source: s.config.box_source.into(),
+        },
+        counts: SessionCounts {
+            places: mapper.places().len(),
+            place_edges,
+            objects: mapper.objects().len(),
+            detections: s.stats.detections,
+            pending_frames: live.pending.len(),
+        },
+        timings: SessionTimings {
+            created_at_ms: s.created_at_ms,
+            updated_at_ms: s.updated_at_ms,
+            model_ms_total: s.stats.model_ms_total,
+            queued_ms_total: s.stats.queued_ms_total,
+            mapper_ms_total: s.stats.mapper_ms_total,
+        },
+        last_event_id: entry.events.last_id(),
+    }
+}
+
+/// Create a session. The body is optional; an empty body takes every default.
+#[utoipa::path(post, path = "/v1/sessions", tag = "sessions",
+    request_body(content = CreateSession, description = "Optional settings", content_type = "application/json"),
+    responses(
+        (status = 201, description = "Created", body = SessionCreated),
+        (status = 400, description = "Malformed JSON", body = ErrorBody),
+        (status = 422, description = "Mode other than the server's, or a bad threshold", body = ErrorBody),
+        (status = 429, description = "Session limit reached", body = ErrorBody),
+    ))]
+pub async fn create_session(State(state): State<SharedState>, body: Result<Bytes, axum::extract::rejection::BytesRejection>) -> Result<(StatusCode, Json<SessionCreated>), ApiError> {
+    let bytes = body_bytes(body, state.limits.max_body_bytes)?;
+    let req: CreateSession = if bytes.iter().all(u8::is_ascii_whitespace) { CreateSession::default() } else { serde_json::from_slice(&bytes).map_err(ApiError::from_json)? };
+    let config = session_config(&state, req)?;
+    let entry = state.create_session(config)?;
+    tracing::info!(session = %entry.id, ?config, "session created");
+    Ok((StatusCode::CREATED, Json(SessionCreated { id: entry.id.clone() })))
+}
+
+/// List sessions, oldest first.
+#[utoipa::path(get, path = "/v1/sessions", tag = "sessions", responses((status = 200, body = SessionList)))]
+pub async fn list_sessions(State(state): State<SharedState>) -> Json<SessionList> {
+    Json(SessionList { sessions: state.sessions().iter().map(|e| session_info(e)).collect() })
+}
+
+/// A session's config, counts and timings.
+#[utoipa::path(get, path = "/v1/sessions/{id}", tag = "sessions",
+    params(("id" = String, Path, description = "Session id")),
+    responses((status = 200, body = SessionInfo), (status = 404, body = ErrorBody)))]
+pub async fn get_session(State(state): State<SharedState>, Path(id): Path<String>) -> Result<Json<SessionInfo>, ApiError> {
+    let entry = state.session(&id)?;
+    Ok(Json(session_info(&entry)))
+}
+
+/// Delete a session and its graph. Open event streams of it end.
+#[utoipa::path(delete, path = "/v1/sessions/{id}", tag = "sessions",
+    params(("id" = String, Path, description = "Session id")),
+    responses((status = 204, description = "Deleted"), (status = 404, body = ErrorBody)))]
+pub async fn delete_session(State(state): State<SharedState>, Path(id): Path<String>) -> Result<StatusCode, ApiError> {
+    state.delete_session(&id)?;
+    tracing::info!(session = %id, "session deleted");
+    Ok(StatusCode::NO_CONTENT)
+}
