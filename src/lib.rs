@@ -11,3 +11,5 @@ pub mod pipeline;
 pub mod engine;
 pub mod server;
 pub mod session;
+pub mod store;
+pub mod viewer;

@@ -1,4 +1,4 @@
-//! msg-server command line: serve | infer | eval | embed.
+//! msg-server command line: serve | infer | eval | embed | bench.
 
 use clap::{Parser, Subcommand};
 use msg_server::cli;
@@ -12,6 +12,8 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Command {
+    /// Serve the HTTP API: sessions, frame upload, streaming, incremental graph JSON.
+    Serve(msg_server::server::ServeArgs),
     /// Run the published inference over an MSG dataset folder; writes results.json and
     /// embeddings.safetensors per video.
     Infer(cli::infer::InferArgs),
@@ -19,6 +21,8 @@ enum Command {
     Eval(cli::eval::EvalArgs),
     /// Place/object vectors of one video in the fixture layout, to diff against the published code.
     Embed(cli::embed::EmbedArgs),
+    /// Throughput of the published configuration (random weights of the real shapes) or of the mapper.
+    Bench(cli::bench::BenchArgs),
 }
 
 fn main() {
@@ -27,9 +31,15 @@ fn main() {
         .with_writer(std::io::stderr)
         .init();
     let result = match Cli::parse().command {
+        Command::Serve(a) => tokio::runtime::Builder::new_multi_thread()
+            .enable_all()
+            .build()
+            .map_err(anyhow::Error::from)
+            .and_then(|rt| rt.block_on(msg_server::server::run(a))),
         Command::Infer(a) => cli::infer::run(a),
         Command::Eval(a) => cli::eval::run(a),
         Command::Embed(a) => cli::embed::run(a),
+        Command::Bench(a) => cli::bench::run(a),
     };
     if let Err(e) = result {
         // One line naming the file and field: the error chain joined.

@@ -285,3 +285,14 @@ async fn websocket_answers_each_frame_message() {
     assert_eq!(info["counts"]["places"], 2);
     srv.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn graceful_shutdown_ends_open_event_streams() {
+    let srv = TestServer::start(Options::tiny()).await;
+    let id = srv.create_session(json!({})).await;
+    let resp = srv.http.get(srv.url(&format!("/v1/sessions/{id}/events"))).send().await.unwrap();
+    assert_eq!(resp.status(), 200);
+    let reader = tokio::spawn(async move { resp.bytes().await.is_ok() });
+    tokio::time::timeout(std::time::Duration::from_secs(10), srv.stop()).await.expect("shutdown completes with an SSE client attached");
+    assert!(reader.await.unwrap(), "the event stream ended cleanly");
+}

@@ -1,6 +1,8 @@
 //! Command-line front ends over the library: each subcommand's arguments and its run
 //! function. `main.rs` only dispatches.
 
+pub mod bench;
+pub mod calibrate;
 pub mod embed;
 pub mod eval;
 pub mod infer;

@@ -16,11 +16,11 @@ use serde::Deserialize;
 use thiserror::Error;
 
 use crate::graph::scene_graph::{class_label, OrderedMap};
+use crate::model::preprocess::{box_to_model_space, BoxSource};
 
 pub const GT_FILE: &str = "refine_topo_gt.json";
 /// `(width, height)` the published configuration assumes for every frame.
 pub const PUBLISHED_IMAGE_SIZE: (u32, u32) = (256, 192);
-const MODEL_SIZE: f64 = 224.0;
 
 #[derive(Debug, Error)]
 pub enum DatasetError {
@@ -386,9 +386,6 @@ impl GtVideo {
                 frame_id: frame_id.to_string(),
             });
         }
-        let sx = (MODEL_SIZE / f64::from(image_size.0)) as f32;
-        let sy = (MODEL_SIZE / f64::from(image_size.1)) as f32;
-        let scale = [sx, sy, sx, sy];
         self.boxes(frame_id)
             .iter()
             .map(|b| {
@@ -407,7 +404,12 @@ impl GtVideo {
                     class_name,
                     label,
                     bbox: b.bbox,
-                    bbox_224: std::array::from_fn(|i| ((b.bbox[i] as f32) * scale[i]).trunc()),
+                    bbox_224: box_to_model_space(
+                        b.bbox.map(|v| v as f32),
+                        image_size.0 as usize,
+                        image_size.1 as usize,
+                        BoxSource::GroundTruth,
+                    ),
                 })
             })
             .collect()

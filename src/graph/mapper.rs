@@ -540,19 +540,29 @@ fn check_vector(frame_id: &str, what: &str, v: &[f32]) -> Result<(), MapperError
 }
 
 /// `max(||v||, eps)` as torch clamps it (computed in f64, rounded to f32).
-fn clamped_norm(v: &[f32]) -> f32 {
+pub(crate) fn clamped_norm(v: &[f32]) -> f32 {
     let sq: f64 = v.iter().map(|&x| f64::from(x) * f64::from(x)).sum();
     sq.sqrt().max(COSINE_EPS) as f32
 }
 
-/// torch >= 2: `sum((a / |a|) * (b / |b|))`; the quotients are f32 as in torch.
-fn normalized_dot(a: &[f32], na: f32, b: &[f32], nb: f32) -> f32 {
-    let dot: f64 = a
-        .iter()
-        .zip(b)
-        .map(|(&x, &y)| f64::from(x / na) * f64::from(y / nb))
-        .sum();
-    dot as f32
+/// torch >= 2: `sum((a / |a|) * (b / |b|))`; the quotients are f32 as in torch. The sum
+/// runs in 16 independent f32 lanes (torch also reduces in vector lanes) so the compiler can
+/// vectorise it: this loop is the O(N·D) cost of every new frame.
+pub(crate) fn normalized_dot(a: &[f32], na: f32, b: &[f32], nb: f32) -> f32 {
+    const LANES: usize = 16;
+    let mut acc = [0f32; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (xa, xb) in ca.zip(cb) {
+        for l in 0..LANES {
+            acc[l] += (xa[l] / na) * (xb[l] / nb);
+        }
+    }
+    let mut tail = 0f32;
+    for (&x, &y) in ra.iter().zip(rb) {
+        tail += (x / na) * (y / nb);
+    }
+    (acc.iter().map(|&v| f64::from(v)).sum::<f64>() + f64::from(tail)) as f32
 }
 
 #[cfg(test)]

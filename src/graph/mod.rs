@@ -3,12 +3,16 @@
 //! - [`assignment`]: scipy-compatible linear sum assignment (used by the mapper and the
 //!   evaluator).
 //! - [`mapper`]: the online place bank + object memory bank, one frame at a time.
+//! - [`localize`]: a query image's nearest places and objects, read-only.
+//! - [`subgraph`]: the places and objects within k hops of a node.
 //! - [`scene_graph`]: exports of a mapper state (node-link JSON, the published
 //!   `results.json`, GraphML, hloc `pairs.txt`) and the order-preserving JSON map type.
 
 pub mod assignment;
+pub mod localize;
 pub mod mapper;
 pub mod scene_graph;
+pub mod subgraph;
 
 pub use assignment::{linear_sum_assignment, AssignmentError};
 pub use mapper::{

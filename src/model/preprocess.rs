@@ -192,14 +192,6 @@ pub fn box_to_model_space(bbox: [f32; 4], width: usize, height: usize, source: B
     }
 }
 
-/// Maps a 224-space box back to original pixels, truncated to integers, as the published
-/// `results.json` writer does.
-pub fn box_to_image_space(bbox: [f32; 4], width: usize, height: usize) -> [i64; 4] {
-    let sx = (width as f64 / MODEL_SIZE as f64) as f32;
-    let sy = (height as f64 / MODEL_SIZE as f64) as f32;
-    [bbox[0] * sx, bbox[1] * sy, bbox[2] * sx, bbox[3] * sy].map(|v| v as i64)
-}
-
 /// The box enlarged by `scale` around its centre and clamped to the model image, as the
 /// published `enlarge_boxes` does before RoIAlign.
 pub fn enlarge_box(bbox: [f32; 4], scale: f32) -> [f32; 4] {

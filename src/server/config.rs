@@ -7,6 +7,14 @@ use crate::model::embedder::Mode;
 use crate::model::hub::{DEFAULT_AOMSG, DEFAULT_DINOV2};
 use crate::model::embedder::published_thresholds;
 
+pub const DEFAULT_MAX_BATCH: usize = 8;
+pub const DEFAULT_QUEUE_CAPACITY: usize = 128;
+pub const DEFAULT_MAX_BODY_BYTES: usize = 64 * 1024 * 1024;
+pub const DEFAULT_MAX_PIXELS: u64 = 4096 * 4096;
+pub const DEFAULT_MAX_BOXES: usize = 256;
+pub const DEFAULT_MAX_SESSIONS: usize = 1024;
+pub const DEFAULT_EVENT_BUFFER: usize = 1024;
+
 #[derive(clap::Args, Clone, Debug)]
 pub struct ServeArgs {
     /// Address to listen on.
@@ -30,25 +38,25 @@ pub struct ServeArgs {
     #[arg(long, env = "MSG_OBJECT_THRESHOLD")]
     pub object_threshold: Option<f32>,
     /// Most frames per model call; frames of different sessions share a batch.
-    #[arg(long, env = "MSG_MAX_BATCH", default_value_t = 8)]
+    #[arg(long, env = "MSG_MAX_BATCH", default_value_t = DEFAULT_MAX_BATCH)]
     pub max_batch: usize,
     /// Most frames queued or running at once; beyond it requests get 429 at once.
-    #[arg(long, env = "MSG_QUEUE_CAPACITY", default_value_t = 128)]
+    #[arg(long, env = "MSG_QUEUE_CAPACITY", default_value_t = DEFAULT_QUEUE_CAPACITY)]
     pub queue_capacity: usize,
     /// Largest request body (multipart / JSON frames) and largest NDJSON or WebSocket message.
-    #[arg(long, env = "MSG_MAX_BODY_BYTES", default_value_t = 64 * 1024 * 1024)]
+    #[arg(long, env = "MSG_MAX_BODY_BYTES", default_value_t = DEFAULT_MAX_BODY_BYTES)]
     pub max_body_bytes: usize,
     /// Largest image, in pixels (checked from the header, before decoding).
-    #[arg(long, env = "MSG_MAX_PIXELS", default_value_t = 4096 * 4096)]
+    #[arg(long, env = "MSG_MAX_PIXELS", default_value_t = DEFAULT_MAX_PIXELS)]
     pub max_pixels: u64,
     /// Most detections per frame.
-    #[arg(long, env = "MSG_MAX_BOXES", default_value_t = 256)]
+    #[arg(long, env = "MSG_MAX_BOXES", default_value_t = DEFAULT_MAX_BOXES)]
     pub max_boxes: usize,
     /// Most live sessions.
-    #[arg(long, env = "MSG_MAX_SESSIONS", default_value_t = 1024)]
+    #[arg(long, env = "MSG_MAX_SESSIONS", default_value_t = DEFAULT_MAX_SESSIONS)]
     pub max_sessions: usize,
     /// Graph deltas kept per session for `/events` resumption (Last-Event-ID).
-    #[arg(long, env = "MSG_EVENT_BUFFER", default_value_t = 1024)]
+    #[arg(long, env = "MSG_EVENT_BUFFER", default_value_t = DEFAULT_EVENT_BUFFER)]
     pub event_buffer: usize,
     /// `cpu`, `cuda` or `cuda:N` (CUDA needs the `cuda` build feature).
     #[arg(long, env = "MSG_DEVICE", default_value = "cpu")]
@@ -76,11 +84,11 @@ impl Limits {
             mode,
             pp_threshold: pp,
             object_threshold: obj,
-            max_body_bytes: 64 * 1024 * 1024,
-            max_pixels: 4096 * 4096,
-            max_boxes: 256,
-            max_sessions: 1024,
-            event_buffer: 1024,
+            max_body_bytes: DEFAULT_MAX_BODY_BYTES,
+            max_pixels: DEFAULT_MAX_PIXELS,
+            max_boxes: DEFAULT_MAX_BOXES,
+            max_sessions: DEFAULT_MAX_SESSIONS,
+            event_buffer: DEFAULT_EVENT_BUFFER,
         }
     }
 }

@@ -66,6 +66,9 @@ where
     S: Stream<Item = Result<String, ApiError>> + Unpin,
 {
     let cancel = cancel_flag();
+    // On shutdown stop reading, answer what was accepted, and end the response.
+    let closing = state.closed();
+    tokio::pin!(closing);
     let mut input = input;
     let mut pending: VecDeque<Answer> = VecDeque::new();
     let mut line = 0usize;
@@ -78,6 +81,7 @@ where
             // Answer the oldest first: keeps output order and bounds memory.
             biased;
             _ = output.closed() => return,
+            _ = &mut closing, if !input_done => input_done = true,
             lines = async { pending.front_mut().expect("guarded by the branch condition").await }, if !pending.is_empty() => {
                 pending.pop_front();
                 for l in lines {

@@ -82,8 +82,13 @@ fn hub_loader(dinov2: String, aomsg: String, mode: Mode, device: Device) -> Load
 /// Serves `router(state)` on an already bound listener until `shutdown` resolves, then
 /// lets open requests finish.
 pub async fn serve_on(listener: TcpListener, state: SharedState, shutdown: impl Future<Output = ()> + Send + 'static) -> std::io::Result<()> {
-    let app = router(state);
-    axum::serve(listener, app).with_graceful_shutdown(shutdown).await
+    let app = router(state.clone());
+    axum::serve(listener, app)
+        .with_graceful_shutdown(async move {
+            shutdown.await;
+            state.begin_shutdown();
+        })
+        .await
 }
 
 /// Resolves on Ctrl-C or SIGTERM.

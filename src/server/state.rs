@@ -44,13 +44,29 @@ pub struct AppState {
     pub specs: ModelSpecs,
     pub metrics: Metrics,
     sessions: RwLock<HashMap<String, Arc<SessionEntry>>>,
+    /// Set when shutdown begins, so endless responses (SSE, open uploads) wind down and
+    /// graceful shutdown can complete.
+    closing: tokio::sync::watch::Sender<bool>,
 }
 
 pub type SharedState = Arc<AppState>;
 
 impl AppState {
     pub fn new(limits: Limits, engine: Arc<Engine>, specs: ModelSpecs) -> SharedState {
-        Arc::new(AppState { limits, engine, specs, metrics: Metrics::default(), sessions: RwLock::new(HashMap::new()) })
+        let (closing, _) = tokio::sync::watch::channel(false);
+        Arc::new(AppState { limits, engine, specs, metrics: Metrics::default(), sessions: RwLock::new(HashMap::new()), closing })
+    }
+
+    pub fn begin_shutdown(&self) {
+        self.closing.send_replace(true);
+    }
+
+    /// Resolves once shutdown has begun.
+    pub fn closed(&self) -> impl std::future::Future<Output = ()> + Send + 'static {
+        let mut rx = self.closing.subscribe();
+        async move {
+            let _ = rx.wait_for(|closing| *closing).await;
+        }
     }
 
     pub fn session(&self, id: &str) -> Result<Arc<SessionEntry>, ApiError> {

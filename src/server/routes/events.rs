@@ -96,5 +96,6 @@ pub async fn events(
         None => None,
     };
     let after = header.or(query.last_event_id);
-    Ok(Sse::new(follow(entry, after)).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))).into_response())
+    let events = futures_util::StreamExt::take_until(follow(entry, after), state.closed());
+    Ok(Sse::new(events).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))).into_response())
 }

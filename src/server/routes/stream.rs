@@ -57,10 +57,16 @@ pub async fn post_stream(State(state): State<SharedState>, Path(id): Path<String
     params(("id" = String, Path, description = "Session id")),
     responses(
         (status = 101, description = "Switching to the WebSocket protocol"),
+        (status = 400, description = "Not a WebSocket upgrade request", body = ErrorBody),
         (status = 404, body = ErrorBody),
     ))]
-pub async fn websocket(State(state): State<SharedState>, Path(id): Path<String>, ws: WebSocketUpgrade) -> Result<Response, ApiError> {
+pub async fn websocket(
+    State(state): State<SharedState>,
+    Path(id): Path<String>,
+    ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
+) -> Result<Response, ApiError> {
     let entry = state.session(&id)?;
+    let ws = ws.map_err(|e| ApiError::InvalidRequest(format!("not a WebSocket upgrade: {}", e.body_text())))?;
     let limit = state.limits.max_body_bytes;
     Ok(ws.max_message_size(limit).on_upgrade(move |socket| serve_socket(state, entry, socket)).into_response())
 }

@@ -1,0 +1,37 @@
+# msg-server: multi-stage build. The build command is the one .ci/run runs, so CI proves it.
+#   docker build -t msg-server .
+#   docker run -p 8080:8080 -v msg-hf:/data/hf msg-server
+# Weights come from the Hugging Face hub on first start (cached in the volume), or mount
+# local ones and pass --dinov2 /weights/dinov2-base --aomsg /weights/aomsg-s-4.pth.
+
+FROM rust:1-bookworm AS build
+WORKDIR /src
+# Dependencies first, with placeholder sources, so code changes do not rebuild them.
+COPY Cargo.toml Cargo.lock ./
+RUN mkdir src && echo 'fn main() {}' > src/main.rs && touch src/lib.rs \
+    && cargo build --release --locked \
+    && rm -rf src target/release/msg-server target/release/deps/msg_server* target/release/deps/libmsg_server* \
+        target/release/.fingerprint/msg-server-*
+COPY src ./src
+COPY weights ./weights
+RUN cargo build --release --locked
+
+FROM debian:bookworm-slim
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends ca-certificates curl \
+    && rm -rf /var/lib/apt/lists/* \
+    && useradd --system --create-home --uid 10001 msg \
+    && mkdir -p /data/hf && chown msg /data/hf
+COPY --from=build /src/target/release/msg-server /usr/local/bin/msg-server
+ENV HF_HOME=/data/hf \
+    MSG_HOST=0.0.0.0 \
+    MSG_PORT=8080 \
+    RUST_LOG=info
+VOLUME ["/data/hf"]
+USER msg
+EXPOSE 8080
+# Liveness only: /health answers while weights download and load; /ready says when frames are accepted.
+HEALTHCHECK --interval=30s --timeout=5s --start-period=20s --retries=3 \
+    CMD curl -fsS http://127.0.0.1:8080/health || exit 1
+ENTRYPOINT ["msg-server"]
+CMD ["serve"]

@@ -1,0 +1,194 @@
+//! `msg-server bench`: throughput of the published configuration (DINOv2-base + AoMSG-S-4
+//! shapes, random weights, 224 x 224, 4 boxes a frame) and of the mapper alone.
+//! Reports are JSON on stdout; timings are medians of repeated runs.
+
+use anyhow::Result;
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+use std::collections::HashMap;
+use std::time::Instant;
+
+use super::Precision;
+use crate::graph::mapper::{DetectionInput, FrameInput, Mapper, MapperConfig};
+use crate::model::aomsg::{self, Aomsg, AomsgConfig};
+use crate::model::dinov2::{self, Dinov2, Dinov2Config};
+use crate::model::embedder::{Embedder, Head, PreparedFrame};
+
+#[derive(clap::Args, Debug)]
+pub struct BenchArgs {
+    /// What to measure.
+    #[arg(long, value_enum, default_value = "model")]
+    pub what: BenchTarget,
+    /// Batch sizes to time (model).
+    #[arg(long, value_delimiter = ',', default_value = "1,8")]
+    pub batches: Vec<usize>,
+    /// Timed repetitions per batch size (after one warm-up).
+    #[arg(long, default_value_t = 5)]
+    pub iters: usize,
+    #[arg(long, value_enum, default_value = "f32")]
+    pub precision: Precision,
+    /// Frames in the synthetic mapper session.
+    #[arg(long, default_value_t = 10_000)]
+    pub frames: usize,
+    /// Backbone size: base (published) or small.
+    #[arg(long, default_value = "base")]
+    pub backbone: String,
+}
+
+#[derive(Clone, Copy, Debug, clap::ValueEnum)]
+pub enum BenchTarget {
+    /// DINOv2 + AoMSG end to end (RoIAlign included), frames/s per batch size.
+    Model,
+    /// DINOv2 alone, forward ms per batch size.
+    Backbone,
+    /// Mapper updates of a long synthetic session: per-frame time and memory.
+    Mapper,
+}
+
+pub fn dinov2_config(name: &str) -> Result<Dinov2Config> {
+    let (hidden, layers, heads) = match name {
+        "small" => (384, 12, 6),
+        "base" => (768, 12, 12),
+        "large" => (1024, 24, 16),
+        other => anyhow::bail!("unknown backbone {other:?} (small, base, large)"),
+    };
+    Ok(Dinov2Config {
+        hidden_size: hidden,
+        num_hidden_layers: layers,
+        num_attention_heads: heads,
+        patch_size: 14,
+        image_size: 518,
+        num_channels: 3,
+        layer_norm_eps: 1e-6,
+        mlp_ratio: 4.0,
+        qkv_bias: true,
+        use_swiglu_ffn: false,
+        hidden_act: "gelu".into(),
+    })
+}
+
+/// AoMSG-S-4: hidden 384, 6 heads, 4 layers, output 1024.
+pub fn aomsg_s4_config(feature_dim: usize) -> AomsgConfig {
+    AomsgConfig { hidden_dim: 384, num_heads: 6, num_layers: 4, output_dim: 1024, feature_dim, num_positions: 257 }
+}
+
+/// Random weights of the given shapes (N(0, 0.02); norms and layer scales 1).
+pub fn random_weights(shapes: &[(String, Vec<usize>)], device: &Device) -> Result<HashMap<String, Tensor>> {
+    shapes
+        .iter()
+        .map(|(name, shape)| {
+            let unit = (name.ends_with(".weight") && name.contains("norm")) || name.ends_with("lambda1");
+            let t = if unit { Tensor::ones(shape.as_slice(), DType::F32, device)? } else { Tensor::randn(0f32, 0.02, shape.as_slice(), device)? };
+            Ok((name.clone(), t))
+        })
+        .collect()
+}
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+fn rss_kib() -> Option<u64> {
+    let s = std::fs::read_to_string("/proc/self/status").ok()?;
+    s.lines().find(|l| l.starts_with("VmRSS:"))?.split_whitespace().nth(1)?.parse().ok()
+}
+
+fn bench_model(args: &BenchArgs, backbone_only: bool) -> Result<serde_json::Value> {
+    let device = super::device()?;
+    let dtype = args.precision.dtype();
+    let dcfg = dinov2_config(&args.backbone)?;
+    let dinov2 = Dinov2::new(VarBuilder::from_tensors(random_weights(&dinov2::expected_tensors(&dcfg), &device)?, dtype, &device), &dcfg)?;
+    let acfg = aomsg_s4_config(dcfg.hidden_size);
+    let decoder = Aomsg::new(VarBuilder::from_tensors(random_weights(&aomsg::expected_tensors(&acfg), &device)?, dtype, &device), &acfg)?;
+    let embedder = Embedder { backbone: dinov2, head: Head::Aomsg(decoder), crop_batch: 16 };
+    let boxes = vec![[10.0, 20.0, 100.0, 150.0], [120.0, 30.0, 200.0, 90.0], [0.0, 100.0, 224.0, 224.0], [60.0, 60.0, 90.0, 200.0]];
+    let mut rows = Vec::new();
+    for &b in &args.batches {
+        let frames: Vec<PreparedFrame> = (0..b)
+            .map(|i| PreparedFrame { pixels: (0..3 * 224 * 224).map(|j| ((i * 31 + j) % 97) as f32 / 50.0 - 1.0).collect(), boxes_224: boxes.clone() })
+            .collect();
+        let run = || -> Result<()> {
+            if backbone_only {
+                embedder.tokens(&frames)?;
+            } else {
+                embedder.embed(&frames)?;
+            }
+            Ok(())
+        };
+        run()?; // warm-up: caches position embeddings, faults in weights
+        let mut times = Vec::new();
+        for _ in 0..args.iters.max(1) {
+            let t = Instant::now();
+            run()?;
+            times.push(t.elapsed().as_secs_f64());
+        }
+        let secs = median(times);
+        tracing::info!(batch = b, ms = secs * 1e3, frames_per_s = b as f64 / secs, "timed");
+        rows.push(serde_json::json!({"batch": b, "ms_per_batch": secs * 1e3, "frames_per_s": b as f64 / secs}));
+    }
+    Ok(serde_json::json!({
+        "target": if backbone_only { "backbone" } else { "model" },
+        "backbone": args.backbone, "precision": args.precision, "threads": candle_core::utils::get_num_threads(),
+        "boxes_per_frame": if backbone_only { 0 } else { boxes.len() }, "results": rows,
+    }))
+}
+
+/// A cheap deterministic pseudo-random stream for synthetic vectors.
+struct Lcg(u64);
+impl Lcg {
+    fn next(&mut self) -> f32 {
+        self.0 = self.0.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+        ((self.0 >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+    fn vec(&mut self, n: usize) -> Vec<f32> {
+        (0..n).map(|_| self.next()).collect()
+    }
+}
+
+fn bench_mapper(args: &BenchArgs) -> Result<serde_json::Value> {
+    let dim = 1024;
+    let mut rng = Lcg(42);
+    // Thresholds that link some places and reuse some objects on random vectors.
+    let mut mapper = Mapper::new(MapperConfig { pp_threshold: 0.05, object_threshold: 0.08 });
+    let rss_start = rss_kib();
+    let mut per_frame = Vec::with_capacity(args.frames);
+    let started = Instant::now();
+    for i in 0..args.frames {
+        let frame = FrameInput {
+            frame_id: format!("{i:08}"),
+            place: rng.vec(dim),
+            detections: (0..4)
+                .map(|k| DetectionInput { bbox: [k as f32 * 10.0, 0.0, k as f32 * 10.0 + 50.0, 60.0], vector: rng.vec(dim), label: Some(3), score: Some(1.0), uniq: None })
+                .collect(),
+            image_size: (256, 192),
+        };
+        let t = Instant::now();
+        mapper.update(frame)?;
+        per_frame.push(t.elapsed().as_secs_f64());
+    }
+    let total = started.elapsed().as_secs_f64();
+    let last: Vec<f64> = per_frame[per_frame.len().saturating_sub(1000)..].to_vec();
+    let mut sorted = last.clone();
+    sorted.sort_by(|a, b| a.total_cmp(b));
+    let edges: usize = mapper.places().iter().map(|p| p.edges.len()).sum();
+    Ok(serde_json::json!({
+        "target": "mapper", "frames": args.frames, "dim": dim, "detections_per_frame": 4,
+        "objects": mapper.objects().len(), "place_edges": edges,
+        "mean_ms_per_frame": total / args.frames as f64 * 1e3,
+        "last_1000_mean_ms": last.iter().sum::<f64>() / last.len().max(1) as f64 * 1e3,
+        "last_1000_p99_ms": sorted.get(sorted.len() * 99 / 100).copied().unwrap_or(0.0) * 1e3,
+        "rss_start_mib": rss_start.map(|k| k as f64 / 1024.0),
+        "rss_end_mib": rss_kib().map(|k| k as f64 / 1024.0),
+    }))
+}
+
+pub fn run(args: BenchArgs) -> Result<()> {
+    let report = match args.what {
+        BenchTarget::Model => bench_model(&args, false)?,
+        BenchTarget::Backbone => bench_model(&args, true)?,
+        BenchTarget::Mapper => bench_mapper(&args)?,
+    };
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}

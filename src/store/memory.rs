@@ -1,0 +1,93 @@
+//! The store's semantics without a disk: for tests, and for running without persistence.
+//! Values are kept as clones, so what `load` returns cannot alias the caller's state.
+
+use std::collections::HashMap;
+use std::sync::{Mutex, MutexGuard};
+
+use crate::graph::mapper::{FrameInput, Mapper};
+use crate::store::{SessionMeta, SessionStore, SessionSummary, Snapshot, StoreError, StoredSession};
+
+struct Entry {
+    meta: SessionMeta,
+    last_active_ms: u64,
+    log: Vec<FrameInput>,
+    snapshot: Option<Snapshot>,
+}
+
+#[derive(Default)]
+pub struct MemoryStore {
+    sessions: Mutex<HashMap<String, Entry>>,
+}
+
+impl MemoryStore {
+    pub fn new() -> MemoryStore {
+        MemoryStore::default()
+    }
+
+    fn sessions(&self) -> MutexGuard<'_, HashMap<String, Entry>> {
+        self.sessions.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+impl SessionStore for MemoryStore {
+    fn create(&self, meta: &SessionMeta) -> Result<(), StoreError> {
+        let mut sessions = self.sessions();
+        if sessions.contains_key(&meta.id) {
+            return Err(StoreError::SessionExists(meta.id.clone()));
+        }
+        sessions.insert(meta.id.clone(), Entry { meta: meta.clone(), last_active_ms: meta.created_at_ms, log: Vec::new(), snapshot: None });
+        Ok(())
+    }
+
+    fn append(&self, id: &str, first_seq: u64, frames: &[FrameInput], now_ms: u64) -> Result<(), StoreError> {
+        let mut sessions = self.sessions();
+        let entry = sessions.get_mut(id).ok_or_else(|| StoreError::SessionNotFound(id.to_string()))?;
+        let stored = entry.log.len() as u64;
+        if stored != first_seq {
+            return Err(StoreError::OutOfOrder { session: id.to_string(), stored, first_seq });
+        }
+        entry.log.extend_from_slice(frames);
+        entry.last_active_ms = entry.last_active_ms.max(now_ms);
+        Ok(())
+    }
+
+    fn save_snapshot(&self, id: &str, mapper: &Mapper) -> Result<(), StoreError> {
+        let mut sessions = self.sessions();
+        let entry = sessions.get_mut(id).ok_or_else(|| StoreError::SessionNotFound(id.to_string()))?;
+        let frames = mapper.places().len() as u64;
+        let stored = entry.log.len() as u64;
+        if stored != frames {
+            return Err(StoreError::OutOfOrder { session: id.to_string(), stored, first_seq: frames });
+        }
+        entry.snapshot = Some(Snapshot { frames, mapper: mapper.clone() });
+        Ok(())
+    }
+
+    fn load(&self, id: &str) -> Result<Option<StoredSession>, StoreError> {
+        let sessions = self.sessions();
+        Ok(sessions.get(id).map(|e| {
+            let start = e.snapshot.as_ref().map_or(0, |s| s.frames as usize);
+            StoredSession {
+                meta: e.meta.clone(),
+                frames: e.log.len() as u64,
+                last_active_ms: e.last_active_ms,
+                snapshot: e.snapshot.clone(),
+                tail: e.log[start..].to_vec(),
+            }
+        }))
+    }
+
+    fn list(&self) -> Result<Vec<SessionSummary>, StoreError> {
+        let mut all: Vec<SessionSummary> = self
+            .sessions()
+            .values()
+            .map(|e| SessionSummary { id: e.meta.id.clone(), frames: e.log.len() as u64, created_at_ms: e.meta.created_at_ms, last_active_ms: e.last_active_ms })
+            .collect();
+        all.sort_by(|a, b| (a.created_at_ms, &a.id).cmp(&(b.created_at_ms, &b.id)));
+        Ok(all)
+    }
+
+    fn delete(&self, id: &str) -> Result<bool, StoreError> {
+        Ok(self.sessions().remove(id).is_some())
+    }
+}

@@ -1,0 +1,206 @@
+//! Durable sessions. The mapper is deterministic, so a session is stored as its settings
+//! plus the ordered log of the [`FrameInput`]s applied to it (model outputs, not images);
+//! replaying the log rebuilds the graph exactly. A periodic mapper snapshot bounds the
+//! replay: restore = snapshot + the frames after it.
+//!
+//! - [`SessionStore`]: the interface (so a shared store can serve several replicas);
+//! - [`redb_store::RedbStore`]: the default, an embedded ACID database file;
+//! - [`memory::MemoryStore`]: the same semantics in memory, for tests and `--data-dir none`;
+//! - [`codec`]: the record layout; [`duration`]: parsing `--session-ttl`.
+//!
+//! Rules every implementation keeps:
+//! - `append` is atomic and durable when it returns: all its frames or none, and a crash
+//!   after the return loses nothing. Callers acknowledge a frame only after it.
+//! - frames carry their place index (`first_seq`); an append that does not continue the
+//!   log exactly is refused, so a frame can never be stored twice or out of order.
+//! - the log is kept whole; snapshots only shorten the replay, so a snapshot that cannot be
+//!   read (e.g. after a mapper layout change) costs time, not data.
+
+pub mod codec;
+pub mod duration;
+pub mod memory;
+pub mod redb_store;
+
+use serde::{Deserialize, Serialize};
+
+use crate::graph::mapper::{FrameInput, Mapper, MapperConfig};
+
+pub use memory::MemoryStore;
+pub use redb_store::RedbStore;
+
+#[derive(Debug, thiserror::Error)]
+pub enum StoreError {
+    /// The database itself failed (I/O, full disk, a file another process holds).
+    #[error("session store: {0}")]
+    Database(String),
+    #[error("session store: cannot encode {what}: {detail}")]
+    Encode { what: &'static str, detail: String },
+    #[error("session store: {what} is corrupt: {detail}")]
+    Corrupt { what: &'static str, detail: String },
+    #[error("session store: session {0:?} not found")]
+    SessionNotFound(String),
+    #[error("session store: session {0:?} already exists")]
+    SessionExists(String),
+    /// The append does not continue the stored log (a lost or repeated write upstream).
+    #[error("session store: session {session:?} has {stored} frames stored; an append at {first_seq} does not continue it")]
+    OutOfOrder { session: String, stored: u64, first_seq: u64 },
+    /// Replaying the stored frames failed, so the stored session cannot be rebuilt.
+    #[error("session store: session {session:?} cannot be replayed at frame {seq}: {detail}")]
+    Replay { session: String, seq: u64, detail: String },
+}
+
+/// What a session was created with. `settings` is the session layer's own configuration
+/// (JSON), opaque here so this layer knows only the graph below it.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SessionMeta {
+    pub id: String,
+    pub mapper: MapperConfig,
+    pub settings: String,
+    /// Unix milliseconds.
+    pub created_at_ms: u64,
+}
+
+/// One line of [`SessionStore::list`].
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct SessionSummary {
+    pub id: String,
+    pub frames: u64,
+    pub created_at_ms: u64,
+    /// Creation or the last append, Unix milliseconds; the TTL counts from it.
+    pub last_active_ms: u64,
+}
+
+/// The mapper after its first `frames` frames.
+#[derive(Clone, Debug, Serialize, Deserialize)]
+pub struct Snapshot {
+    pub frames: u64,
+    pub mapper: Mapper,
+}
+
+/// Everything needed to continue a session: [`StoredSession::restore`] rebuilds its mapper.
+#[derive(Clone, Debug)]
+pub struct StoredSession {
+    pub meta: SessionMeta,
+    pub frames: u64,
+    pub last_active_ms: u64,
+    pub snapshot: Option<Snapshot>,
+    /// The frames after the snapshot (all of them without one), in apply order.
+    pub tail: Vec<FrameInput>,
+}
+
+impl StoredSession {
+    /// The mapper exactly as it was after the last stored frame.
+    pub fn restore(self) -> Result<Mapper, StoreError> {
+        let id = self.meta.id;
+        let (start, mut mapper) = match self.snapshot {
+            Some(s) => (s.frames, s.mapper),
+            None => (0, Mapper::new(self.meta.mapper)),
+        };
+        if mapper.config() != self.meta.mapper || mapper.places().len() as u64 != start {
+            return Err(StoreError::Replay { session: id, seq: start, detail: "the snapshot does not match the session".into() });
+        }
+        for (seq, frame) in (start..).zip(self.tail) {
+            mapper.update(frame).map_err(|e| StoreError::Replay { session: id.clone(), seq, detail: e.to_string() })?;
+        }
+        let rebuilt = mapper.places().len() as u64;
+        if rebuilt != self.frames {
+            return Err(StoreError::Replay { session: id, seq: rebuilt, detail: format!("{} frames are recorded but {rebuilt} could be read", self.frames) });
+        }
+        Ok(mapper)
+    }
+}
+
+/// A restored session, ready to continue.
+#[derive(Debug)]
+pub struct RestoredSession {
+    pub meta: SessionMeta,
+    pub last_active_ms: u64,
+    pub mapper: Mapper,
+}
+
+/// Durable session storage. Methods block (disk I/O, fsync): call them from a blocking
+/// context (the engine thread, `spawn_blocking`), never directly on the async runtime.
+pub trait SessionStore: Send + Sync + 'static {
+    /// Records a new, empty session.
+    fn create(&self, meta: &SessionMeta) -> Result<(), StoreError>;
+
+    /// Appends `frames` as place indices `first_seq..`, atomically and durably, and marks
+    /// the session active at `now_ms`. `first_seq` must equal the stored frame count.
+    fn append(&self, id: &str, first_seq: u64, frames: &[FrameInput], now_ms: u64) -> Result<(), StoreError>;
+
+    /// Replaces the session's snapshot with `mapper` (covering all its places), which must
+    /// be the state after exactly the stored frames.
+    fn save_snapshot(&self, id: &str, mapper: &Mapper) -> Result<(), StoreError>;
+
+    /// The stored session, or None if there is none with this id.
+    fn load(&self, id: &str) -> Result<Option<StoredSession>, StoreError>;
+
+    /// Every stored session, oldest first.
+    fn list(&self) -> Result<Vec<SessionSummary>, StoreError>;
+
+    /// Deletes the session with its log and snapshot; false if there was none.
+    fn delete(&self, id: &str) -> Result<bool, StoreError>;
+
+    /// Deletes the sessions last active before `idle_before_ms`; returns their ids.
+    fn expire(&self, idle_before_ms: u64) -> Result<Vec<String>, StoreError> {
+        let mut gone = Vec::new();
+        for s in self.list()? {
+            if s.last_active_ms < idle_before_ms && self.delete(&s.id)? {
+                gone.push(s.id);
+            }
+        }
+        Ok(gone)
+    }
+
+    /// Loads and replays every stored session. One that cannot be rebuilt is reported and
+    /// left in the store (for inspection), so it does not keep the others from starting.
+    fn restore_all(&self) -> Result<(Vec<RestoredSession>, Vec<(String, StoreError)>), StoreError> {
+        let mut restored = Vec::new();
+        let mut failed = Vec::new();
+        for summary in self.list()? {
+            let Some(stored) = self.load(&summary.id)? else { continue };
+            let (meta, last_active_ms) = (stored.meta.clone(), stored.last_active_ms);
+            match stored.restore() {
+                Ok(mapper) => restored.push(RestoredSession { meta, last_active_ms, mapper }),
+                Err(e) => failed.push((summary.id, e)),
+            }
+        }
+        Ok((restored, failed))
+    }
+}
+
+/// When to write a snapshot: each time the frame count crosses a multiple of `every`
+/// (0 = never), so a restore replays fewer than `every` frames.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SnapshotPolicy {
+    pub every: u64,
+}
+
+impl SnapshotPolicy {
+    pub fn due(&self, frames_before: u64, frames_after: u64) -> bool {
+        self.every > 0 && frames_before / self.every != frames_after / self.every
+    }
+}
+
+impl Default for SnapshotPolicy {
+    /// Measured (see the store benchmark in tests/store_durability.rs): at 256 a 7,200-frame
+    /// session with 1024-d vectors restores in well under a second of replay.
+    fn default() -> Self {
+        SnapshotPolicy { every: 256 }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn snapshot_is_due_when_a_multiple_is_crossed() {
+        let p = SnapshotPolicy { every: 4 };
+        assert!(!p.due(0, 3));
+        assert!(p.due(3, 4));
+        assert!(p.due(2, 9));
+        assert!(!p.due(4, 7));
+        assert!(!SnapshotPolicy { every: 0 }.due(0, 1000));
+    }
+}
