@@ -3,14 +3,14 @@
 # frame), alternating runs in one command so machine noise hits both; prints the ratio of
 # median frames/s (msg-server / PyTorch) per batch size for f32 and for PyTorch bf16 autocast.
 #
-#   bench/compare.sh [rounds] [msg-server binary] [msg-server precision for the bf16 row]
+#   bench/compare.sh [rounds] [msg-server binary] [msg-server precision for the bf16 row: f32 on CPU]
 # Needs: python with torch + transformers (pip install torch transformers [torchvision]);
 # PYTHON overrides the interpreter.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 rounds=${1:-3}
 bin=${2:-target/release/msg-server}
-ours_bf16=${3:-bf16}
+ours_bf16=${3:-f32}
 py=${PYTHON:-python3}
 threads=${THREADS:-$(nproc)}
 tmp=$(mktemp -d)

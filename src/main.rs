@@ -1,4 +1,4 @@
-//! msg-server command line: serve | infer | eval | embed | bench.
+//! msg-server command line: serve | infer | eval | embed | calibrate | bench.
 
 use clap::{Parser, Subcommand};
 use msg_server::cli;
@@ -21,6 +21,8 @@ enum Command {
     Eval(cli::eval::EvalArgs),
     /// Place/object vectors of one video in the fixture layout, to diff against the published code.
     Embed(cli::embed::EmbedArgs),
+    /// Sweep place/object thresholds on a posed MSG dataset: best thresholds and a PNG of the curves.
+    Calibrate(cli::calibrate::CalibrateArgs),
     /// Throughput of the published configuration (random weights of the real shapes) or of the mapper.
     Bench(cli::bench::BenchArgs),
 }
@@ -40,6 +42,7 @@ fn main() {
         Command::Eval(a) => cli::eval::run(a),
         Command::Embed(a) => cli::embed::run(a),
         Command::Bench(a) => cli::bench::run(a),
+        Command::Calibrate(a) => cli::calibrate::run(a),
     };
     if let Err(e) = result {
         // One line naming the file and field: the error chain joined.

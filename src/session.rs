@@ -6,6 +6,7 @@ use serde::{Deserialize, Serialize};
 use crate::graph::mapper::{FrameInput, GraphDelta, Mapper, MapperConfig, MapperError};
 use crate::model::embedder::Mode;
 use crate::model::preprocess::BoxSource;
+use crate::store::{RestoredSession, SessionMeta, StoreError};
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SessionConfig {
@@ -48,6 +49,30 @@ impl Session {
     pub fn new(id: String, config: SessionConfig) -> Session {
         let mapper = Mapper::new(MapperConfig { pp_threshold: config.pp_threshold, object_threshold: config.object_threshold });
         Session { id, config, mapper, stats: SessionStats::default(), created_at_ms: now_ms(), updated_at_ms: None }
+    }
+
+    /// A session rebuilt from the store. Frame and detection counts come from the graph;
+    /// the timing sums restart at zero (they describe this process's work).
+    pub fn restored(r: RestoredSession) -> Result<Session, StoreError> {
+        let config: SessionConfig = serde_json::from_str(&r.meta.settings).map_err(|e| StoreError::Corrupt { what: "session settings", detail: format!("session {:?}: {e}", r.meta.id) })?;
+        let mapper = r.mapper;
+        let stats = SessionStats {
+            frames: mapper.places().len() as u64,
+            detections: mapper.objects().iter().map(|o| o.appearances.len() as u64).sum(),
+            ..SessionStats::default()
+        };
+        let updated_at_ms = (stats.frames > 0).then_some(r.last_active_ms);
+        Ok(Session { id: r.meta.id, config, mapper, stats, created_at_ms: r.meta.created_at_ms, updated_at_ms })
+    }
+
+    /// What the store keeps of this session's settings.
+    pub fn store_meta(&self) -> SessionMeta {
+        SessionMeta {
+            id: self.id.clone(),
+            mapper: self.mapper.config(),
+            settings: serde_json::to_string(&self.config).expect("the session config serialises"),
+            created_at_ms: self.created_at_ms,
+        }
     }
 
     pub fn mapper(&self) -> &Mapper {

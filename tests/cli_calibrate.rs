@@ -12,21 +12,39 @@ use serde_json::Value;
 const VIDEO: &str = "41069025";
 
 fn read_json(p: &std::path::Path) -> Value {
-    serde_json::from_str(&std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))).unwrap()
+    serde_json::from_str(
+        &std::fs::read_to_string(p).unwrap_or_else(|e| panic!("{}: {e}", p.display())),
+    )
+    .unwrap()
 }
 
 /// Points of `curve` as `(threshold, metric)`.
 fn points(curve: &Value, metric: &str) -> Vec<(f64, f64)> {
-    curve["points"].as_array().unwrap().iter().map(|p| (p["threshold"].as_f64().unwrap(), p[metric].as_f64().unwrap())).collect()
+    curve["points"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|p| {
+            (
+                p["threshold"].as_f64().unwrap(),
+                p[metric].as_f64().unwrap(),
+            )
+        })
+        .collect()
 }
 
 fn first_argmax(pts: &[(f64, f64)]) -> (f64, f64) {
-    pts.iter().copied().fold(pts[0], |best, p| if p.1 > best.1 { p } else { best })
+    pts.iter()
+        .copied()
+        .fold(pts[0], |best, p| if p.1 > best.1 { p } else { best })
 }
 
 /// The metric at the point whose threshold equals `t` as f32 (as the mapper compares it).
 fn at(pts: &[(f64, f64)], t: f64) -> f64 {
-    pts.iter().find(|p| p.0 as f32 == t as f32).unwrap_or_else(|| panic!("no point at threshold {t} in {pts:?}")).1
+    pts.iter()
+        .find(|p| p.0 as f32 == t as f32)
+        .unwrap_or_else(|| panic!("no point at threshold {t} in {pts:?}"))
+        .1
 }
 
 #[test]
@@ -34,9 +52,16 @@ fn calibrate_sweeps_both_thresholds_on_the_fixture() {
     let shared = require_shared!();
     let fx = shared.join("fixtures/reference").join(VIDEO);
     let reference = read_json(&fx.join("expected/run.json"));
-    let (pp_t, obj_t) = (reference["pp_threshold"].as_f64().unwrap(), reference["object_threshold"].as_f64().unwrap());
+    let (pp_t, obj_t) = (
+        reference["pp_threshold"].as_f64().unwrap(),
+        reference["object_threshold"].as_f64().unwrap(),
+    );
     let dataset = tempfile::tempdir().unwrap();
-    std::os::unix::fs::symlink(shared.join("data/arkitscenes-minival").join(VIDEO), dataset.path().join(VIDEO)).unwrap();
+    std::os::unix::fs::symlink(
+        shared.join("data/arkitscenes-minival").join(VIDEO),
+        dataset.path().join(VIDEO),
+    )
+    .unwrap();
     let out = tempfile::tempdir().unwrap();
     // Grids around the reference thresholds, which fall on their third point.
     let grid = |t: f64| format!("{}:{}:0.1", t - 0.2, t + 0.2).parse().unwrap();
@@ -63,14 +88,37 @@ fn calibrate_sweeps_both_thresholds_on_the_fixture() {
     let want = &reference["metrics"];
     let pp_at = at(&pp, pp_t);
     let po_at = at(&po, obj_t);
-    assert!((pp_at - want["pp_iou"].as_f64().unwrap()).abs() <= 1e-3, "PP IoU at {pp_t}: {pp_at} vs {}", want["pp_iou"]);
-    assert!((po_at - want["po_iou"].as_f64().unwrap()).abs() <= 1e-3, "PO IoU at {obj_t}: {po_at} vs {}", want["po_iou"]);
+    assert!(
+        (pp_at - want["pp_iou"].as_f64().unwrap()).abs() <= 1e-3,
+        "PP IoU at {pp_t}: {pp_at} vs {}",
+        want["pp_iou"]
+    );
+    assert!(
+        (po_at - want["po_iou"].as_f64().unwrap()).abs() <= 1e-3,
+        "PO IoU at {obj_t}: {po_at} vs {}",
+        want["po_iou"]
+    );
 
     let best = &c["best"];
-    assert_eq!((best["pp_threshold"].as_f64().unwrap(), best["pp_iou"].as_f64().unwrap()), first_argmax(&pp));
-    assert_eq!((best["object_threshold"].as_f64().unwrap(), best["po_iou"].as_f64().unwrap()), first_argmax(&po));
+    assert_eq!(
+        (
+            best["pp_threshold"].as_f64().unwrap(),
+            best["pp_iou"].as_f64().unwrap()
+        ),
+        first_argmax(&pp)
+    );
+    assert_eq!(
+        (
+            best["object_threshold"].as_f64().unwrap(),
+            best["po_iou"].as_f64().unwrap()
+        ),
+        first_argmax(&po)
+    );
     // The sweep is not flat: the thresholds matter on this video.
-    assert!(pp.iter().any(|p| p.1 != pp[0].1) && po.iter().any(|p| p.1 != po[0].1), "flat curves: {pp:?} {po:?}");
+    assert!(
+        pp.iter().any(|p| p.1 != pp[0].1) && po.iter().any(|p| p.1 != po[0].1),
+        "flat curves: {pp:?} {po:?}"
+    );
 
     let png = image::open(out.path().join("calibration.png")).expect("calibration.png decodes");
     assert_eq!((png.width(), png.height()), PLOT_SIZE);

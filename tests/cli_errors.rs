@@ -56,3 +56,10 @@ fn missing_weights_fail_cleanly() {
     assert!(last_line(&err).contains("no/dinov2"), "{err}");
     assert!(!err.contains("panicked"));
 }
+
+#[test]
+fn bf16_on_the_cpu_is_refused_with_a_reason() {
+    let (ok, err) = run(&["bench", "--what", "model", "--precision", "bf16", "--batches", "1"]);
+    assert!(!ok);
+    assert!(last_line(&err).contains("bf16") && last_line(&err).contains("CUDA"), "{err}");
+}

@@ -74,6 +74,7 @@ async fn session_reproduces_the_published_graph() {
         dinov2_dir: fx.join("dinov2-tiny"),
         aomsg_file: fx.join("aomsg-tiny/aomsg-tiny.pth"),
         loader: None,
+        server: Default::default(),
     };
     let srv = TestServer::start(opts).await;
     let id = srv

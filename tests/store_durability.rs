@@ -30,25 +30,30 @@ impl Rng {
     }
 }
 
-/// A scene of `objects` things seen from a drifting camera: place vectors drift slowly (so
-/// neighbours link), detections are noisy copies of object prototypes (so the bank matches
-/// and stays small, as in a real scene).
+/// A scene of `objects` things seen from a camera going round a loop of `LAP` frames:
+/// place vectors are smooth in the position on the loop (so neighbours link, and so does
+/// the same spot on the next lap, a few dozen edges per place as in a real scan), and
+/// detections are noisy copies of object prototypes (so the bank matches and stays small).
 struct Scene {
-    dim: usize,
     prototypes: Vec<Vec<f32>>,
+    /// Per dimension: (spatial frequency on the loop, phase).
+    waves: Vec<(f32, f32)>,
 }
+
+const LAP: f32 = 1800.0;
 
 impl Scene {
     fn new(dim: usize, objects: usize) -> Scene {
         let mut rng = Rng(7);
-        Scene { dim, prototypes: (0..objects).map(|_| (0..dim).map(|_| rng.unit()).collect()).collect() }
+        let prototypes = (0..objects).map(|_| (0..dim).map(|_| rng.unit()).collect()).collect();
+        let waves = (0..dim).map(|_| ((1 + rng.next() % 40) as f32, rng.unit() * 3.14)).collect();
+        Scene { prototypes, waves }
     }
 
     fn frame(&self, seq: u64, detections: usize) -> FrameInput {
         let mut rng = Rng(1_000 + seq);
-        // Places drift along a slow walk: frames a few steps apart stay similar.
-        let phase = seq as f32 / 40.0;
-        let place = (0..self.dim).map(|i| (phase + i as f32 * 0.37).sin() + 0.3 * rng.unit()).collect();
+        let at = std::f32::consts::TAU * (seq as f32 % LAP) / LAP;
+        let place = self.waves.iter().map(|&(k, phase)| (k * at + phase).sin() + 0.3 * rng.unit()).collect();
         let detections = (0..detections)
             .map(|k| {
                 let proto = &self.prototypes[(seq as usize / 10 + k * 7) % self.prototypes.len()];
@@ -123,7 +128,15 @@ fn check_semantics(store: &dyn SessionStore) {
     let after = store.load("s").unwrap().unwrap();
     assert_eq!((after.frames, after.last_active_ms), (37, last_active_ms));
 
-    // A snapshot must describe exactly the stored frames.
+    // An older snapshot finishing late does not replace the newer one.
+    let mut early = Mapper::new(mapper_config());
+    for f in &frames[..8] {
+        early.update(f.clone()).unwrap();
+    }
+    store.save_snapshot("s", &early).unwrap();
+    assert_eq!(store.load("s").unwrap().unwrap().snapshot.unwrap().frames, 32);
+
+    // A snapshot cannot be ahead of the stored frames.
     let mut ahead = live.clone();
     ahead.update(frames[37].clone()).unwrap();
     assert!(matches!(store.save_snapshot("s", &ahead), Err(StoreError::OutOfOrder { .. })));
@@ -408,14 +421,17 @@ fn restore_benchmark_7200_frames() {
     let restored = stored.restore().unwrap();
     let replay_ms = t.elapsed().as_secs_f64() * 1e3;
     assert_eq!(restored, live);
+    let snapshot_bytes = msg_server::store::codec::encode("snapshot", &live).unwrap().len();
+    let edges: usize = live.places().iter().map(|p| p.edges.len()).sum::<usize>() / 2;
     println!(
         "restore benchmark: {frames} frames x (1024-d place + 4 x 1024-d detections), {} objects, snapshot every {every}\n  \
          live: mapper {:.2} ms/frame, append+fsync {:.2} ms/frame, {snapshots} snapshots {:.0} ms each\n  \
-         database {:.1} MiB\n  restore: open {open_ms:.0} ms + load {load_ms:.0} ms (snapshot + {tail} frames) + replay {replay_ms:.0} ms = {:.0} ms",
+         {edges} place edges, snapshot {:.1} MiB, database {:.1} MiB\n  restore: open {open_ms:.0} ms + load {load_ms:.0} ms (snapshot + {tail} frames) + replay {replay_ms:.0} ms = {:.0} ms",
         live.objects().len(),
         mapper_s * 1e3 / frames as f64,
         append_s * 1e3 / frames as f64,
         snapshot_s * 1e3 / snapshots.max(1) as f64,
+        snapshot_bytes as f64 / (1 << 20) as f64,
         size as f64 / (1 << 20) as f64,
         open_ms + load_ms + replay_ms,
     );

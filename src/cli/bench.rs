@@ -96,7 +96,7 @@ fn rss_kib() -> Option<u64> {
 
 fn bench_model(args: &BenchArgs, backbone_only: bool) -> Result<serde_json::Value> {
     let device = super::device()?;
-    let dtype = args.precision.dtype();
+    let dtype = args.precision.dtype_on(&device)?;
     let dcfg = dinov2_config(&args.backbone)?;
     let dinov2 = Dinov2::new(VarBuilder::from_tensors(random_weights(&dinov2::expected_tensors(&dcfg), &device)?, dtype, &device), &dcfg)?;
     let acfg = aomsg_s4_config(dcfg.hidden_size);

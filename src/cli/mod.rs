@@ -16,16 +16,21 @@ use clap::ValueEnum;
 pub enum Precision {
     /// f32 throughout: the published numerics (parity-tested).
     F32,
-    /// bf16 weights and activations: faster where the CPU has bf16 units; graphs agree
-    /// with f32 only approximately (see README).
+    /// bf16 weights and activations, on CUDA only (candle has no CPU bf16 matmul); graphs
+    /// agree with f32 only approximately.
     Bf16,
 }
 
 impl Precision {
-    pub fn dtype(self) -> candle_core::DType {
+    /// The dtype to run in on `device`; bf16 on the CPU is refused up front rather than
+    /// failing at the first matmul.
+    pub fn dtype_on(self, device: &candle_core::Device) -> anyhow::Result<candle_core::DType> {
         match self {
-            Precision::F32 => candle_core::DType::F32,
-            Precision::Bf16 => candle_core::DType::BF16,
+            Precision::F32 => Ok(candle_core::DType::F32),
+            Precision::Bf16 if device.is_cpu() => {
+                anyhow::bail!("--precision bf16 needs a CUDA device (build with --features cuda); the CPU path runs f32")
+            }
+            Precision::Bf16 => Ok(candle_core::DType::BF16),
         }
     }
 }

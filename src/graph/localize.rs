@@ -191,8 +191,10 @@ mod tests {
             object_threshold: 0.5,
         });
         let deg = |d: f32| vec![d.to_radians().cos(), d.to_radians().sin()];
-        m.update(frame("a", deg(0.0), vec![vec![1.0, 0.0]])).unwrap();
-        m.update(frame("b", deg(60.0), vec![vec![0.0, 1.0]])).unwrap();
+        m.update(frame("a", deg(0.0), vec![vec![1.0, 0.0]]))
+            .unwrap();
+        m.update(frame("b", deg(60.0), vec![vec![0.0, 1.0]]))
+            .unwrap();
         m.update(frame("c", deg(120.0), vec![])).unwrap();
         m
     }
@@ -226,7 +228,10 @@ mod tests {
         // More boxes than objects: the leftover gets nothing.
         let three = vec![vec![1.0, 0.0], vec![0.0, 1.0], vec![-1.0, 0.0]];
         let loc = localize(&m, &[1.0, 0.0], &three, 1).unwrap();
-        assert_eq!(loc.objects.iter().filter(|o| o.object_id.is_none()).count(), 1);
+        assert_eq!(
+            loc.objects.iter().filter(|o| o.object_id.is_none()).count(),
+            1
+        );
     }
 
     #[test]
@@ -266,7 +271,10 @@ mod tests {
         let m = graph();
         assert!(matches!(
             localize(&m, &[1.0, 0.0, 0.0], &[], 1),
-            Err(LocalizeError::PlaceDimension { expected: 2, got: 3 })
+            Err(LocalizeError::PlaceDimension {
+                expected: 2,
+                got: 3
+            })
         ));
         assert!(matches!(
             localize(&m, &[1.0, 0.0], &[vec![1.0]], 1),
@@ -276,6 +284,9 @@ mod tests {
             localize(&m, &[f32::NAN, 0.0], &[], 1),
             Err(LocalizeError::NonFinite { .. })
         ));
-        assert!(matches!(localize(&m, &[], &[], 1), Err(LocalizeError::EmptyVector { .. })));
+        assert!(matches!(
+            localize(&m, &[], &[], 1),
+            Err(LocalizeError::EmptyVector { .. })
+        ));
     }
 }

@@ -15,8 +15,12 @@ use crate::graph::mapper::Mapper;
 #[serde(tag = "type", rename_all = "lowercase")]
 pub enum SubgraphSeed {
     /// A place, by its frame id.
-    Place { frame_id: String },
-    Object { object_id: usize },
+    Place {
+        frame_id: String,
+    },
+    Object {
+        object_id: usize,
+    },
 }
 
 impl SubgraphSeed {
@@ -115,7 +119,11 @@ enum Node {
 }
 
 /// Places and objects within `hops` edges of `seed`, by breadth-first search.
-pub fn subgraph(mapper: &Mapper, seed: &SubgraphSeed, hops: usize) -> Result<Subgraph, SubgraphError> {
+pub fn subgraph(
+    mapper: &Mapper,
+    seed: &SubgraphSeed,
+    hops: usize,
+) -> Result<Subgraph, SubgraphError> {
     let places = mapper.places();
     let objects = mapper.objects();
     let start = match seed {
@@ -124,7 +132,9 @@ pub fn subgraph(mapper: &Mapper, seed: &SubgraphSeed, hops: usize) -> Result<Sub
                 .place_index(frame_id)
                 .ok_or_else(|| SubgraphError::UnknownFrame(frame_id.clone()))?,
         ),
-        SubgraphSeed::Object { object_id } if *object_id < objects.len() => Node::Object(*object_id),
+        SubgraphSeed::Object { object_id } if *object_id < objects.len() => {
+            Node::Object(*object_id)
+        }
         SubgraphSeed::Object { object_id } => {
             return Err(SubgraphError::UnknownObject(*object_id, objects.len()))
         }
@@ -163,7 +173,10 @@ pub fn subgraph(mapper: &Mapper, seed: &SubgraphSeed, hops: usize) -> Result<Sub
         };
         match node {
             Node::Place(i) => {
-                places[i].edges.iter().for_each(|e| visit(Node::Place(e.other)));
+                places[i]
+                    .edges
+                    .iter()
+                    .for_each(|e| visit(Node::Place(e.other)));
                 objects_at[i].iter().for_each(|&o| visit(Node::Object(o)));
             }
             Node::Object(o) => objects[o]
@@ -272,9 +285,15 @@ mod tests {
         m
     }
 
-    fn ids(s: &Subgraph) -> (Vec<(&str, usize)>, Vec<(usize, usize)>) {
+    /// `(frame id, hops)` of the places and `(object id, hops)` of the objects.
+    type Reached<'a> = (Vec<(&'a str, usize)>, Vec<(usize, usize)>);
+
+    fn ids(s: &Subgraph) -> Reached<'_> {
         (
-            s.places.iter().map(|p| (p.frame_id.as_str(), p.hops)).collect(),
+            s.places
+                .iter()
+                .map(|p| (p.frame_id.as_str(), p.hops))
+                .collect(),
             s.objects.iter().map(|o| (o.object_id, o.hops)).collect(),
         )
     }
@@ -282,31 +301,54 @@ mod tests {
     #[test]
     fn the_hand_built_graph_has_the_intended_edges() {
         let m = graph();
-        let edges: Vec<Vec<usize>> = m.places().iter().map(|p| p.edges.iter().map(|e| e.other).collect()).collect();
+        let edges: Vec<Vec<usize>> = m
+            .places()
+            .iter()
+            .map(|p| p.edges.iter().map(|e| e.other).collect())
+            .collect();
         assert_eq!(edges, vec![vec![1], vec![0, 2], vec![1], vec![]]);
-        let apps: Vec<Vec<usize>> = m.objects().iter().map(|o| o.appearances.iter().map(|a| a.place).collect()).collect();
+        let apps: Vec<Vec<usize>> = m
+            .objects()
+            .iter()
+            .map(|o| o.appearances.iter().map(|a| a.place).collect())
+            .collect();
         assert_eq!(apps, vec![vec![0, 1], vec![2], vec![2, 3]]);
     }
 
     #[test]
     fn bfs_counts_hops_over_both_edge_kinds() {
         let m = graph();
-        let seed = SubgraphSeed::Place { frame_id: "p0".into() };
+        let seed = SubgraphSeed::Place {
+            frame_id: "p0".into(),
+        };
         let s1 = subgraph(&m, &seed, 1).unwrap();
         assert_eq!(ids(&s1), (vec![("p0", 0), ("p1", 1)], vec![(0, 1)]));
         let s2 = subgraph(&m, &seed, 2).unwrap();
-        assert_eq!(ids(&s2), (vec![("p0", 0), ("p1", 1), ("p2", 2)], vec![(0, 1)]));
+        assert_eq!(
+            ids(&s2),
+            (vec![("p0", 0), ("p1", 1), ("p2", 2)], vec![(0, 1)])
+        );
         // p3 is reached only through object 2 (p2 -> o2 -> p3).
         let s4 = subgraph(&m, &seed, 4).unwrap();
         assert_eq!(
             ids(&s4),
-            (vec![("p0", 0), ("p1", 1), ("p2", 2), ("p3", 4)], vec![(0, 1), (1, 3), (2, 3)])
+            (
+                vec![("p0", 0), ("p1", 1), ("p2", 2), ("p3", 4)],
+                vec![(0, 1), (1, 3), (2, 3)]
+            )
         );
         assert_eq!(s4.image_ids, vec!["p0", "p1", "p2", "p3"]);
         assert_eq!(s4.objects[2].frame_ids, vec!["p2", "p3"]);
-        let pairs: Vec<(&str, &str)> = s4.place_edges.iter().map(|e| (e.source.as_str(), e.target.as_str())).collect();
+        let pairs: Vec<(&str, &str)> = s4
+            .place_edges
+            .iter()
+            .map(|e| (e.source.as_str(), e.target.as_str()))
+            .collect();
         assert_eq!(pairs, vec![("p0", "p1"), ("p1", "p2")]);
-        assert_eq!(s4.pairs_txt(&HashMap::from([("p1".to_string(), "b.png".to_string())])), "p0 b.png\nb.png p2\n");
+        assert_eq!(
+            s4.pairs_txt(&HashMap::from([("p1".to_string(), "b.png".to_string())])),
+            "p0 b.png\nb.png p2\n"
+        );
     }
 
     #[test]
@@ -315,14 +357,28 @@ mod tests {
         let s = subgraph(&m, &SubgraphSeed::Object { object_id: 2 }, 1).unwrap();
         assert_eq!(ids(&s), (vec![("p2", 1), ("p3", 1)], vec![(2, 0)]));
         assert!(s.place_edges.is_empty());
-        let s = subgraph(&m, &SubgraphSeed::Place { frame_id: "p3".into() }, 1).unwrap();
+        let s = subgraph(
+            &m,
+            &SubgraphSeed::Place {
+                frame_id: "p3".into(),
+            },
+            1,
+        )
+        .unwrap();
         assert_eq!(s.objects[0].frame_ids, vec!["p3"]);
     }
 
     #[test]
     fn zero_hops_is_the_seed_alone() {
         let m = graph();
-        let s = subgraph(&m, &SubgraphSeed::Place { frame_id: "p1".into() }, 0).unwrap();
+        let s = subgraph(
+            &m,
+            &SubgraphSeed::Place {
+                frame_id: "p1".into(),
+            },
+            0,
+        )
+        .unwrap();
         assert_eq!(ids(&s), (vec![("p1", 0)], vec![]));
         assert!(s.pairs_txt(&HashMap::new()).is_empty());
     }
@@ -331,22 +387,48 @@ mod tests {
     fn unknown_nodes_are_errors() {
         let m = graph();
         assert_eq!(
-            subgraph(&m, &SubgraphSeed::Place { frame_id: "nope".into() }, 1).unwrap_err(),
+            subgraph(
+                &m,
+                &SubgraphSeed::Place {
+                    frame_id: "nope".into()
+                },
+                1
+            )
+            .unwrap_err(),
             SubgraphError::UnknownFrame("nope".into())
         );
         assert_eq!(
             subgraph(&m, &SubgraphSeed::Object { object_id: 3 }, 1).unwrap_err(),
             SubgraphError::UnknownObject(3, 3)
         );
-        assert!(matches!(SubgraphSeed::parse("object:x", &m), Err(SubgraphError::UnknownNode(_))));
+        assert!(matches!(
+            SubgraphSeed::parse("object:x", &m),
+            Err(SubgraphError::UnknownNode(_))
+        ));
     }
 
     #[test]
     fn node_names_resolve_frames_first() {
         let m = graph();
-        assert_eq!(SubgraphSeed::parse("p2", &m).unwrap(), SubgraphSeed::Place { frame_id: "p2".into() });
-        assert_eq!(SubgraphSeed::parse("1", &m).unwrap(), SubgraphSeed::Object { object_id: 1 });
-        assert_eq!(SubgraphSeed::parse("object:7", &m).unwrap(), SubgraphSeed::Object { object_id: 7 });
-        assert_eq!(SubgraphSeed::parse("frame:1", &m).unwrap(), SubgraphSeed::Place { frame_id: "1".into() });
+        assert_eq!(
+            SubgraphSeed::parse("p2", &m).unwrap(),
+            SubgraphSeed::Place {
+                frame_id: "p2".into()
+            }
+        );
+        assert_eq!(
+            SubgraphSeed::parse("1", &m).unwrap(),
+            SubgraphSeed::Object { object_id: 1 }
+        );
+        assert_eq!(
+            SubgraphSeed::parse("object:7", &m).unwrap(),
+            SubgraphSeed::Object { object_id: 7 }
+        );
+        assert_eq!(
+            SubgraphSeed::parse("frame:1", &m).unwrap(),
+            SubgraphSeed::Place {
+                frame_id: "1".into()
+            }
+        );
     }
 }

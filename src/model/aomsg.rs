@@ -130,7 +130,7 @@ impl DecoderLayer {
     fn forward(&self, x: &Tensor, memory: &Tensor, query_bias: &Tensor) -> Result<Tensor> {
         let x = self.norm1.forward(&(x + self.self_attn.forward(x, x, Some(query_bias))?)?)?;
         let x = self.norm2.forward(&(&x + self.cross_attn.forward(&x, memory, None)?)?)?;
-        let ff = self.linear2.forward(&self.linear1.forward(&x)?.gelu_erf()?)?;
+        let ff = self.linear2.forward(&super::ops::gelu_erf(&self.linear1.forward(&x)?)?)?;
         self.norm3.forward(&(x + ff)?)
     }
 }

@@ -212,8 +212,7 @@ impl Attention {
         let k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
         let scale = 1.0 / (self.head_dim as f64).sqrt();
-        let scores = (q.matmul(&k.t()?)? * scale)?;
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
+        let probs = super::ops::scaled_softmax_last_dim(&q.matmul(&k.t()?)?, scale)?;
         let ctx = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))?;
         self.out.forward(&ctx)
     }
@@ -243,7 +242,7 @@ impl Ffn {
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         match self {
-            Ffn::Mlp { fc1, fc2 } => fc2.forward(&fc1.forward(x)?.gelu_erf()?),
+            Ffn::Mlp { fc1, fc2 } => fc2.forward(&super::ops::gelu_erf(&fc1.forward(x)?)?),
             Ffn::SwiGlu { weights_in, weights_out } => {
                 let h = weights_in.forward(x)?;
                 let half = h.dim(D::Minus1)? / 2;

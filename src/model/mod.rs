@@ -5,6 +5,7 @@ pub mod aomsg;
 pub mod bicubic;
 pub mod dinov2;
 pub mod hub;
+pub mod ops;
 pub mod embedder;
 pub mod preprocess;
 pub mod pth;

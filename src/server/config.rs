@@ -2,10 +2,14 @@
 //! handlers enforce.
 
 use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
 
 use crate::model::embedder::Mode;
 use crate::model::hub::{DEFAULT_AOMSG, DEFAULT_DINOV2};
 use crate::model::embedder::published_thresholds;
+use crate::store::duration::parse_ttl;
+use crate::store::SnapshotPolicy;
 
 pub const DEFAULT_MAX_BATCH: usize = 8;
 pub const DEFAULT_QUEUE_CAPACITY: usize = 128;
@@ -61,6 +65,29 @@ pub struct ServeArgs {
     /// `cpu`, `cuda` or `cuda:N` (CUDA needs the `cuda` build feature).
     #[arg(long, env = "MSG_DEVICE", default_value = "cpu")]
     pub device: String,
+    /// Folder of the session database (`sessions.redb`); sessions survive restarts and crashes.
+    #[arg(long, env = "MSG_DATA_DIR", default_value = "./data")]
+    pub data_dir: PathBuf,
+    /// Keep sessions in memory only (lost on restart); `--data-dir` is then unused.
+    #[arg(long, env = "MSG_IN_MEMORY")]
+    pub in_memory: bool,
+    /// Delete sessions idle for longer than this: seconds, or e.g. `90m`, `24h`, `7d`; `off` keeps them.
+    #[arg(long, env = "MSG_SESSION_TTL", default_value = "off", value_parser = parse_session_ttl)]
+    pub session_ttl: SessionTtl,
+    /// Snapshot a session's graph every N frames, so a restart replays fewer than N (0: never).
+    #[arg(long, env = "MSG_SNAPSHOT_EVERY", default_value_t = SnapshotPolicy::default().every)]
+    pub snapshot_every: u64,
+    /// Require `Authorization: Bearer <key>` (or `x-api-key: <key>`) on every route but /health.
+    #[arg(long, env = "MSG_API_KEY", hide_env_values = true)]
+    pub api_key: Option<String>,
+}
+
+/// `--session-ttl`: None keeps sessions forever.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct SessionTtl(pub Option<Duration>);
+
+fn parse_session_ttl(text: &str) -> Result<SessionTtl, String> {
+    parse_ttl(text).map(SessionTtl)
 }
 
 /// What the request handlers need to know about configuration.

@@ -10,6 +10,7 @@ use crate::engine::{EngineError, SubmitError};
 use crate::model::preprocess::PreprocessError;
 use crate::pipeline::DetectionError;
 use crate::server::dto::ErrorBody;
+use crate::store::StoreError;
 
 #[derive(Debug, thiserror::Error)]
 pub enum ApiError {
@@ -55,6 +56,11 @@ pub enum ApiError {
     Model(String),
     #[error("the request was cancelled before the model ran")]
     Cancelled,
+    #[error("missing or wrong API key: send `Authorization: Bearer <key>` or `x-api-key: <key>`")]
+    Unauthorized,
+    /// The session store failed; nothing of the request was acknowledged.
+    #[error("{0}")]
+    Store(#[from] StoreError),
     #[error("internal error: {0}")]
     Internal(String),
 }
@@ -74,6 +80,12 @@ impl ApiError {
             NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
             // 499 is nginx's "client closed request"; nobody reads it, but logs do.
             Cancelled => StatusCode::from_u16(499).unwrap_or(StatusCode::BAD_REQUEST),
+            Unauthorized => StatusCode::UNAUTHORIZED,
+            // The database is down or full: worth retrying later. Anything else stored is
+            // broken, which a retry will not fix.
+            Store(StoreError::Database(_)) => StatusCode::SERVICE_UNAVAILABLE,
+            Store(StoreError::SessionNotFound(_)) => StatusCode::NOT_FOUND,
+            Store(_) => StatusCode::INTERNAL_SERVER_ERROR,
             Model(_) | Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
         }
     }
@@ -103,6 +115,10 @@ impl ApiError {
             NotReady(_) => "not_ready",
             Model(_) => "model_error",
             Cancelled => "cancelled",
+            Unauthorized => "unauthorized",
+            Store(StoreError::Database(_)) => "store_unavailable",
+            Store(StoreError::SessionNotFound(_)) => "session_not_found",
+            Store(_) => "store_error",
             Internal(_) => "internal",
         }
     }
@@ -162,11 +178,16 @@ impl From<EngineError> for ApiError {
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let status = self.status();
+        let unauthorized = matches!(self, ApiError::Unauthorized);
         if status.is_server_error() {
             tracing::error!(error = %self, error_type = self.error_type(), "request failed");
         } else {
             tracing::debug!(error = %self, error_type = self.error_type(), "request rejected");
         }
-        (status, Json(self.body())).into_response()
+        let mut response = (status, Json(self.body())).into_response();
+        if unauthorized {
+            response.headers_mut().insert(axum::http::header::WWW_AUTHENTICATE, axum::http::HeaderValue::from_static("Bearer"));
+        }
+        response
     }
 }

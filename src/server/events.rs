@@ -38,9 +38,15 @@ pub struct Subscription {
 
 impl EventLog {
     pub fn new(capacity: usize) -> EventLog {
+        EventLog::resume(capacity, 0)
+    }
+
+    /// A log whose next id follows `applied` earlier events (a session restored from the
+    /// store: those events are gone, but their ids are not reused).
+    pub fn resume(capacity: usize, applied: u64) -> EventLog {
         let capacity = capacity.max(1);
         let (tx, _) = broadcast::channel(capacity);
-        EventLog { ring: Mutex::new(Ring { next_id: 1, events: VecDeque::with_capacity(capacity.min(4096)), tx: Some(tx) }), capacity }
+        EventLog { ring: Mutex::new(Ring { next_id: applied + 1, events: VecDeque::with_capacity(capacity.min(4096)), tx: Some(tx) }), capacity }
     }
 
     fn lock(&self) -> std::sync::MutexGuard<'_, Ring> {

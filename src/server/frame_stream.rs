@@ -42,6 +42,7 @@ async fn accept(state: &SharedState, entry: &Arc<SessionEntry>, cancel: &CancelF
     };
     let frame_id = frame.frame_id.clone();
     let queued = async {
+        ingest::shed_when_full(state, 1)?;
         let raw = RawFrame::from_json(frame)?;
         let box_source = entry.lock().session.config.box_source;
         let checked = ingest::check_frames(&state.limits, box_source, vec![raw]).await?;

@@ -14,14 +14,16 @@ use std::sync::Arc;
 use tokio::sync::oneshot;
 
 use crate::engine::{CancelFlag, EngineError, JobOutput};
-use crate::graph::mapper::MapperError;
+use crate::graph::mapper::{FrameInput, MapperError};
 use crate::model::embedder::PreparedFrame;
-use crate::model::preprocess::{decode_image, BoxSource};
+use crate::model::preprocess::{decode_image, BoxSource, PreprocessError};
 use crate::pipeline::{mapper_input, validate_detections, Detection, FrameSubmission};
 use crate::server::config::Limits;
 use crate::server::dto::{FrameDelta, FrameIn};
 use crate::server::error::ApiError;
-use crate::server::state::{SessionEntry, SharedState};
+use crate::server::state::{LiveSession, SessionEntry, SharedState};
+use crate::session::{now_ms, Session};
+use crate::store::{RestoredSession, StoreError};
 
 /// A frame as uploaded: encoded image bytes and detections in original pixels.
 pub struct RawFrame {
@@ -48,7 +50,24 @@ pub struct CheckedFrame {
     pub prepared: PreparedFrame,
 }
 
+/// JPEG decoders fill a file cut short with grey and report success, which would feed the
+/// model a half-grey frame; a JPEG must carry its end-of-image marker (trailing padding
+/// after it is tolerated).
+fn check_jpeg_complete(bytes: &[u8]) -> Result<(), PreprocessError> {
+    const TRAILER_WINDOW: usize = 4096;
+    if !bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
+        return Ok(());
+    }
+    let tail = &bytes[bytes.len().saturating_sub(TRAILER_WINDOW)..];
+    if tail.windows(2).any(|w| w == [0xFF, 0xD9]) {
+        Ok(())
+    } else {
+        Err(PreprocessError::Decode("the JPEG is truncated (no end-of-image marker)".into()))
+    }
+}
+
 fn check_one(raw: RawFrame, limits: &Limits, box_source: BoxSource) -> Result<CheckedFrame, ApiError> {
+    check_jpeg_complete(&raw.image).map_err(|e| ApiError::from_image(&raw.frame_id, e))?;
     let image = decode_image(&raw.image, limits.max_pixels).map_err(|e| ApiError::from_image(&raw.frame_id, e))?;
     validate_detections(&raw.detections, image.width, image.height, limits.max_boxes).map_err(|e| ApiError::from_detections(&raw.frame_id, e))?;
     let submission = FrameSubmission { frame_id: raw.frame_id, image, detections: raw.detections, box_source };
@@ -65,6 +84,19 @@ fn check_ids(frames: &[RawFrame]) -> Result<(), ApiError> {
         if !seen.insert(f.frame_id.as_str()) {
             return Err(ApiError::DuplicateFrame(f.frame_id.clone()));
         }
+    }
+    Ok(())
+}
+
+/// Refuses at once (429) when the queue has no room for `frames` more, before the body is
+/// read or any image decoded: under overload a refusal must cost next to nothing, or the
+/// refusals themselves eat the CPU the model needs (measured: with 32 clients retrying
+/// on a full queue, decoding before refusing cut throughput several-fold). The check is
+/// advisory (the queue may fill meanwhile); `submit` remains the authority.
+pub fn shed_when_full(state: &SharedState, frames: usize) -> Result<(), ApiError> {
+    let capacity = state.engine.config().queue_capacity;
+    if state.engine.queue_depth() + frames > capacity && frames <= capacity {
+        return Err(ApiError::from(crate::engine::SubmitError::QueueFull { capacity }));
     }
     Ok(())
 }
@@ -121,20 +153,75 @@ fn apply(state: &SharedState, entry: &SessionEntry, metas: Vec<FrameMeta>, resul
     if out.vectors.len() != metas.len() {
         return Err(ApiError::Internal(format!("model returned {} results for {} frames", out.vectors.len(), metas.len())));
     }
-    let inputs = metas
+    let inputs: Vec<FrameInput> = metas
         .iter()
         .zip(out.vectors)
         .map(|((id, size, dets, boxes), v)| mapper_input(id, *size, dets, boxes, v))
         .collect();
+    let first_seq = live.session.mapper().places().len() as u64;
+    // The mapper consumes its input; the store needs the same frames afterwards.
+    let record = inputs.clone();
     let deltas = live.session.apply(inputs).map_err(|e| match e {
         MapperError::DuplicateFrame { frame_id } => ApiError::DuplicateFrame(frame_id),
         other => ApiError::Model(other.to_string()),
     })?;
+    persist(state, entry, &mut live, first_seq, &record)?;
     let n = deltas.len() as f64;
     live.session.stats.model_ms_total += out.model_ms * n;
     live.session.stats.queued_ms_total += out.queued_ms * n;
     state.metrics.frames_applied.fetch_add(deltas.len() as u64, Ordering::Relaxed);
     Ok(deltas.into_iter().map(|d| entry.events.push(|seq| FrameDelta::new(seq, d, out.queued_ms, out.model_ms, out.batch_frames))).collect())
+}
+
+/// Makes the applied frames durable before anyone is told they were applied. If the store
+/// refuses, the graph is ahead of the store, so it is rebuilt from the store (the truth)
+/// and the request fails: nothing unacknowledged survives in memory either.
+fn persist(state: &SharedState, entry: &SessionEntry, live: &mut LiveSession, first_seq: u64, frames: &[FrameInput]) -> Result<(), ApiError> {
+    let id = entry.id.as_str();
+    if let Err(e) = state.store.append(id, first_seq, frames, now_ms()) {
+        tracing::error!(session = id, error = %e, "storing frames failed; rolling the session back to the store");
+        match reload(state, id) {
+            Ok(session) => live.session = session,
+            Err(reload) => {
+                // Unservable until the store is back; a restart restores it from the store.
+                tracing::error!(session = id, error = %reload, "cannot reload the session from the store; unloading it");
+                state.forget(id);
+            }
+        }
+        return Err(ApiError::Store(e));
+    }
+    if state.snapshots.due(first_seq, first_seq + frames.len() as u64) {
+        snapshot_in_background(state, entry, live);
+    }
+    Ok(())
+}
+
+fn reload(state: &SharedState, id: &str) -> Result<Session, StoreError> {
+    let stored = state.store.load(id)?.ok_or_else(|| StoreError::SessionNotFound(id.to_string()))?;
+    let (meta, last_active_ms) = (stored.meta.clone(), stored.last_active_ms);
+    Session::restored(RestoredSession { meta, last_active_ms, mapper: stored.restore()? })
+}
+
+/// Encoding and writing a snapshot of an hour-long session takes about half a second, too
+/// long for the model thread; it gets a copy of the graph (a memcpy) and a thread of its
+/// own. One at a time per session; a due point skipped while one runs is caught up at the
+/// next. A failed snapshot loses nothing (the log is whole).
+fn snapshot_in_background(state: &SharedState, entry: &SessionEntry, live: &LiveSession) {
+    let busy = entry.snapshot_busy.clone();
+    if busy.swap(true, Ordering::AcqRel) {
+        return;
+    }
+    let (store, id, mapper) = (state.store.clone(), entry.id.clone(), live.session.mapper().clone());
+    let spawned = std::thread::Builder::new().name("snapshot".into()).spawn(move || {
+        if let Err(e) = store.save_snapshot(&id, &mapper) {
+            tracing::warn!(session = %id, error = %e, "snapshot failed");
+        }
+        busy.store(false, Ordering::Release);
+    });
+    if let Err(e) = spawned {
+        tracing::warn!(session = %entry.id, error = %e, "cannot start a snapshot thread");
+        entry.snapshot_busy.store(false, Ordering::Release);
+    }
 }
 
 /// Waits for a submitted job.

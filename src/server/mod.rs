@@ -1,6 +1,7 @@
 //! The HTTP service (`msg-server serve`): axum routes over the session registry and the
 //! engine. Layers: routes -> ingest (validation) -> engine (model thread) -> session.
 
+pub mod auth;
 pub mod config;
 pub mod dto;
 pub mod error;
@@ -22,11 +23,12 @@ use tokio::net::TcpListener;
 
 pub use config::{Limits, ServeArgs};
 pub use routes::router;
-pub use state::{AppState, ModelSpecs, SharedState};
+pub use state::{AppState, ModelSpecs, ServerOptions, SharedState};
 
 use crate::engine::{Engine, EngineConfig, Loader};
 use crate::model::embedder::{Embedder, Head, Mode};
 use crate::model::weights::{load_aomsg, load_dinov2};
+use crate::store::{MemoryStore, RedbStore, SessionStore, SnapshotPolicy};
 
 /// Local weight paths for one model.
 #[derive(Clone, Debug)]
@@ -77,6 +79,64 @@ fn hub_loader(dinov2: String, aomsg: String, mode: Mode, device: Device) -> Load
         };
         load_embedder(&ModelPaths { dinov2_dir, aomsg_file, mode }, &device)
     })
+}
+
+/// The store, snapshot policy, TTL and API key from the flags; opens (and after a crash,
+/// repairs) the database.
+pub fn server_options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
+    let store: Arc<dyn SessionStore> = if args.in_memory {
+        tracing::warn!("--in-memory: sessions are lost when the server stops");
+        Arc::new(MemoryStore::new())
+    } else {
+        let store = RedbStore::open(&args.data_dir).with_context(|| format!("--data-dir {}", args.data_dir.display()))?;
+        tracing::info!(path = %store.path().display(), "session store open");
+        Arc::new(store)
+    };
+    let api_key = match args.api_key.as_deref() {
+        // An empty key would be a typo that opens everything; refuse it.
+        Some("") => anyhow::bail!("--api-key / MSG_API_KEY is set but empty"),
+        Some(k) => Some(auth::ApiKey::new(k)),
+        None => None,
+    };
+    Ok(ServerOptions { store, snapshots: SnapshotPolicy { every: args.snapshot_every }, session_ttl: args.session_ttl.0, api_key })
+}
+
+/// Drops expired sessions, then loads the rest, before the listener opens: a client that
+/// retries after a restart must find its session, never a 404.
+async fn restore_sessions(state: &SharedState) -> anyhow::Result<()> {
+    let started = std::time::Instant::now();
+    let st = state.clone();
+    let (expired, report) = tokio::task::spawn_blocking(move || -> Result<_, crate::store::StoreError> { Ok((st.expire_idle()?, st.restore_sessions()?)) })
+        .await
+        .context("restore task")?
+        .context("restoring sessions")?;
+    for (id, e) in &report.failed {
+        tracing::error!(session = %id, error = %e, "stored session cannot be restored; left in the store, not served");
+    }
+    tracing::info!(sessions = report.sessions, frames = report.frames, expired = expired.len(), failed = report.failed.len(), ms = started.elapsed().as_millis() as u64, "sessions restored");
+    Ok(())
+}
+
+/// Every so often (a quarter of the TTL, between 1 s and 1 min), deletes idle sessions.
+async fn expire_idle_sessions(state: SharedState) {
+    let Some(ttl) = state.session_ttl else { return };
+    let mut tick = tokio::time::interval((ttl / 4).clamp(std::time::Duration::from_secs(1), std::time::Duration::from_secs(60)));
+    tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    let closed = state.closed();
+    tokio::pin!(closed);
+    loop {
+        tokio::select! {
+            _ = &mut closed => return,
+            _ = tick.tick() => {}
+        }
+        let st = state.clone();
+        match tokio::task::spawn_blocking(move || st.expire_idle()).await {
+            Ok(Ok(gone)) if !gone.is_empty() => tracing::info!(sessions = ?gone, "idle sessions expired"),
+            Ok(Ok(_)) => {}
+            Ok(Err(e)) => tracing::error!(error = %e, "expiring idle sessions failed"),
+            Err(e) => tracing::error!(error = %e, "expiry task failed"),
+        }
+    }
 }
 
 /// Serves `router(state)` on an already bound listener until `shutdown` resolves, then
@@ -133,7 +193,12 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
         aomsg: (args.mode == Mode::Aomsg).then(|| args.aomsg.clone()),
         device: args.device.clone(),
     };
-    let state = AppState::new(limits, engine.clone(), specs);
+    let options = server_options(&args)?;
+    let state = AppState::with_options(limits, engine.clone(), specs, options);
+    restore_sessions(&state).await?;
+    if state.session_ttl.is_some() {
+        tokio::spawn(expire_idle_sessions(state.clone()));
+    }
     let addr = args.addr()?;
     let listener = TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
     tracing::info!(addr = %listener.local_addr()?, mode = %args.mode, max_batch = args.max_batch, queue_capacity = args.queue_capacity, "listening; loading the model");

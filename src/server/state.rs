@@ -1,14 +1,21 @@
-//! Shared server state: limits, the engine, the live sessions.
+//! Shared server state: limits, the engine, the live sessions and the store behind them.
+//!
+//! The store is the truth: a session is created, extended and deleted there first, and the
+//! in-memory copy follows only once the store has committed.
 
 use std::collections::{HashMap, HashSet};
+use std::sync::atomic::AtomicBool;
 use std::sync::{Arc, Mutex, MutexGuard, RwLock};
+use std::time::Duration;
 
 use crate::engine::Engine;
+use crate::server::auth::ApiKey;
 use crate::server::config::Limits;
 use crate::server::error::ApiError;
 use crate::server::events::EventLog;
 use crate::server::metrics::Metrics;
-use crate::session::{Session, SessionConfig};
+use crate::session::{now_ms, Session, SessionConfig};
+use crate::store::{MemoryStore, SessionStore, SnapshotPolicy, StoreError};
 
 /// The mutable part of a session: its graph and the frame ids accepted but not yet applied
 /// (so a duplicate is refused at submission, before any model work).
@@ -21,6 +28,8 @@ pub struct SessionEntry {
     pub id: String,
     live: Mutex<LiveSession>,
     pub events: EventLog,
+    /// Set while a snapshot of this session is being written.
+    pub snapshot_busy: Arc<AtomicBool>,
 }
 
 impl SessionEntry {
@@ -38,11 +47,40 @@ pub struct ModelSpecs {
     pub device: String,
 }
 
+/// How sessions are kept and who may use the API.
+pub struct ServerOptions {
+    pub store: Arc<dyn SessionStore>,
+    pub snapshots: SnapshotPolicy,
+    /// Idle sessions older than this are deleted; None keeps them.
+    pub session_ttl: Option<Duration>,
+    pub api_key: Option<ApiKey>,
+}
+
+impl Default for ServerOptions {
+    /// In memory, no expiry, no key: what in-process tests want.
+    fn default() -> Self {
+        ServerOptions { store: Arc::new(MemoryStore::new()), snapshots: SnapshotPolicy::default(), session_ttl: None, api_key: None }
+    }
+}
+
+/// What [`AppState::restore_sessions`] found.
+#[derive(Debug, Default)]
+pub struct RestoreReport {
+    pub sessions: usize,
+    pub frames: u64,
+    /// Sessions that could not be rebuilt (left in the store, not served).
+    pub failed: Vec<(String, StoreError)>,
+}
+
 pub struct AppState {
     pub limits: Limits,
     pub engine: Arc<Engine>,
     pub specs: ModelSpecs,
     pub metrics: Metrics,
+    pub store: Arc<dyn SessionStore>,
+    pub snapshots: SnapshotPolicy,
+    pub session_ttl: Option<Duration>,
+    pub api_key: Option<ApiKey>,
     sessions: RwLock<HashMap<String, Arc<SessionEntry>>>,
     /// Set when shutdown begins, so endless responses (SSE, open uploads) wind down and
     /// graceful shutdown can complete.
@@ -52,9 +90,15 @@ pub struct AppState {
 pub type SharedState = Arc<AppState>;
 
 impl AppState {
+    /// Sessions in memory only, no API key.
     pub fn new(limits: Limits, engine: Arc<Engine>, specs: ModelSpecs) -> SharedState {
+        AppState::with_options(limits, engine, specs, ServerOptions::default())
+    }
+
+    pub fn with_options(limits: Limits, engine: Arc<Engine>, specs: ModelSpecs, options: ServerOptions) -> SharedState {
         let (closing, _) = tokio::sync::watch::channel(false);
-        Arc::new(AppState { limits, engine, specs, metrics: Metrics::default(), sessions: RwLock::new(HashMap::new()), closing })
+        let ServerOptions { store, snapshots, session_ttl, api_key } = options;
+        Arc::new(AppState { limits, engine, specs, metrics: Metrics::default(), store, snapshots, session_ttl, api_key, sessions: RwLock::new(HashMap::new()), closing })
     }
 
     pub fn begin_shutdown(&self) {
@@ -73,26 +117,83 @@ impl AppState {
         self.sessions.read().unwrap_or_else(|e| e.into_inner()).get(id).cloned().ok_or_else(|| ApiError::SessionNotFound(id.to_string()))
     }
 
+    fn entry(&self, session: Session, pending: HashSet<String>) -> Arc<SessionEntry> {
+        let applied = session.stats.frames;
+        Arc::new(SessionEntry {
+            id: session.id.clone(),
+            live: Mutex::new(LiveSession { session, pending }),
+            // Event ids continue from the stored frames, so Last-Event-ID survives a restart.
+            events: EventLog::resume(self.limits.event_buffer, applied),
+            snapshot_busy: Arc::new(AtomicBool::new(false)),
+        })
+    }
+
+    /// Creates a session, in the store first. Blocks on the store's commit: call it from
+    /// a blocking context.
     pub fn create_session(&self, config: SessionConfig) -> Result<Arc<SessionEntry>, ApiError> {
-        let mut sessions = self.sessions.write().unwrap_or_else(|e| e.into_inner());
-        if sessions.len() >= self.limits.max_sessions {
+        if self.session_count() >= self.limits.max_sessions {
             return Err(ApiError::SessionLimit(self.limits.max_sessions));
         }
         let id = uuid::Uuid::new_v4().simple().to_string();
-        let entry = Arc::new(SessionEntry {
-            id: id.clone(),
-            live: Mutex::new(LiveSession { session: Session::new(id.clone(), config), pending: HashSet::new() }),
-            events: EventLog::new(self.limits.event_buffer),
-        });
+        let session = Session::new(id.clone(), config);
+        self.store.create(&session.store_meta())?;
+        let mut sessions = self.sessions.write().unwrap_or_else(|e| e.into_inner());
+        // Checked again under the lock: concurrent creates may have filled the table.
+        if sessions.len() >= self.limits.max_sessions {
+            drop(sessions);
+            let _ = self.store.delete(&id);
+            return Err(ApiError::SessionLimit(self.limits.max_sessions));
+        }
+        let entry = self.entry(session, HashSet::new());
         sessions.insert(id, entry.clone());
         Ok(entry)
     }
 
-    /// Removes the session; queued frames of it still run but land nowhere visible.
+    /// Deletes the session from the store, then from memory; queued frames of it still
+    /// run but land nowhere visible (their append finds no session). Blocks on the store.
     pub fn delete_session(&self, id: &str) -> Result<(), ApiError> {
-        let entry = self.sessions.write().unwrap_or_else(|e| e.into_inner()).remove(id).ok_or_else(|| ApiError::SessionNotFound(id.to_string()))?;
-        entry.events.close();
+        self.session(id)?;
+        self.store.delete(id)?;
+        self.forget(id);
         Ok(())
+    }
+
+    /// Drops the in-memory copy only (the store has already let it go, or still holds it).
+    pub fn forget(&self, id: &str) {
+        if let Some(entry) = self.sessions.write().unwrap_or_else(|e| e.into_inner()).remove(id) {
+            entry.events.close();
+        }
+    }
+
+    /// Loads every stored session into memory (at startup, before serving). Blocks.
+    pub fn restore_sessions(&self) -> Result<RestoreReport, StoreError> {
+        let (restored, failed) = self.store.restore_all()?;
+        let mut report = RestoreReport { failed, ..RestoreReport::default() };
+        let mut sessions = self.sessions.write().unwrap_or_else(|e| e.into_inner());
+        for r in restored {
+            let id = r.meta.id.clone();
+            match Session::restored(r) {
+                Ok(session) => {
+                    report.sessions += 1;
+                    report.frames += session.stats.frames;
+                    sessions.insert(id, self.entry(session, HashSet::new()));
+                }
+                Err(e) => report.failed.push((id, e)),
+            }
+        }
+        Ok(report)
+    }
+
+    /// Deletes the sessions idle for longer than the TTL, from the store and memory;
+    /// returns their ids. Blocks.
+    pub fn expire_idle(&self) -> Result<Vec<String>, StoreError> {
+        let Some(ttl) = self.session_ttl else { return Ok(Vec::new()) };
+        let cutoff = now_ms().saturating_sub(ttl.as_millis() as u64);
+        let gone = self.store.expire(cutoff)?;
+        for id in &gone {
+            self.forget(id);
+        }
+        Ok(gone)
     }
 
     /// All sessions, oldest first.

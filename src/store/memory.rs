@@ -56,10 +56,12 @@ impl SessionStore for MemoryStore {
         let entry = sessions.get_mut(id).ok_or_else(|| StoreError::SessionNotFound(id.to_string()))?;
         let frames = mapper.places().len() as u64;
         let stored = entry.log.len() as u64;
-        if stored != frames {
+        if frames > stored {
             return Err(StoreError::OutOfOrder { session: id.to_string(), stored, first_seq: frames });
         }
-        entry.snapshot = Some(Snapshot { frames, mapper: mapper.clone() });
+        if entry.snapshot.as_ref().is_none_or(|s| s.frames < frames) {
+            entry.snapshot = Some(Snapshot { frames, mapper: mapper.clone() });
+        }
         Ok(())
     }
 

@@ -128,8 +128,10 @@ pub trait SessionStore: Send + Sync + 'static {
     /// the session active at `now_ms`. `first_seq` must equal the stored frame count.
     fn append(&self, id: &str, first_seq: u64, frames: &[FrameInput], now_ms: u64) -> Result<(), StoreError>;
 
-    /// Replaces the session's snapshot with `mapper` (covering all its places), which must
-    /// be the state after exactly the stored frames.
+    /// Stores `mapper` as the session's snapshot: it must be the state after the first
+    /// `mapper.places().len()` stored frames (more than are stored is refused). A snapshot
+    /// not newer than the current one is ignored, so snapshots may be written in the
+    /// background and finish in any order.
     fn save_snapshot(&self, id: &str, mapper: &Mapper) -> Result<(), StoreError>;
 
     /// The stored session, or None if there is none with this id.

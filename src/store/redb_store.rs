@@ -6,7 +6,11 @@
 //! Tables:
 //! - `sessions`: id -> [`SessionRow`] (meta, stored frame count, last activity);
 //! - `frames`: (id, place index) -> [`FrameInput`], the append-only log;
-//! - `snapshots`: id -> the latest [`Snapshot`].
+//! - `snapshots`: id -> [`SnapshotHeader`] of the latest snapshot;
+//! - `snapshot_chunks`: (id, chunk) -> its bytes, in [`CHUNK`]-sized pieces. One value per
+//!   snapshot would need one contiguous region of the file per size, and a growing session
+//!   would leave a trail of freed regions too small for the next one (measured: 2 GiB for
+//!   one hour-long session); small chunks reuse the freed space.
 
 use std::path::{Path, PathBuf};
 
@@ -20,6 +24,17 @@ use crate::store::{SessionMeta, SessionStore, SessionSummary, Snapshot, StoreErr
 const SESSIONS: TableDefinition<&str, &[u8]> = TableDefinition::new("sessions");
 const FRAMES: TableDefinition<(&str, u64), &[u8]> = TableDefinition::new("frames");
 const SNAPSHOTS: TableDefinition<&str, &[u8]> = TableDefinition::new("snapshots");
+const SNAPSHOT_CHUNKS: TableDefinition<(&str, u32), &[u8]> = TableDefinition::new("snapshot_chunks");
+
+/// Snapshot chunk size.
+pub const CHUNK: usize = 1 << 20;
+
+#[derive(Clone, Copy, Debug, Serialize, Deserialize)]
+struct SnapshotHeader {
+    frames: u64,
+    chunks: u32,
+    bytes: u64,
+}
 
 pub const FILE_NAME: &str = "sessions.redb";
 
@@ -66,6 +81,7 @@ impl RedbStore {
             txn.open_table(SESSIONS)?;
             txn.open_table(FRAMES)?;
             txn.open_table(SNAPSHOTS)?;
+            txn.open_table(SNAPSHOT_CHUNKS)?;
             Ok(())
         })?;
         Ok(store)
@@ -125,14 +141,28 @@ impl SessionStore for RedbStore {
 
     fn save_snapshot(&self, id: &str, mapper: &Mapper) -> Result<(), StoreError> {
         let frames = mapper.places().len() as u64;
+        // Encoded before the transaction: the single writer is not held while it runs.
         let bytes = encode("snapshot", &SnapshotRef { frames, mapper })?;
+        let header = SnapshotHeader { frames, chunks: bytes.chunks(CHUNK).len() as u32, bytes: bytes.len() as u64 };
         self.write(|txn| {
             let sessions = txn.open_table(SESSIONS)?;
             let row = Self::row(&sessions, id)?.ok_or_else(|| StoreError::SessionNotFound(id.to_string()))?;
-            if row.frames != frames {
+            if frames > row.frames {
                 return Err(StoreError::OutOfOrder { session: id.to_string(), stored: row.frames, first_seq: frames });
             }
-            txn.open_table(SNAPSHOTS)?.insert(id, bytes.as_slice())?;
+            let mut headers = txn.open_table(SNAPSHOTS)?;
+            let current = headers.get(id)?.map(|v| decode::<SnapshotHeader>("snapshot header", v.value())).transpose();
+            // An older snapshot finishing late must not replace a newer one. (An unreadable
+            // header is replaced: it is of no use.)
+            if matches!(current, Ok(Some(h)) if h.frames >= frames) {
+                return Ok(());
+            }
+            let mut chunks = txn.open_table(SNAPSHOT_CHUNKS)?;
+            chunks.retain_in((id, 0)..=(id, u32::MAX), |_, _| false)?;
+            for (i, chunk) in (0u32..).zip(bytes.chunks(CHUNK)) {
+                chunks.insert((id, i), chunk)?;
+            }
+            headers.insert(id, encode("snapshot header", &header)?.as_slice())?;
             Ok(())
         })
     }
@@ -140,20 +170,18 @@ impl SessionStore for RedbStore {
     fn load(&self, id: &str) -> Result<Option<StoredSession>, StoreError> {
         let txn = self.db.begin_read()?;
         let Some(row) = Self::row(&txn.open_table(SESSIONS)?, id)? else { return Ok(None) };
-        let snapshot = match txn.open_table(SNAPSHOTS)?.get(id)? {
-            None => None,
-            // A snapshot is only a shortcut: one this build cannot read means a longer replay.
-            Some(v) => match decode::<Snapshot>("snapshot", v.value()) {
-                Ok(s) if s.frames <= row.frames => Some(s),
-                Ok(s) => {
-                    tracing::warn!(session = id, snapshot_frames = s.frames, frames = row.frames, "snapshot is ahead of the log; replaying the whole log");
-                    None
-                }
-                Err(e) => {
-                    tracing::warn!(session = id, error = %e, "unreadable snapshot; replaying the whole log");
-                    None
-                }
-            },
+        // A snapshot is only a shortcut: one this build cannot read means a longer replay.
+        let snapshot = match read_snapshot(&txn, id) {
+            Ok(Some(s)) if s.frames <= row.frames => Some(s),
+            Ok(Some(s)) => {
+                tracing::warn!(session = id, snapshot_frames = s.frames, frames = row.frames, "snapshot is ahead of the log; replaying the whole log");
+                None
+            }
+            Ok(None) => None,
+            Err(e) => {
+                tracing::warn!(session = id, error = %e, "unreadable snapshot; replaying the whole log");
+                None
+            }
         };
         let start = snapshot.as_ref().map_or(0, |s| s.frames);
         let log = txn.open_table(FRAMES)?;
@@ -208,9 +236,24 @@ impl SessionStore for RedbStore {
     }
 }
 
+fn read_snapshot(txn: &redb::ReadTransaction, id: &str) -> Result<Option<Snapshot>, StoreError> {
+    let Some(header) = txn.open_table(SNAPSHOTS)?.get(id)?.map(|v| decode::<SnapshotHeader>("snapshot header", v.value())).transpose()? else {
+        return Ok(None);
+    };
+    let mut bytes = Vec::with_capacity(header.bytes as usize);
+    for entry in txn.open_table(SNAPSHOT_CHUNKS)?.range((id, 0)..(id, header.chunks))? {
+        bytes.extend_from_slice(entry?.1.value());
+    }
+    if bytes.len() as u64 != header.bytes {
+        return Err(StoreError::Corrupt { what: "snapshot", detail: format!("{} of {} bytes present", bytes.len(), header.bytes) });
+    }
+    decode("snapshot", &bytes).map(Some)
+}
+
 fn delete_in(txn: &redb::WriteTransaction, id: &str) -> Result<bool, StoreError> {
     let existed = txn.open_table(SESSIONS)?.remove(id)?.is_some();
     txn.open_table(SNAPSHOTS)?.remove(id)?;
+    txn.open_table(SNAPSHOT_CHUNKS)?.retain_in((id, 0)..=(id, u32::MAX), |_, _| false)?;
     txn.open_table(FRAMES)?.retain_in((id, 0)..=(id, u64::MAX), |_, _| false)?;
     Ok(existed)
 }

@@ -29,7 +29,11 @@ impl AppGraphs {
 }
 
 fn service_error(e: ApiError) -> ViewerError {
-    ViewerError::Service { status: e.status(), error_type: e.error_type().to_string(), message: e.to_string() }
+    ViewerError::Service {
+        status: e.status(),
+        error_type: e.error_type().to_string(),
+        message: e.to_string(),
+    }
 }
 
 impl SessionGraphs for AppGraphs {
@@ -43,23 +47,42 @@ impl SessionGraphs for AppGraphs {
         self.thumbnails.get(session, frame_id)
     }
 
-    async fn embed_query(&self, session: &str, query: QueryImage) -> Result<QueryVectors, ViewerError> {
+    async fn embed_query(
+        &self,
+        session: &str,
+        query: QueryImage,
+    ) -> Result<QueryVectors, ViewerError> {
         let entry = self.app.session(session).map_err(service_error)?;
         let box_source = entry.lock().session.config.box_source;
-        let raw = RawFrame { frame_id: QUERY_FRAME_ID.to_string(), image: query.image, detections: query.detections };
-        let mut checked = check_frames(&self.app.limits, box_source, vec![raw]).await.map_err(service_error)?;
-        let prepared = checked.pop().map(|c| c.prepared).ok_or_else(|| service_error(ApiError::Internal("query frame vanished".into())))?;
+        let raw = RawFrame {
+            frame_id: QUERY_FRAME_ID.to_string(),
+            image: query.image,
+            detections: query.detections,
+        };
+        let mut checked = check_frames(&self.app.limits, box_source, vec![raw])
+            .await
+            .map_err(service_error)?;
+        let prepared = checked
+            .pop()
+            .map(|c| c.prepared)
+            .ok_or_else(|| service_error(ApiError::Internal("query frame vanished".into())))?;
         let rx = self
             .app
             .engine
             .submit(vec![prepared], None, |result| result.map(|out| out.vectors))
             .map_err(|e| service_error(e.into()))?;
-        let vectors = rx.await.map_err(|_| service_error(ApiError::NotReady("the engine stopped".into())))?.map_err(|e| service_error(e.into()))?;
+        let vectors = rx
+            .await
+            .map_err(|_| service_error(ApiError::NotReady("the engine stopped".into())))?
+            .map_err(|e| service_error(e.into()))?;
         let v = vectors.into_iter().next().ok_or(ViewerError::Service {
             status: StatusCode::INTERNAL_SERVER_ERROR,
             error_type: "internal".into(),
             message: "the model returned no vectors for the query".into(),
         })?;
-        Ok(QueryVectors { place: v.place, objects: v.objects })
+        Ok(QueryVectors {
+            place: v.place,
+            objects: v.objects,
+        })
     }
 }

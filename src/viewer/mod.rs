@@ -22,7 +22,11 @@ pub const APP_JS: &str = include_str!("../../assets/viewer/app.js");
 pub const THUMBNAIL_MAX_SIDE: u32 = 160;
 
 fn html_escape(s: &str) -> String {
-    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;").replace('\'', "&#39;")
+    s.replace('&', "&amp;")
+        .replace('<', "&lt;")
+        .replace('>', "&gt;")
+        .replace('"', "&quot;")
+        .replace('\'', "&#39;")
 }
 
 /// The viewer page for one session; the script reads the id from `<body data-session>`.
@@ -61,7 +65,13 @@ mod tests {
     #[test]
     fn graph_json_adds_image_sizes_to_places() {
         let mut m = Mapper::new(MapperConfig::default());
-        m.update(FrameInput { frame_id: "1".into(), place: vec![1.0], detections: vec![], image_size: (256, 192) }).unwrap();
+        m.update(FrameInput {
+            frame_id: "1".into(),
+            place: vec![1.0],
+            detections: vec![],
+            image_size: (256, 192),
+        })
+        .unwrap();
         let g = viewer_graph_json(&m);
         assert_eq!(g["nodes"][0]["image_size"], json!([256, 192]));
         assert_eq!(g["links"], node_link_json(&m)["links"]);

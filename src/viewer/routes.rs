@@ -16,7 +16,7 @@ use axum::{Json, Router};
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
-use crate::graph::localize::{localize, LocalizeError, Localization};
+use crate::graph::localize::{localize, Localization, LocalizeError};
 use crate::graph::mapper::Mapper;
 use crate::graph::subgraph::{subgraph, SubgraphError, SubgraphSeed};
 use crate::pipeline::Detection;
@@ -51,7 +51,11 @@ pub trait SessionGraphs: Send + Sync + 'static {
     fn thumbnail(&self, session: &str, frame_id: &str) -> Option<Arc<[u8]>>;
 
     /// Runs the session's model on a query image without adding it to the graph.
-    fn embed_query(&self, session: &str, query: QueryImage) -> impl Future<Output = Result<QueryVectors, ViewerError>> + Send;
+    fn embed_query(
+        &self,
+        session: &str,
+        query: QueryImage,
+    ) -> impl Future<Output = Result<QueryVectors, ViewerError>> + Send;
 }
 
 #[derive(Debug, Error)]
@@ -69,7 +73,11 @@ pub enum ViewerError {
     /// An error of the service itself (e.g. from the model), passed through as it would
     /// answer it.
     #[error("{message}")]
-    Service { status: StatusCode, error_type: String, message: String },
+    Service {
+        status: StatusCode,
+        error_type: String,
+        message: String,
+    },
 }
 
 /// The service's error body shape: `{"error": ..., "error_type": ...}`.
@@ -82,8 +90,12 @@ pub struct ViewerErrorBody {
 impl ViewerError {
     pub fn status(&self) -> StatusCode {
         match self {
-            ViewerError::SessionNotFound(_) | ViewerError::ThumbnailNotFound { .. } | ViewerError::Subgraph(_) => StatusCode::NOT_FOUND,
-            ViewerError::Localize(LocalizeError::Assignment(_)) => StatusCode::INTERNAL_SERVER_ERROR,
+            ViewerError::SessionNotFound(_)
+            | ViewerError::ThumbnailNotFound { .. }
+            | ViewerError::Subgraph(_) => StatusCode::NOT_FOUND,
+            ViewerError::Localize(LocalizeError::Assignment(_)) => {
+                StatusCode::INTERNAL_SERVER_ERROR
+            }
             ViewerError::Localize(_) => StatusCode::UNPROCESSABLE_ENTITY,
             ViewerError::InvalidRequest(_) => StatusCode::BAD_REQUEST,
             ViewerError::Service { status, .. } => *status,
@@ -105,37 +117,74 @@ impl ViewerError {
 
 impl IntoResponse for ViewerError {
     fn into_response(self) -> Response {
-        let body = ViewerErrorBody { error: self.to_string(), error_type: self.error_type().to_string() };
+        let body = ViewerErrorBody {
+            error: self.to_string(),
+            error_type: self.error_type().to_string(),
+        };
         (self.status(), Json(body)).into_response()
     }
 }
 
-fn mapper_of<G: SessionGraphs, R>(graphs: &G, session: &str, f: impl FnOnce(&Mapper) -> R) -> Result<R, ViewerError> {
-    graphs.with_mapper(session, f).ok_or_else(|| ViewerError::SessionNotFound(session.to_string()))
+fn mapper_of<G: SessionGraphs, R>(
+    graphs: &G,
+    session: &str,
+    f: impl FnOnce(&Mapper) -> R,
+) -> Result<R, ViewerError> {
+    graphs
+        .with_mapper(session, f)
+        .ok_or_else(|| ViewerError::SessionNotFound(session.to_string()))
 }
 
 /// `GET /v1/sessions/{id}/view`: the viewer page.
-pub async fn view_page<G: SessionGraphs>(State(graphs): State<Arc<G>>, Path(id): Path<String>) -> Result<Html<String>, ViewerError> {
+pub async fn view_page<G: SessionGraphs>(
+    State(graphs): State<Arc<G>>,
+    Path(id): Path<String>,
+) -> Result<Html<String>, ViewerError> {
     mapper_of(&*graphs, &id, |_| ())?;
     Ok(Html(viewer_html(&id)))
 }
 
 /// `GET /v1/viewer/app.js`: the viewer script.
 pub async fn app_js() -> Response {
-    ([(CONTENT_TYPE, "text/javascript; charset=utf-8"), (CACHE_CONTROL, "no-cache")], APP_JS).into_response()
+    (
+        [
+            (CONTENT_TYPE, "text/javascript; charset=utf-8"),
+            (CACHE_CONTROL, "no-cache"),
+        ],
+        APP_JS,
+    )
+        .into_response()
 }
 
 /// `GET /v1/sessions/{id}/view/graph.json`: node-link JSON plus place image sizes.
-pub async fn view_graph<G: SessionGraphs>(State(graphs): State<Arc<G>>, Path(id): Path<String>) -> Result<Json<serde_json::Value>, ViewerError> {
+pub async fn view_graph<G: SessionGraphs>(
+    State(graphs): State<Arc<G>>,
+    Path(id): Path<String>,
+) -> Result<Json<serde_json::Value>, ViewerError> {
     Ok(Json(mapper_of(&*graphs, &id, viewer_graph_json)?))
 }
 
 /// `GET /v1/sessions/{id}/frames/{frame_id}/thumbnail`: the frame's JPEG preview.
-pub async fn thumbnail<G: SessionGraphs>(State(graphs): State<Arc<G>>, Path((id, frame_id)): Path<(String, String)>) -> Result<Response, ViewerError> {
+pub async fn thumbnail<G: SessionGraphs>(
+    State(graphs): State<Arc<G>>,
+    Path((id, frame_id)): Path<(String, String)>,
+) -> Result<Response, ViewerError> {
     mapper_of(&*graphs, &id, |_| ())?;
-    let jpeg = graphs.thumbnail(&id, &frame_id).ok_or(ViewerError::ThumbnailNotFound { session: id, frame_id })?;
+    let jpeg = graphs
+        .thumbnail(&id, &frame_id)
+        .ok_or(ViewerError::ThumbnailNotFound {
+            session: id,
+            frame_id,
+        })?;
     // A frame's image never changes once accepted.
-    Ok(([(CONTENT_TYPE, "image/jpeg"), (CACHE_CONTROL, "private, max-age=86400, immutable")], axum::body::Bytes::from_owner(jpeg)).into_response())
+    Ok((
+        [
+            (CONTENT_TYPE, "image/jpeg"),
+            (CACHE_CONTROL, "private, max-age=86400, immutable"),
+        ],
+        axum::body::Bytes::from_owner(jpeg),
+    )
+        .into_response())
 }
 
 #[derive(Debug, Clone, Copy, Default, Deserialize, PartialEq, Eq)]
@@ -164,9 +213,13 @@ pub struct SubgraphQuery {
 fn seed_of(q: &SubgraphQuery, mapper: &Mapper) -> Result<SubgraphSeed, ViewerError> {
     match (&q.node, &q.frame, q.object) {
         (Some(node), None, None) => Ok(SubgraphSeed::parse(node, mapper)?),
-        (None, Some(frame_id), None) => Ok(SubgraphSeed::Place { frame_id: frame_id.clone() }),
+        (None, Some(frame_id), None) => Ok(SubgraphSeed::Place {
+            frame_id: frame_id.clone(),
+        }),
         (None, None, Some(object_id)) => Ok(SubgraphSeed::Object { object_id }),
-        _ => Err(ViewerError::InvalidRequest("give exactly one of node, frame or object".into())),
+        _ => Err(ViewerError::InvalidRequest(
+            "give exactly one of node, frame or object".into(),
+        )),
     }
 }
 
@@ -179,10 +232,16 @@ pub async fn subgraph_route<G: SessionGraphs>(
 ) -> Result<Response, ViewerError> {
     let Query(q) = query.map_err(|e| ViewerError::InvalidRequest(e.body_text()))?;
     let hops = q.hops.unwrap_or(1);
-    let sub = mapper_of(&*graphs, &id, |m| seed_of(&q, m).and_then(|seed| Ok(subgraph(m, &seed, hops)?)))??;
+    let sub = mapper_of(&*graphs, &id, |m| {
+        seed_of(&q, m).and_then(|seed| Ok(subgraph(m, &seed, hops)?))
+    })??;
     Ok(match q.format.unwrap_or_default() {
         SubgraphFormat::Json => Json(sub).into_response(),
-        SubgraphFormat::Pairs => ([(CONTENT_TYPE, "text/plain; charset=utf-8")], sub.pairs_txt(&HashMap::new())).into_response(),
+        SubgraphFormat::Pairs => (
+            [(CONTENT_TYPE, "text/plain; charset=utf-8")],
+            sub.pairs_txt(&HashMap::new()),
+        )
+            .into_response(),
     })
 }
 
@@ -210,18 +269,34 @@ pub async fn localize_route<G: SessionGraphs>(
     let Json(req) = body.map_err(|e| ViewerError::InvalidRequest(e.body_text()))?;
     let k = req.k.unwrap_or(DEFAULT_LOCALIZE_K);
     if k == 0 || k > MAX_LOCALIZE_K {
-        return Err(ViewerError::InvalidRequest(format!("k must be between 1 and {MAX_LOCALIZE_K}, got {k}")));
+        return Err(ViewerError::InvalidRequest(format!(
+            "k must be between 1 and {MAX_LOCALIZE_K}, got {k}"
+        )));
     }
     let image = base64::engine::general_purpose::STANDARD
         .decode(req.image_base64.trim())
-        .map_err(|e| ViewerError::InvalidRequest(format!("image_base64 is not valid base64: {e}")))?;
-    let vectors = graphs.embed_query(&id, QueryImage { image, detections: req.detections }).await?;
-    let found = mapper_of(&*graphs, &id, |m| localize(m, &vectors.place, &vectors.objects, k))??;
+        .map_err(|e| {
+            ViewerError::InvalidRequest(format!("image_base64 is not valid base64: {e}"))
+        })?;
+    let vectors = graphs
+        .embed_query(
+            &id,
+            QueryImage {
+                image,
+                detections: req.detections,
+            },
+        )
+        .await?;
+    let found = mapper_of(&*graphs, &id, |m| {
+        localize(m, &vectors.place, &vectors.objects, k)
+    })??;
     Ok(Json(found))
 }
 
-/// All the routes above, for `.merge()` into the service's router.
-pub fn viewer_router<G: SessionGraphs>(graphs: Arc<G>) -> Router {
+/// All the routes above, for `.merge()` into the service's router. Generic over the outer
+/// router's state `S`, so it can be merged before the service's own `.with_state(..)` (and
+/// so sit under its route layers) or after it (`S = ()`).
+pub fn viewer_router<G: SessionGraphs, S: Clone + Send + Sync + 'static>(graphs: Arc<G>) -> Router<S> {
     Router::new()
         .route(APP_JS_PATH, get(app_js))
         .route("/v1/sessions/{id}/view", get(view_page::<G>))

@@ -41,17 +41,24 @@ pub fn make_thumbnail(frame: &RgbFrame, max_side: u32) -> Result<Vec<u8>, Thumbn
         ((f64::from(w) * scale).round() as u32).max(1),
         ((f64::from(h) * scale).round() as u32).max(1),
     );
-    let small = if (tw, th) == (w, h) { image } else { image::imageops::resize(&image, tw, th, FilterType::Triangle) };
+    let small = if (tw, th) == (w, h) {
+        image
+    } else {
+        image::imageops::resize(&image, tw, th, FilterType::Triangle)
+    };
     let mut out = Vec::new();
     JpegEncoder::new_with_quality(&mut Cursor::new(&mut out), JPEG_QUALITY).encode_image(&small)?;
     Ok(out)
 }
 
+/// JPEG bytes by frame id, for one session.
+type FrameThumbnails = HashMap<String, Arc<[u8]>>;
+
 /// Thumbnails by session and frame id. Shared between the ingest path (writes once per
 /// accepted frame) and the viewer routes (reads); the bytes are shared, not copied, on read.
 #[derive(Default)]
 pub struct ThumbnailStore {
-    sessions: RwLock<HashMap<String, HashMap<String, Arc<[u8]>>>>,
+    sessions: RwLock<HashMap<String, FrameThumbnails>>,
 }
 
 impl ThumbnailStore {
@@ -61,7 +68,10 @@ impl ThumbnailStore {
 
     pub fn insert(&self, session: &str, frame_id: &str, jpeg: Vec<u8>) {
         let mut sessions = self.sessions.write().unwrap_or_else(|e| e.into_inner());
-        sessions.entry(session.to_string()).or_default().insert(frame_id.to_string(), jpeg.into());
+        sessions
+            .entry(session.to_string())
+            .or_default()
+            .insert(frame_id.to_string(), jpeg.into());
     }
 
     pub fn get(&self, session: &str, frame_id: &str) -> Option<Arc<[u8]>> {
@@ -71,7 +81,10 @@ impl ThumbnailStore {
 
     /// Forgets a deleted session's thumbnails.
     pub fn remove_session(&self, session: &str) {
-        self.sessions.write().unwrap_or_else(|e| e.into_inner()).remove(session);
+        self.sessions
+            .write()
+            .unwrap_or_else(|e| e.into_inner())
+            .remove(session);
     }
 }
 
@@ -80,13 +93,17 @@ mod tests {
     use super::*;
 
     fn gradient(width: usize, height: usize) -> RgbFrame {
-        let data = (0..width * height).flat_map(|i| [(i % 256) as u8, (i / width % 256) as u8, 128]).collect();
+        let data = (0..width * height)
+            .flat_map(|i| [(i % 256) as u8, (i / width % 256) as u8, 128])
+            .collect();
         RgbFrame::new(width, height, data)
     }
 
     #[test]
     fn keeps_the_aspect_ratio_and_never_enlarges() {
-        let decode = |bytes: &[u8]| image::load_from_memory_with_format(bytes, image::ImageFormat::Jpeg).unwrap();
+        let decode = |bytes: &[u8]| {
+            image::load_from_memory_with_format(bytes, image::ImageFormat::Jpeg).unwrap()
+        };
         let t = decode(&make_thumbnail(&gradient(256, 192), 160).unwrap());
         assert_eq!((t.width(), t.height()), (160, 120));
         let t = decode(&make_thumbnail(&gradient(30, 90), 45).unwrap());
@@ -97,7 +114,10 @@ mod tests {
 
     #[test]
     fn zero_size_is_an_error() {
-        assert!(matches!(make_thumbnail(&gradient(4, 4), 0), Err(ThumbnailError::ZeroSize)));
+        assert!(matches!(
+            make_thumbnail(&gradient(4, 4), 0),
+            Err(ThumbnailError::ZeroSize)
+        ));
     }
 
     #[test]

@@ -19,7 +19,9 @@ pub struct Normal {
 
 impl Normal {
     pub fn new(seed: u64) -> Normal {
-        Normal { state: seed ^ 0x9E37_79B9_7F4A_7C15 }
+        Normal {
+            state: seed ^ 0x9E37_79B9_7F4A_7C15,
+        }
     }
 
     fn next_u64(&mut self) -> u64 {
@@ -42,7 +44,8 @@ impl Normal {
 }
 
 fn is_unit_scale(name: &str) -> bool {
-    let layer_norm = name.ends_with(".weight") && (name.contains("norm") || name.starts_with("layernorm"));
+    let layer_norm =
+        name.ends_with(".weight") && (name.contains("norm") || name.starts_with("layernorm"));
     layer_norm || name.ends_with("lambda1")
 }
 
@@ -51,8 +54,15 @@ fn random_tensors(expected: &[(String, Vec<usize>)], rng: &mut Normal) -> HashMa
         .iter()
         .map(|(name, shape)| {
             let n: usize = shape.iter().product();
-            let data: Vec<f32> = if is_unit_scale(name) { vec![1.0; n] } else { (0..n).map(|_| rng.sample(0.02)).collect() };
-            (name.clone(), Tensor::from_vec(data, shape.as_slice(), &Device::Cpu).expect("tensor shape"))
+            let data: Vec<f32> = if is_unit_scale(name) {
+                vec![1.0; n]
+            } else {
+                (0..n).map(|_| rng.sample(0.02)).collect()
+            };
+            (
+                name.clone(),
+                Tensor::from_vec(data, shape.as_slice(), &Device::Cpu).expect("tensor shape"),
+            )
         })
         .collect()
 }
@@ -75,7 +85,14 @@ pub fn tiny_dinov2_config() -> Dinov2Config {
 }
 
 pub fn tiny_aomsg_config(feature_dim: usize) -> AomsgConfig {
-    AomsgConfig { hidden_dim: 32, num_heads: 4, num_layers: 2, output_dim: 24, feature_dim, num_positions: 1 + 16 * 16 }
+    AomsgConfig {
+        hidden_dim: 32,
+        num_heads: 4,
+        num_layers: 2,
+        output_dim: 24,
+        feature_dim,
+        num_positions: 1 + 16 * 16,
+    }
 }
 
 /// Paths of written tiny weights.
@@ -95,15 +112,34 @@ pub fn write_tiny_weights(dir: &Path, seed: u64) -> TinyWeights {
     std::fs::create_dir_all(&dinov2_dir).expect("create dinov2 dir");
     let mut config = serde_json::to_value(&dcfg).expect("config json");
     config["model_type"] = "dinov2".into();
-    std::fs::write(dinov2_dir.join("config.json"), serde_json::to_string_pretty(&config).expect("json")).expect("write config");
-    save_safetensors(&dinov2_dir.join("model.safetensors"), &random_tensors(&dinov2::expected_tensors(&dcfg), &mut rng)).expect("write dinov2");
+    std::fs::write(
+        dinov2_dir.join("config.json"),
+        serde_json::to_string_pretty(&config).expect("json"),
+    )
+    .expect("write config");
+    save_safetensors(
+        &dinov2_dir.join("model.safetensors"),
+        &random_tensors(&dinov2::expected_tensors(&dcfg), &mut rng),
+    )
+    .expect("write dinov2");
 
     let acfg = tiny_aomsg_config(dcfg.hidden_size);
     let aomsg_dir = dir.join("aomsg-tiny");
     std::fs::create_dir_all(&aomsg_dir).expect("create aomsg dir");
     // The head count is not stored in the tensors; loading reads it from here.
-    std::fs::write(aomsg_dir.join("config.json"), format!("{{\"num_heads\": {}}}", acfg.num_heads)).expect("write aomsg config");
+    std::fs::write(
+        aomsg_dir.join("config.json"),
+        format!("{{\"num_heads\": {}}}", acfg.num_heads),
+    )
+    .expect("write aomsg config");
     let aomsg_file = aomsg_dir.join("aomsg.safetensors");
-    save_safetensors(&aomsg_file, &random_tensors(&aomsg::expected_tensors(&acfg), &mut rng)).expect("write aomsg");
-    TinyWeights { dinov2_dir, aomsg_file }
+    save_safetensors(
+        &aomsg_file,
+        &random_tensors(&aomsg::expected_tensors(&acfg), &mut rng),
+    )
+    .expect("write aomsg");
+    TinyWeights {
+        dinov2_dir,
+        aomsg_file,
+    }
 }

@@ -9,7 +9,7 @@ use std::sync::{Arc, OnceLock};
 use base64::Engine as _;
 use msg_server::engine::{Engine, EngineConfig, Loader};
 use msg_server::model::embedder::Mode;
-use msg_server::server::{self, AppState, Limits, ModelPaths, ModelSpecs, SharedState};
+use msg_server::server::{self, AppState, Limits, ModelPaths, ModelSpecs, ServerOptions, SharedState};
 use serde_json::{json, Value};
 use tokio::sync::oneshot;
 
@@ -34,6 +34,8 @@ pub struct Options {
     pub aomsg_file: PathBuf,
     /// Replaces the weight loader (e.g. to hold the server in "loading").
     pub loader: Option<Loader>,
+    /// Store, snapshots, TTL, API key (default: in memory, open).
+    pub server: ServerOptions,
 }
 
 impl Options {
@@ -46,6 +48,7 @@ impl Options {
             dinov2_dir: w.dinov2_dir.clone(),
             aomsg_file: w.aomsg_file.clone(),
             loader: None,
+            server: ServerOptions::default(),
         }
     }
 
@@ -75,7 +78,10 @@ impl TestServer {
         };
         let engine = Arc::new(Engine::start(loader, opts.engine).expect("engine thread"));
         let specs = ModelSpecs { dinov2: opts.dinov2_dir.display().to_string(), aomsg: Some(opts.aomsg_file.display().to_string()), device: "cpu".into() };
-        let state = AppState::new(opts.limits, engine.clone(), specs);
+        let state = AppState::with_options(opts.limits, engine.clone(), specs, opts.server);
+        let restore = state.clone();
+        let report = tokio::task::spawn_blocking(move || restore.restore_sessions()).await.expect("restore task").expect("restore sessions");
+        assert!(report.failed.is_empty(), "sessions failed to restore: {:?}", report.failed);
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind");
         let base = format!("http://{}", listener.local_addr().expect("addr"));
         let (stop, stopped) = oneshot::channel::<()>();

@@ -101,6 +101,7 @@ pub async fn post_frames(State(state): State<SharedState>, Path(id): Path<String
     if state.engine.model_info().is_none() {
         return Err(ApiError::from(crate::engine::SubmitError::NotReady));
     }
+    ingest::shed_when_full(&state, 1)?;
     let limit = state.limits.max_body_bytes;
     let content_type = req.headers().get(CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
     let raw = if is_json(&content_type) {
@@ -113,6 +114,7 @@ pub async fn post_frames(State(state): State<SharedState>, Path(id): Path<String
     } else {
         return Err(ApiError::UnsupportedMediaType(content_type));
     };
+    ingest::shed_when_full(&state, raw.len())?;
     let box_source = entry.lock().session.config.box_source;
     let checked = ingest::check_frames(&state.limits, box_source, raw).await?;
     let n = checked.len();

@@ -16,6 +16,7 @@ use axum::{middleware, Router};
 use tower_http::trace::{DefaultOnFailure, TraceLayer};
 use tracing::Level;
 
+use crate::server::auth;
 use crate::server::error::ApiError;
 use crate::server::metrics;
 use crate::server::state::SharedState;
@@ -58,6 +59,8 @@ pub fn router(state: SharedState) -> Router {
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(state.limits.max_body_bytes))
+        // Outside the routes and the fallback: without the key, an unknown path is 401 too.
+        .layer(middleware::from_fn_with_state(state.clone(), auth::require_key))
         // Failures are logged once, with their reason, by ApiError; a 503 from /ready while
         // loading is expected and not worth an error line per probe.
         .layer(TraceLayer::new_for_http().on_failure(DefaultOnFailure::new().level(Level::DEBUG)))

@@ -67,6 +67,12 @@ pub fn session_info(entry: &SessionEntry) -> SessionInfo {
     }
 }
 
+/// Runs a store-touching state call (it commits to disk) off the async workers.
+async fn blocking<T: Send + 'static>(state: &SharedState, f: impl FnOnce(&SharedState) -> Result<T, ApiError> + Send + 'static) -> Result<T, ApiError> {
+    let state = state.clone();
+    tokio::task::spawn_blocking(move || f(&state)).await.map_err(|e| ApiError::Internal(format!("session store task failed: {e}")))?
+}
+
 /// Create a session. The body is optional; an empty body takes every default.
 #[utoipa::path(post, path = "/v1/sessions", tag = "sessions",
     request_body(content = CreateSession, description = "Optional settings", content_type = "application/json"),
@@ -75,12 +81,13 @@ pub fn session_info(entry: &SessionEntry) -> SessionInfo {
         (status = 400, description = "Malformed JSON", body = ErrorBody),
         (status = 422, description = "Mode other than the server's, or a bad threshold", body = ErrorBody),
         (status = 429, description = "Session limit reached", body = ErrorBody),
+        (status = 503, description = "The session store is unavailable", body = ErrorBody),
     ))]
 pub async fn create_session(State(state): State<SharedState>, body: Result<Bytes, axum::extract::rejection::BytesRejection>) -> Result<(StatusCode, Json<SessionCreated>), ApiError> {
     let bytes = body_bytes(body, state.limits.max_body_bytes)?;
     let req: CreateSession = if bytes.iter().all(u8::is_ascii_whitespace) { CreateSession::default() } else { serde_json::from_slice(&bytes).map_err(ApiError::from_json)? };
     let config = session_config(&state, req)?;
-    let entry = state.create_session(config)?;
+    let entry = blocking(&state, move |state| state.create_session(config)).await?;
     tracing::info!(session = %entry.id, ?config, "session created");
     Ok((StatusCode::CREATED, Json(SessionCreated { id: entry.id.clone() })))
 }
@@ -100,12 +107,13 @@ pub async fn get_session(State(state): State<SharedState>, Path(id): Path<String
     Ok(Json(session_info(&entry)))
 }
 
-/// Delete a session and its graph. Open event streams of it end.
+/// Delete a session and its graph, from memory and the store. Open event streams of it end.
 #[utoipa::path(delete, path = "/v1/sessions/{id}", tag = "sessions",
     params(("id" = String, Path, description = "Session id")),
-    responses((status = 204, description = "Deleted"), (status = 404, body = ErrorBody)))]
+    responses((status = 204, description = "Deleted, from the store too"), (status = 404, body = ErrorBody), (status = 503, description = "The session store is unavailable", body = ErrorBody)))]
 pub async fn delete_session(State(state): State<SharedState>, Path(id): Path<String>) -> Result<StatusCode, ApiError> {
-    state.delete_session(&id)?;
+    let target = id.clone();
+    blocking(&state, move |state| state.delete_session(&target)).await?;
     tracing::info!(session = %id, "session deleted");
     Ok(StatusCode::NO_CONTENT)
 }

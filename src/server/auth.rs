@@ -1,0 +1,88 @@
+//! Optional API-key check (`--api-key` / `MSG_API_KEY`): every route but `/health` needs
+//! `Authorization: Bearer <key>` or `x-api-key: <key>`. `/health` stays open so liveness
+//! probes need no secret.
+
+use axum::extract::{Request, State};
+use axum::http::HeaderMap;
+use axum::middleware::Next;
+use axum::response::{IntoResponse, Response};
+use sha2::{Digest, Sha256};
+
+use crate::server::error::ApiError;
+use crate::server::state::SharedState;
+
+/// The configured key, kept as its SHA-256: comparing fixed-length digests in constant
+/// time reveals neither the key's bytes nor its length through timing.
+#[derive(Clone)]
+pub struct ApiKey {
+    digest: [u8; 32],
+}
+
+impl std::fmt::Debug for ApiKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ApiKey(..)")
+    }
+}
+
+impl ApiKey {
+    pub fn new(key: &str) -> ApiKey {
+        ApiKey { digest: Sha256::digest(key.as_bytes()).into() }
+    }
+
+    pub fn matches(&self, presented: &str) -> bool {
+        let other: [u8; 32] = Sha256::digest(presented.as_bytes()).into();
+        // No early exit: every byte is compared whatever the first difference.
+        self.digest.iter().zip(other.iter()).fold(0u8, |acc, (a, b)| acc | (a ^ b)) == 0
+    }
+}
+
+/// The key a request presents: a Bearer token (scheme case-insensitive) or `x-api-key`.
+pub fn presented_key(headers: &HeaderMap) -> Option<&str> {
+    let bearer = headers.get(axum::http::header::AUTHORIZATION).and_then(|v| v.to_str().ok()).and_then(|v| {
+        let (scheme, token) = v.trim().split_once(' ')?;
+        scheme.eq_ignore_ascii_case("bearer").then(|| token.trim())
+    });
+    bearer.or_else(|| headers.get("x-api-key").and_then(|v| v.to_str().ok()).map(str::trim))
+}
+
+/// Middleware: 401 with the JSON error body unless the key matches.
+pub async fn require_key(State(state): State<SharedState>, req: Request, next: Next) -> Response {
+    let Some(key) = &state.api_key else { return next.run(req).await };
+    if req.uri().path() == "/health" || presented_key(req.headers()).is_some_and(|k| key.matches(k)) {
+        return next.run(req).await;
+    }
+    ApiError::Unauthorized.into_response()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use axum::http::HeaderValue;
+
+    fn headers(pairs: &[(&'static str, &str)]) -> HeaderMap {
+        let mut h = HeaderMap::new();
+        for (k, v) in pairs {
+            h.insert(*k, HeaderValue::from_str(v).unwrap());
+        }
+        h
+    }
+
+    #[test]
+    fn bearer_or_x_api_key() {
+        assert_eq!(presented_key(&headers(&[("authorization", "Bearer s3cret")])), Some("s3cret"));
+        assert_eq!(presented_key(&headers(&[("authorization", "bearer  s3cret ")])), Some("s3cret"));
+        assert_eq!(presented_key(&headers(&[("x-api-key", "k")])), Some("k"));
+        assert_eq!(presented_key(&headers(&[("authorization", "Basic dXNlcjpw")])), None);
+        assert_eq!(presented_key(&headers(&[])), None);
+    }
+
+    #[test]
+    fn only_the_exact_key_matches() {
+        let key = ApiKey::new("s3cret");
+        assert!(key.matches("s3cret"));
+        for wrong in ["", "s3cre", "s3cret!", "S3CRET", "s3crex"] {
+            assert!(!key.matches(wrong), "{wrong}");
+        }
+        assert_eq!(format!("{key:?}"), "ApiKey(..)");
+    }
+}

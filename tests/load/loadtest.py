@@ -1,0 +1,175 @@
+#!/usr/bin/env python3
+"""Bounded load test on loopback: many concurrent sessions stream real frames into
+`msg-server serve` until N seconds or M frames, whichever comes first. Reports frames/s,
+p50/p99 latency of acknowledged frames, 429s (back-pressure: the client backs off and
+re-sends), the server's RSS sampled from /proc/<pid>/status, and checks that every
+2xx-acknowledged frame is in its session's final graph and nothing else is.
+
+Exit status 1 if a frame was lost, an unexpected status came back, or RSS kept growing
+(the last quarter of the run more than --rss-growth above the second quarter's peak).
+"""
+import argparse
+import base64
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.error
+import urllib.request
+
+
+def http(method, url, body=None, timeout=120):
+    data = None if body is None else json.dumps(body).encode()
+    req = urllib.request.Request(url, data=data, method=method, headers={"Content-Type": "application/json"})
+    try:
+        with urllib.request.urlopen(req, timeout=timeout) as r:
+            return r.status, json.loads(r.read() or b"null")
+    except urllib.error.HTTPError as e:
+        return e.code, json.loads(e.read() or b"null")
+
+
+def rss_mb(pid):
+    with open(f"/proc/{pid}/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return 0.0
+
+
+def percentile(xs, q):
+    xs = sorted(xs)
+    return xs[min(len(xs) - 1, int(q * len(xs)))] if xs else float("nan")
+
+
+def main():
+    p = argparse.ArgumentParser()
+    for name in ("bin", "dinov2", "aomsg", "data"):
+        p.add_argument(f"--{name}", required=True)
+    p.add_argument("--video", default="41069025")
+    p.add_argument("--sessions", type=int, default=32)
+    p.add_argument("--seconds", type=float, default=30)
+    p.add_argument("--max-frames", type=int, default=3000)
+    p.add_argument("--queue-capacity", type=int, default=8)
+    p.add_argument("--max-batch", type=int, default=8)
+    p.add_argument("--distinct-images", type=int, default=20)
+    p.add_argument("--rss-growth", type=float, default=0.25)
+    args = p.parse_args()
+
+    gt = json.load(open(os.path.join(args.data, "refine_topo_gt.json")))
+    names = sorted(gt["sampled_frames"])[: args.distinct_images]
+    images = [base64.b64encode(open(os.path.join(args.data, f"{args.video}_frames", "lowres_wide", f"{args.video}_{f}.png"), "rb").read()).decode() for f in names]
+
+    work = tempfile.mkdtemp(prefix="msg-load-")
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    base = f"http://127.0.0.1:{port}"
+    log = open(os.path.join(work, "server.log"), "w")
+    proc = subprocess.Popen([args.bin, "serve", "--host", "127.0.0.1", "--port", str(port), "--dinov2", args.dinov2, "--aomsg", args.aomsg,
+                             "--data-dir", os.path.join(work, "data"), "--queue-capacity", str(args.queue_capacity), "--max-batch", str(args.max_batch)],
+                            stdout=log, stderr=subprocess.STDOUT)
+    try:
+        deadline = time.time() + 180
+        while True:
+            try:
+                if http("GET", base + "/ready", timeout=2)[0] == 200:
+                    break
+            except OSError:
+                pass
+            assert proc.poll() is None and time.time() < deadline, "server did not become ready"
+            time.sleep(0.1)
+        sids = [http("POST", base + "/v1/sessions", {})[1]["id"] for _ in range(args.sessions)]
+
+        lock = threading.Lock()
+        stats = {"sent": 0, "ok": 0, "429": 0, "other": [], "lat": []}
+        acked = {sid: [] for sid in sids}
+        stop_at = time.time() + args.seconds
+        rss = []
+
+        def budget_left():
+            with lock:
+                return stats["ok"] < args.max_frames and time.time() < stop_at
+
+        def client(k, sid):
+            n = 0
+            while budget_left():
+                frame = {"frame_id": f"s{k}-{n:05d}", "image_base64": images[(k + n) % len(images)], "detections": []}
+                t = time.time()
+                status, body = http("POST", f"{base}/v1/sessions/{sid}/frames", {"frames": [frame]})
+                dt = time.time() - t
+                with lock:
+                    stats["sent"] += 1
+                    if status == 200:
+                        stats["ok"] += 1
+                        stats["lat"].append(dt)
+                        acked[sid].append(frame["frame_id"])
+                    elif status == 429:
+                        stats["429"] += 1
+                    else:
+                        stats["other"].append((status, body))
+                if status == 200:
+                    n += 1
+                elif status == 429:
+                    time.sleep(0.05)  # back off, then re-send the same frame
+                else:
+                    return
+
+        def sampler():
+            while proc.poll() is None and time.time() < stop_at + 5 and budget_left():
+                rss.append((time.time(), rss_mb(proc.pid)))
+                time.sleep(0.25)
+
+        rss.append((time.time(), rss_mb(proc.pid)))
+        started = time.time()
+        threads = [threading.Thread(target=client, args=(k, sid)) for k, sid in enumerate(sids)]
+        threads.append(threading.Thread(target=sampler))
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join()
+        elapsed = time.time() - started
+        rss.append((time.time(), rss_mb(proc.pid)))
+
+        lost, extra = 0, 0
+        for sid in sids:
+            status, g = http("GET", f"{base}/v1/sessions/{sid}/graph?format=node-link")
+            present = [n["frame_id"] for n in g["nodes"] if n["type"] == "place"]
+            lost += len(set(acked[sid]) - set(present))
+            extra += len(set(present) - set(acked[sid]))
+    finally:
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(timeout=60)
+        log.close()
+
+    lat_ms = [x * 1e3 for x in stats["lat"]]
+    q = len(rss) // 4
+    second_quarter = max(v for _, v in rss[q : 2 * q]) if q else rss[-1][1]
+    last_quarter = max(v for _, v in rss[3 * q :]) if q else rss[-1][1]
+    print(f"load: {args.sessions} sessions, {elapsed:.1f} s, queue capacity {args.queue_capacity}, max batch {args.max_batch}")
+    print(f"  acknowledged {stats['ok']} frames ({stats['ok'] / elapsed:.1f} frames/s), sent {stats['sent']}, 429s {stats['429']}, other errors {len(stats['other'])}")
+    print(f"  latency of acknowledged frames: p50 {percentile(lat_ms, 0.5):.0f} ms, p99 {percentile(lat_ms, 0.99):.0f} ms")
+    print(f"  server RSS: start {rss[0][1]:.0f} MiB, peak {max(v for _, v in rss):.0f} MiB, end {rss[-1][1]:.0f} MiB ({len(rss)} samples); 2nd-quarter peak {second_quarter:.0f}, last-quarter peak {last_quarter:.0f}")
+    print(f"  acknowledged frames missing from the graph: {lost}; frames in the graph never acknowledged: {extra}")
+    failures = []
+    if lost or extra:
+        failures.append("lost or phantom frames")
+    if stats["other"]:
+        failures.append(f"unexpected replies: {stats['other'][:3]}")
+    if last_quarter > second_quarter * (1 + args.rss_growth):
+        failures.append("RSS kept growing")
+    if failures:
+        print("FAIL: " + "; ".join(failures) + f" (server log in {work})")
+        sys.exit(1)
+    import shutil
+    shutil.rmtree(work, ignore_errors=True)
+    print("PASS")
+
+
+if __name__ == "__main__":
+    main()
