@@ -1,6 +1,6 @@
 # msg-server: multi-stage build. The build command is the one .ci/run runs, so CI proves it.
 #   docker build -t msg-server .
-#   docker run -p 8080:8080 -v msg-hf:/data/hf msg-server
+#   docker run -p 8080:8080 -v msg-hf:/data/hf -v msg-sessions:/data/sessions msg-server
 # Weights come from the Hugging Face hub on first start (cached in the volume), or mount
 # local ones and pass --dinov2 /weights/dinov2-base --aomsg /weights/aomsg-s-4.pth.
 
@@ -14,6 +14,7 @@ RUN mkdir src && echo 'fn main() {}' > src/main.rs && touch src/lib.rs \
         target/release/.fingerprint/msg-server-*
 COPY src ./src
 COPY weights ./weights
+COPY assets ./assets
 RUN cargo build --release --locked
 
 FROM debian:bookworm-slim
@@ -21,13 +22,15 @@ RUN apt-get update \
     && apt-get install -y --no-install-recommends ca-certificates curl \
     && rm -rf /var/lib/apt/lists/* \
     && useradd --system --create-home --uid 10001 msg \
-    && mkdir -p /data/hf && chown msg /data/hf
+    && mkdir -p /data/hf /data/sessions && chown msg /data/hf /data/sessions
 COPY --from=build /src/target/release/msg-server /usr/local/bin/msg-server
 ENV HF_HOME=/data/hf \
+    MSG_DATA_DIR=/data/sessions \
     MSG_HOST=0.0.0.0 \
     MSG_PORT=8080 \
     RUST_LOG=info
-VOLUME ["/data/hf"]
+# Sessions (the redb database) survive container restarts only on a volume.
+VOLUME ["/data/hf", "/data/sessions"]
 USER msg
 EXPOSE 8080
 # Liveness only: /health answers while weights download and load; /ready says when frames are accepted.

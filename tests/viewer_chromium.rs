@@ -20,10 +20,6 @@ use msg_server::eval::dataset::GtVideo;
 use msg_server::model::embedder::Mode;
 use msg_server::model::preprocess::decode_image;
 use msg_server::server::{self, AppState, Limits, ModelPaths, ModelSpecs};
-use msg_server::viewer::backend::AppGraphs;
-use msg_server::viewer::routes::viewer_router;
-use msg_server::viewer::thumbnail::{make_thumbnail, ThumbnailStore};
-use msg_server::viewer::THUMBNAIL_MAX_SIDE;
 use serde_json::{json, Value};
 
 const VIDEO: &str = "41069025";
@@ -175,8 +171,8 @@ struct Served {
     task: tokio::task::JoinHandle<std::io::Result<()>>,
 }
 
-/// The real server with the viewer routes merged in, on the fixture's tiny weights.
-async fn start_server(shared: &Path, thumbnails: Arc<ThumbnailStore>) -> Served {
+/// The real server (its router carries the viewer routes), on the fixture's tiny weights.
+async fn start_server(shared: &Path) -> Served {
     let fx = shared.join("fixtures/reference").join(VIDEO);
     let paths = ModelPaths {
         dinov2_dir: fx.join("dinov2-tiny"),
@@ -202,7 +198,6 @@ async fn start_server(shared: &Path, thumbnails: Arc<ThumbnailStore>) -> Served 
     let event_streams = Arc::new(AtomicUsize::new(0));
     let counter = event_streams.clone();
     let app = server::router(state.clone())
-        .merge(viewer_router(Arc::new(AppGraphs::new(state, thumbnails))))
         .layer(axum::middleware::from_fn(
             move |req: axum::extract::Request, next: axum::middleware::Next| {
                 if req.uri().path().ends_with("/events") {
@@ -268,18 +263,12 @@ async fn post_frames(
     session: &str,
     gt: &GtVideo,
     frames: &[String],
-    thumbnails: &ThumbnailStore,
 ) {
     for chunk in frames.chunks(8) {
         let mut items = Vec::new();
         for frame in chunk {
             let bytes = std::fs::read(gt.frame_path(frame)).unwrap();
             let image = decode_image(&bytes, 1 << 24).unwrap();
-            thumbnails.insert(
-                session,
-                frame,
-                make_thumbnail(&image, THUMBNAIL_MAX_SIDE).unwrap(),
-            );
             let dets: Vec<Value> = gt
                 .gt_detections(frame, (image.width as u32, image.height as u32))
                 .unwrap()
@@ -329,15 +318,19 @@ async fn viewer_draws_the_whole_graph_in_chromium() {
     let Some(chromium) = chromium_or_skip() else {
         return;
     };
-    let thumbnails = Arc::new(ThumbnailStore::new());
-    let served = start_server(&shared, thumbnails.clone()).await;
+    let served = start_server(&shared).await;
     let base = served.base.clone();
     let http = reqwest::Client::new();
     let gt = GtVideo::load(shared.join("data/arkitscenes-minival").join(VIDEO)).unwrap();
     let frames = sampled_frames(&gt);
     let (first, rest) = frames.split_at(frames.len() / 2);
     let session = create_session(&http, &base, &shared).await;
-    post_frames(&http, &base, &session, &gt, first, &thumbnails).await;
+    post_frames(&http, &base, &session, &gt, first).await;
+    // The ingest path stored a thumbnail of every applied frame.
+    let thumb = http.get(format!("{base}/v1/sessions/{session}/frames/{}/thumbnail", first[0])).send().await.unwrap();
+    assert_eq!(thumb.status(), 200);
+    assert_eq!(thumb.headers()["content-type"], "image/jpeg");
+    assert!(image::load_from_memory(&thumb.bytes().await.unwrap()).is_ok());
 
     // A snapshot (live=0: an open event stream would hold the browser's virtual clock).
     let (graph, want) = node_link(&http, &base, &session).await;
@@ -396,7 +389,7 @@ async fn viewer_draws_the_whole_graph_in_chromium() {
         );
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    post_frames(&http, &base, &session, &gt, rest, &thumbnails).await;
+    post_frames(&http, &base, &session, &gt, rest).await;
     let (_, want_live) = node_link(&http, &base, &session).await;
     assert!(want_live.0 > want.0, "the second half adds nodes");
     // Let the last deltas reach the page before the stream closes.
@@ -418,7 +411,7 @@ async fn viewer_draws_the_whole_graph_in_chromium() {
 
     // A screenshot of a full session, for the README.
     let session = create_session(&http, &base, &shared).await;
-    post_frames(&http, &base, &session, &gt, &frames, &thumbnails).await;
+    post_frames(&http, &base, &session, &gt, &frames).await;
     let shots = tempfile::tempdir().unwrap();
     let shot = shots.path().join("viewer.png");
     let url = format!("{base}/v1/sessions/{session}/view?live=0");

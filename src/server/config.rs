@@ -141,3 +141,28 @@ impl ServeArgs {
         Ok(SocketAddr::new(ip, self.port))
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use clap::Parser;
+
+    #[derive(Parser)]
+    struct Cli {
+        #[command(flatten)]
+        serve: ServeArgs,
+    }
+
+    #[test]
+    fn store_and_auth_flags() {
+        let cli = Cli::try_parse_from(["serve", "--data-dir", "state", "--session-ttl", "1h30m", "--snapshot-every", "64", "--api-key", "k"]).unwrap();
+        assert_eq!(cli.serve.data_dir, PathBuf::from("state"));
+        assert_eq!(cli.serve.session_ttl, SessionTtl(Some(Duration::from_secs(5400))));
+        assert_eq!(cli.serve.snapshot_every, 64);
+        assert_eq!(cli.serve.api_key.as_deref(), Some("k"));
+        assert_eq!(Cli::try_parse_from(["serve", "--session-ttl", "3600"]).unwrap().serve.session_ttl, SessionTtl(Some(Duration::from_secs(3600))));
+        let err = Cli::try_parse_from(["serve", "--session-ttl", "soon"]).err().expect("a bad TTL is refused");
+        assert!(err.to_string().contains("not a duration"), "{err}");
+    }
+}
+

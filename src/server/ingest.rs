@@ -17,6 +17,8 @@ use crate::engine::{CancelFlag, EngineError, JobOutput};
 use crate::graph::mapper::{FrameInput, MapperError};
 use crate::model::embedder::PreparedFrame;
 use crate::model::preprocess::{decode_image, BoxSource, PreprocessError};
+use crate::viewer::thumbnail::make_thumbnail;
+use crate::viewer::THUMBNAIL_MAX_SIDE;
 use crate::pipeline::{mapper_input, validate_detections, Detection, FrameSubmission};
 use crate::server::config::Limits;
 use crate::server::dto::{FrameDelta, FrameIn};
@@ -48,6 +50,8 @@ pub struct CheckedFrame {
     pub image_size: (u32, u32),
     pub detections: Vec<Detection>,
     pub prepared: PreparedFrame,
+    /// Small JPEG for the web viewer, stored once the frame is applied.
+    pub thumbnail: Option<Vec<u8>>,
 }
 
 /// JPEG decoders fill a file cut short with grey and report success, which would feed the
@@ -72,7 +76,9 @@ fn check_one(raw: RawFrame, limits: &Limits, box_source: BoxSource) -> Result<Ch
     validate_detections(&raw.detections, image.width, image.height, limits.max_boxes).map_err(|e| ApiError::from_detections(&raw.frame_id, e))?;
     let submission = FrameSubmission { frame_id: raw.frame_id, image, detections: raw.detections, box_source };
     let prepared = submission.prepare();
-    Ok(CheckedFrame { image_size: submission.image_size(), frame_id: submission.frame_id, detections: submission.detections, prepared })
+    // A thumbnail that cannot be encoded only costs the viewer a placeholder.
+    let thumbnail = make_thumbnail(&submission.image, THUMBNAIL_MAX_SIDE).ok();
+    Ok(CheckedFrame { image_size: submission.image_size(), frame_id: submission.frame_id, detections: submission.detections, prepared, thumbnail })
 }
 
 fn check_ids(frames: &[RawFrame]) -> Result<(), ApiError> {
@@ -130,7 +136,7 @@ pub fn submit(state: &SharedState, entry: &Arc<SessionEntry>, frames: Vec<Checke
         // The mapper needs the model-space boxes after the pixels have gone to the engine.
         let boxes = PreparedFrame { pixels: Vec::new(), boxes_224: f.prepared.boxes_224.clone() };
         prepared.push(f.prepared);
-        metas.push((f.frame_id, f.image_size, f.detections, boxes));
+        metas.push((f.frame_id, f.image_size, f.detections, boxes, f.thumbnail));
     }
     let app = state.clone();
     let target = entry.clone();
@@ -141,7 +147,7 @@ pub fn submit(state: &SharedState, entry: &Arc<SessionEntry>, frames: Vec<Checke
     Ok(rx)
 }
 
-type FrameMeta = (String, (u32, u32), Vec<Detection>, PreparedFrame);
+type FrameMeta = (String, (u32, u32), Vec<Detection>, PreparedFrame, Option<Vec<u8>>);
 
 /// Runs on the engine thread, once per job, in queue order.
 fn apply(state: &SharedState, entry: &SessionEntry, metas: Vec<FrameMeta>, result: Result<JobOutput, EngineError>) -> Applied {
@@ -156,7 +162,7 @@ fn apply(state: &SharedState, entry: &SessionEntry, metas: Vec<FrameMeta>, resul
     let inputs: Vec<FrameInput> = metas
         .iter()
         .zip(out.vectors)
-        .map(|((id, size, dets, boxes), v)| mapper_input(id, *size, dets, boxes, v))
+        .map(|((id, size, dets, boxes, _), v)| mapper_input(id, *size, dets, boxes, v))
         .collect();
     let first_seq = live.session.mapper().places().len() as u64;
     // The mapper consumes its input; the store needs the same frames afterwards.
@@ -166,6 +172,11 @@ fn apply(state: &SharedState, entry: &SessionEntry, metas: Vec<FrameMeta>, resul
         other => ApiError::Model(other.to_string()),
     })?;
     persist(state, entry, &mut live, first_seq, &record)?;
+    for (frame_id, .., thumbnail) in metas {
+        if let Some(jpeg) = thumbnail {
+            state.thumbnails.insert(&entry.id, &frame_id, jpeg);
+        }
+    }
     let n = deltas.len() as f64;
     live.session.stats.model_ms_total += out.model_ms * n;
     live.session.stats.queued_ms_total += out.queued_ms * n;

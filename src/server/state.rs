@@ -81,6 +81,8 @@ pub struct AppState {
     pub snapshots: SnapshotPolicy,
     pub session_ttl: Option<Duration>,
     pub api_key: Option<ApiKey>,
+    /// Frame thumbnails for the web viewer (memory only).
+    pub thumbnails: Arc<crate::viewer::thumbnail::ThumbnailStore>,
     sessions: RwLock<HashMap<String, Arc<SessionEntry>>>,
     /// Set when shutdown begins, so endless responses (SSE, open uploads) wind down and
     /// graceful shutdown can complete.
@@ -98,7 +100,7 @@ impl AppState {
     pub fn with_options(limits: Limits, engine: Arc<Engine>, specs: ModelSpecs, options: ServerOptions) -> SharedState {
         let (closing, _) = tokio::sync::watch::channel(false);
         let ServerOptions { store, snapshots, session_ttl, api_key } = options;
-        Arc::new(AppState { limits, engine, specs, metrics: Metrics::default(), store, snapshots, session_ttl, api_key, sessions: RwLock::new(HashMap::new()), closing })
+        Arc::new(AppState { limits, engine, specs, metrics: Metrics::default(), store, snapshots, session_ttl, api_key, thumbnails: Arc::new(crate::viewer::thumbnail::ThumbnailStore::new()), sessions: RwLock::new(HashMap::new()), closing })
     }
 
     pub fn begin_shutdown(&self) {
@@ -151,18 +153,21 @@ impl AppState {
 
     /// Deletes the session from the store, then from memory; queued frames of it still
     /// run but land nowhere visible (their append finds no session). Blocks on the store.
+    /// A session only the store has (one that failed to restore) is deleted too.
     pub fn delete_session(&self, id: &str) -> Result<(), ApiError> {
-        self.session(id)?;
-        self.store.delete(id)?;
-        self.forget(id);
+        let stored = self.store.delete(id)?;
+        self.thumbnails.remove_session(id);
+        if !self.forget(id) && !stored {
+            return Err(ApiError::SessionNotFound(id.to_string()));
+        }
         Ok(())
     }
 
-    /// Drops the in-memory copy only (the store has already let it go, or still holds it).
-    pub fn forget(&self, id: &str) {
-        if let Some(entry) = self.sessions.write().unwrap_or_else(|e| e.into_inner()).remove(id) {
-            entry.events.close();
-        }
+    /// Drops the in-memory copy only (the store has already let it go, or still holds it);
+    /// false if there was none.
+    pub fn forget(&self, id: &str) -> bool {
+        let entry = self.sessions.write().unwrap_or_else(|e| e.into_inner()).remove(id);
+        entry.map(|e| e.events.close()).is_some()
     }
 
     /// Loads every stored session into memory (at startup, before serving). Blocks.

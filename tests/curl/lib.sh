@@ -62,7 +62,7 @@ start_server() {
     local port
     port="$(free_port)"
     BASE="http://127.0.0.1:$port"
-    "$SERVE_BIN" serve --host 127.0.0.1 --port "$port" --dinov2 "$DINOV2" --aomsg "$AOMSG" "$@" >"$WORK/server.log" 2>&1 &
+    "$SERVE_BIN" serve --host 127.0.0.1 --port "$port" --dinov2 "$DINOV2" --aomsg "$AOMSG" --data-dir "$WORK/data" "$@" >"$WORK/server.log" 2>&1 &
     SERVER_PID=$!
     local waited=0
     until [ "$(curl -s -o /dev/null -w '%{http_code}' "$BASE/ready")" = "200" ]; do

@@ -7,6 +7,7 @@ pub mod sessions;
 pub mod stream;
 pub mod system;
 
+use std::sync::Arc;
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
 use axum::extract::DefaultBodyLimit;
@@ -54,6 +55,11 @@ pub fn router(state: SharedState) -> Router {
         .route("/v1/sessions/{id}/events", get(events::events))
         .route("/v1/sessions/{id}/ws", get(stream::websocket))
         .route("/v1/sessions/{id}/graph", get(graph::get_graph))
+        // The web viewer, thumbnails, localize and subgraph (src/viewer).
+        .merge(crate::viewer::routes::viewer_router(Arc::new(crate::viewer::backend::AppGraphs::new(
+            state.clone(),
+            state.thumbnails.clone(),
+        ))))
         // route_layer: runs after routing, so the metric is labelled with the route template.
         .route_layer(middleware::from_fn_with_state(state.clone(), metrics::track))
         .fallback(not_found)
