@@ -41,6 +41,12 @@ fn every_route_is_documented() {
         ("/v1/sessions/{id}/events", "get"),
         ("/v1/sessions/{id}/ws", "get"),
         ("/v1/sessions/{id}/graph", "get"),
+        ("/v1/sessions/{id}/view", "get"),
+        ("/v1/viewer/app.js", "get"),
+        ("/v1/sessions/{id}/view/graph.json", "get"),
+        ("/v1/sessions/{id}/frames/{frame_id}/thumbnail", "get"),
+        ("/v1/sessions/{id}/subgraph", "get"),
+        ("/v1/sessions/{id}/localize", "post"),
     ] {
         assert!(paths.get(path).and_then(|p| p.get(method)).is_some(), "{method} {path} missing from the OpenAPI document");
     }

@@ -29,6 +29,12 @@ use crate::server::routes::{events, frames, graph, sessions, stream, system};
         stream::websocket,
         events::events,
         graph::get_graph,
+        crate::viewer::openapi::view_page,
+        crate::viewer::openapi::app_js,
+        crate::viewer::openapi::view_graph,
+        crate::viewer::openapi::thumbnail,
+        crate::viewer::openapi::subgraph,
+        crate::viewer::openapi::localize,
     ),
     components(schemas(
         ErrorBody, ModeName, BoxSourceName, CreateSession, SessionCreated, SessionConfigOut, SessionCounts,
@@ -41,6 +47,7 @@ use crate::server::routes::{events, frames, graph, sessions, stream, system};
         (name = "frames", description = "Uploading frames: batch, NDJSON stream, WebSocket; following deltas over SSE"),
         (name = "graph", description = "Graph exports"),
         (name = "system", description = "Health, readiness, info, metrics"),
+        (name = "viewer", description = "Web viewer, thumbnails, localisation, subgraphs"),
     )
 )]
 pub struct ApiDoc;

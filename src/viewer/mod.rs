@@ -7,6 +7,7 @@
 //! - [`backend`]: [`routes::SessionGraphs`] for the server's own state.
 
 pub mod backend;
+pub mod openapi;
 pub mod routes;
 pub mod thumbnail;
 
