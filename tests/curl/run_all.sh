@@ -5,7 +5,9 @@ set -uo pipefail
 DIR="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 ROOT="$(cd "$DIR/../.." && pwd)"
 if [ -z "${MSG_SERVER_BIN:-}" ]; then
-    (cd "$ROOT" && cargo build --bin msg-server) || exit 1
+    # Built as `cargo test` builds it (dev-dependencies unify crate features), so right after
+    # the test suite this compiles nothing.
+    (cd "$ROOT" && cargo test --no-run --quiet) || exit 1
 fi
 failed=0
 passed=0
