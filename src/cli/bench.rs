@@ -43,6 +43,9 @@ pub enum BenchTarget {
     Backbone,
     /// Mapper updates of a long synthetic session: per-frame time and memory.
     Mapper,
+    /// The GEMM kernels alone at the ViT-B projection shapes (batch 8): GFLOP/s of
+    /// candle's f32 matmul and, in an mkl build, MKL f32 and bf16. The machine's peak.
+    Gemm,
 }
 
 pub fn dinov2_config(name: &str) -> Result<Dinov2Config> {
@@ -96,9 +99,10 @@ fn rss_kib() -> Option<u64> {
 
 fn bench_model(args: &BenchArgs, backbone_only: bool) -> Result<serde_json::Value> {
     let device = super::device()?;
-    let dtype = args.precision.dtype_on(&device)?;
+    let numerics = args.precision.numerics_on(&device)?;
+    let dtype = numerics.dtype;
     let dcfg = dinov2_config(&args.backbone)?;
-    let dinov2 = Dinov2::new(VarBuilder::from_tensors(random_weights(&dinov2::expected_tensors(&dcfg), &device)?, dtype, &device), &dcfg)?;
+    let dinov2 = Dinov2::with_gemm(VarBuilder::from_tensors(random_weights(&dinov2::expected_tensors(&dcfg), &device)?, dtype, &device), &dcfg, numerics.gemm)?;
     let acfg = aomsg_s4_config(dcfg.hidden_size);
     let decoder = Aomsg::new(VarBuilder::from_tensors(random_weights(&aomsg::expected_tensors(&acfg), &device)?, dtype, &device), &acfg)?;
     let embedder = Embedder { backbone: dinov2, head: Head::Aomsg(decoder), crop_batch: 16 };
@@ -183,11 +187,64 @@ fn bench_mapper(args: &BenchArgs) -> Result<serde_json::Value> {
     }))
 }
 
+fn bench_gemm(args: &BenchArgs) -> Result<serde_json::Value> {
+    use crate::model::dense::Dense;
+    use crate::model::gemm::{self, GemmPrecision};
+    let m = 8 * 257;
+    let mut precisions = Vec::new();
+    if gemm::HAS_MKL {
+        precisions.push(("mkl-f32", GemmPrecision::F32));
+        if gemm::unavailable_reason(GemmPrecision::Bf16).is_none() {
+            precisions.push(("mkl-bf16", GemmPrecision::Bf16));
+        }
+    }
+    let mut rows = Vec::new();
+    for (k, n) in [(768, 2304), (768, 3072), (3072, 768)] {
+        let mut rng = Lcg(7);
+        let x = Tensor::from_vec(rng.vec(m * k), (m, k), &Device::Cpu)?;
+        let w = Tensor::from_vec(rng.vec(n * k), (n, k), &Device::Cpu)?;
+        let w_t = w.t()?.contiguous()?;
+        let candle = || -> Result<()> {
+            x.matmul(&w_t)?;
+            Ok(())
+        };
+        candle()?;
+        let mut times = Vec::new();
+        for _ in 0..args.iters.max(1) {
+            let t = Instant::now();
+            candle()?;
+            times.push(t.elapsed().as_secs_f64());
+        }
+        let secs = median(times);
+        rows.push(serde_json::json!({"kernel": "candle-f32", "m": m, "n": n, "k": k, "ms": secs * 1e3, "gflop_per_s": 2.0 * (m * n * k) as f64 / secs / 1e9}));
+        for &(name, p) in &precisions {
+            let dense = Dense::new(&w, None, p)?;
+            dense.forward(&x)?;
+            let mut times = Vec::new();
+            for _ in 0..args.iters.max(1) {
+                let t = Instant::now();
+                dense.forward(&x)?;
+                times.push(t.elapsed().as_secs_f64());
+            }
+            let secs = median(times);
+            let gflops = 2.0 * (m * n * k) as f64 / secs / 1e9;
+            tracing::info!(kernel = name, m, n, k, gflops, "timed");
+            rows.push(serde_json::json!({"kernel": name, "m": m, "n": n, "k": k, "ms": secs * 1e3, "gflop_per_s": gflops}));
+        }
+    }
+    #[cfg(feature = "mkl")]
+    let amx = gemm::mkl::request_amx();
+    #[cfg(not(feature = "mkl"))]
+    let amx = false;
+    Ok(serde_json::json!({"target": "gemm", "threads": rayon::current_num_threads(), "amx_granted": amx, "results": rows}))
+}
+
 pub fn run(args: BenchArgs) -> Result<()> {
     let report = match args.what {
         BenchTarget::Model => bench_model(&args, false)?,
         BenchTarget::Backbone => bench_model(&args, true)?,
         BenchTarget::Mapper => bench_mapper(&args)?,
+        BenchTarget::Gemm => bench_gemm(&args)?,
     };
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())

@@ -49,7 +49,7 @@ fn frame_files(dir: &std::path::Path) -> Result<HashMap<String, PathBuf>> {
 
 pub fn run(args: EmbedArgs) -> Result<()> {
     let device = super::device()?;
-    let embedder = Embedder::load(args.mode, &args.dinov2, args.aomsg.as_deref(), &device, args.precision.dtype_on(&device)?)?;
+    let embedder = Embedder::load(args.mode, &args.dinov2, args.aomsg.as_deref(), &device, args.precision.numerics_on(&device)?)?;
     let text = std::fs::read_to_string(&args.gt).with_context(|| format!("{}: cannot read", args.gt.display()))?;
     let dir = args.gt.parent().map(|p| p.to_path_buf()).unwrap_or_default();
     let video_id = dir.file_name().and_then(|n| n.to_str()).unwrap_or("video").to_string();

@@ -63,7 +63,7 @@ pub fn prediction_file(dir: &std::path::Path, video: &str) -> Result<PathBuf> {
 
 pub fn run(args: InferArgs) -> Result<()> {
     let device = super::device()?;
-    let embedder = Embedder::load(args.mode, &args.dinov2, args.aomsg.as_deref(), &device, args.precision.dtype_on(&device)?)?;
+    let embedder = Embedder::load(args.mode, &args.dinov2, args.aomsg.as_deref(), &device, args.precision.numerics_on(&device)?)?;
     let config = mapper_config(args.mode, args.pp_threshold, args.object_threshold);
     let dirs = video_dirs(&args.dataset)?;
     if dirs.is_empty() {

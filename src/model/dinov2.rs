@@ -3,8 +3,12 @@
 //! layer scale, SwiGLU FFN for giant, and the bicubic position-embedding interpolation
 //! with the `(n + 0.1) / 37` scale-factor rule the published checkpoint was trained with.
 
-use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{LayerNorm, Linear, VarBuilder};
+use candle_core::{DType, Device, Result, Tensor, D};
+use candle_nn::VarBuilder;
+
+use super::dense::{Dense, Mlp, SelfAttention};
+use super::gemm::GemmPrecision;
+use super::ops::{add_scaled, LayerNorm};
 use std::collections::HashMap;
 use std::sync::Mutex;
 
@@ -143,20 +147,19 @@ pub fn expected_tensors(cfg: &Dinov2Config) -> Vec<(String, Vec<usize>)> {
 }
 
 struct PatchEmbeddings {
-    /// Conv weight flattened to (D, C*P*P) so a patch projection is one GEMM.
-    weight_t: Tensor,
-    bias: Tensor,
+    /// The stride-P convolution as one (hidden x C*P*P) projection over unfolded patches.
+    proj: Dense,
     patch: usize,
     channels: usize,
 }
 
 impl PatchEmbeddings {
-    fn new(vb: VarBuilder, cfg: &Dinov2Config) -> Result<Self> {
+    fn new(vb: VarBuilder, cfg: &Dinov2Config, gemm: GemmPrecision) -> Result<Self> {
         let p = cfg.patch_size;
         let w = vb.get((cfg.hidden_size, cfg.num_channels, p, p), "projection.weight")?;
         let bias = vb.get(cfg.hidden_size, "projection.bias")?;
-        let weight_t = w.reshape((cfg.hidden_size, cfg.num_channels * p * p))?.t()?.contiguous()?;
-        Ok(Self { weight_t, bias, patch: p, channels: cfg.num_channels })
+        let proj = Dense::new(&w.reshape((cfg.hidden_size, cfg.num_channels * p * p))?, Some(&bias), gemm)?;
+        Ok(Self { proj, patch: p, channels: cfg.num_channels })
     }
 
     /// (B, C, H, W) -> (B, hp*wp, D); like a stride-P conv, trailing pixels are dropped.
@@ -170,22 +173,19 @@ impl PatchEmbeddings {
             .permute((0, 2, 4, 1, 3, 5))?
             .contiguous()?
             .reshape((b * hp * wp, self.channels * p * p))?;
-        let out = patches.matmul(&self.weight_t)?.broadcast_add(&self.bias)?;
-        out.reshape((b, hp * wp, ()))
+        self.proj.forward(&patches)?.reshape((b, hp * wp, ()))
     }
 }
 
 struct Attention {
-    /// q, k, v packed as one (D, 3D) projection: one GEMM instead of three.
-    qkv_t: Tensor,
-    qkv_bias: Option<Tensor>,
-    out: Linear,
-    heads: usize,
-    head_dim: usize,
+    /// q, k, v packed as one (3D x D) projection: one GEMM instead of three.
+    qkv: Dense,
+    core: SelfAttention,
+    out: Dense,
 }
 
 impl Attention {
-    fn new(vb: VarBuilder, cfg: &Dinov2Config) -> Result<Self> {
+    fn new(vb: VarBuilder, cfg: &Dinov2Config, gemm: GemmPrecision) -> Result<Self> {
         let d = cfg.hidden_size;
         let a = vb.pp("attention");
         let (mut ws, mut bs) = (Vec::new(), Vec::new());
@@ -195,54 +195,48 @@ impl Attention {
                 bs.push(a.get(d, &format!("{name}.bias"))?);
             }
         }
-        let qkv_t = Tensor::cat(&ws, 0)?.t()?.contiguous()?;
         let qkv_bias = if cfg.qkv_bias { Some(Tensor::cat(&bs, 0)?) } else { None };
-        let out = candle_nn::linear(d, d, vb.pp("output").pp("dense"))?;
-        Ok(Self { qkv_t, qkv_bias, out, heads: cfg.num_attention_heads, head_dim: cfg.head_dim() })
+        let qkv = Dense::new(&Tensor::cat(&ws, 0)?, qkv_bias.as_ref(), gemm)?;
+        let o = vb.pp("output").pp("dense");
+        let out = Dense::new(&o.get((d, d), "weight")?, Some(&o.get(d, "bias")?), gemm)?;
+        let core = SelfAttention { heads: cfg.num_attention_heads, head_dim: cfg.head_dim(), precision: gemm };
+        Ok(Self { qkv, core, out })
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, n, d) = x.dims3()?;
-        let mut qkv = x.reshape((b * n, d))?.matmul(&self.qkv_t)?;
-        if let Some(bias) = &self.qkv_bias {
-            qkv = qkv.broadcast_add(bias)?;
-        }
-        let qkv = qkv.reshape((b, n, 3, self.heads, self.head_dim))?.permute((2, 0, 3, 1, 4))?;
-        let q = qkv.get(0)?.contiguous()?;
-        let k = qkv.get(1)?.contiguous()?;
-        let v = qkv.get(2)?.contiguous()?;
-        let scale = 1.0 / (self.head_dim as f64).sqrt();
-        let probs = super::ops::scaled_softmax_last_dim(&q.matmul(&k.t()?)?, scale)?;
-        let ctx = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, n, d))?;
-        self.out.forward(&ctx)
+        self.out.forward(&self.core.forward(&self.qkv.forward(x)?)?)
     }
 }
 
 enum Ffn {
-    Mlp { fc1: Linear, fc2: Linear },
-    SwiGlu { weights_in: Linear, weights_out: Linear },
+    Mlp(Mlp),
+    SwiGlu { weights_in: Dense, weights_out: Dense },
+}
+
+fn dense(vb: VarBuilder, inp: usize, out: usize, gemm: GemmPrecision) -> Result<Dense> {
+    Dense::new(&vb.get((out, inp), "weight")?, Some(&vb.get(out, "bias")?), gemm)
 }
 
 impl Ffn {
-    fn new(vb: VarBuilder, cfg: &Dinov2Config) -> Result<Self> {
+    fn new(vb: VarBuilder, cfg: &Dinov2Config, gemm: GemmPrecision) -> Result<Self> {
         let d = cfg.hidden_size;
         if cfg.use_swiglu_ffn {
             let h = cfg.swiglu_hidden();
             let vb = vb.pp("mlp");
             Ok(Ffn::SwiGlu {
-                weights_in: candle_nn::linear(d, 2 * h, vb.pp("weights_in"))?,
-                weights_out: candle_nn::linear(h, d, vb.pp("weights_out"))?,
+                weights_in: dense(vb.pp("weights_in"), d, 2 * h, gemm)?,
+                weights_out: dense(vb.pp("weights_out"), h, d, gemm)?,
             })
         } else {
             let vb = vb.pp("mlp");
             let hidden = cfg.mlp_hidden();
-            Ok(Ffn::Mlp { fc1: candle_nn::linear(d, hidden, vb.pp("fc1"))?, fc2: candle_nn::linear(hidden, d, vb.pp("fc2"))? })
+            Ok(Ffn::Mlp(Mlp { fc1: dense(vb.pp("fc1"), d, hidden, gemm)?, fc2: dense(vb.pp("fc2"), hidden, d, gemm)? }))
         }
     }
 
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         match self {
-            Ffn::Mlp { fc1, fc2 } => fc2.forward(&super::ops::gelu_erf(&fc1.forward(x)?)?),
+            Ffn::Mlp(mlp) => mlp.forward(x),
             Ffn::SwiGlu { weights_in, weights_out } => {
                 let h = weights_in.forward(x)?;
                 let half = h.dim(D::Minus1)? / 2;
@@ -264,27 +258,27 @@ struct Layer {
 }
 
 fn layer_norm(d: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
-    candle_nn::layer_norm(d, candle_nn::LayerNormConfig { eps, ..Default::default() }, vb)
+    LayerNorm::new(vb.get(d, "weight")?, vb.get(d, "bias")?, eps)
 }
 
 impl Layer {
-    fn new(vb: VarBuilder, cfg: &Dinov2Config) -> Result<Self> {
+    fn new(vb: VarBuilder, cfg: &Dinov2Config, gemm: GemmPrecision) -> Result<Self> {
         let d = cfg.hidden_size;
         Ok(Self {
             norm1: layer_norm(d, cfg.layer_norm_eps, vb.pp("norm1"))?,
-            attention: Attention::new(vb.pp("attention"), cfg)?,
+            attention: Attention::new(vb.pp("attention"), cfg, gemm)?,
             scale1: vb.get(d, "layer_scale1.lambda1")?,
             norm2: layer_norm(d, cfg.layer_norm_eps, vb.pp("norm2"))?,
-            ffn: Ffn::new(vb.clone(), cfg)?,
+            ffn: Ffn::new(vb.clone(), cfg, gemm)?,
             scale2: vb.get(d, "layer_scale2.lambda1")?,
         })
     }
 
     fn forward(&self, h: &Tensor) -> Result<Tensor> {
         let a = self.attention.forward(&self.norm1.forward(h)?)?;
-        let h = (h + a.broadcast_mul(&self.scale1)?)?;
+        let h = add_scaled(h, &a, &self.scale1)?;
         let m = self.ffn.forward(&self.norm2.forward(&h)?)?;
-        h + m.broadcast_mul(&self.scale2)?
+        add_scaled(&h, &m, &self.scale2)
     }
 }
 
@@ -302,16 +296,22 @@ pub struct Dinov2 {
 }
 
 impl Dinov2 {
+    /// f32 throughout: the published numerics.
     pub fn new(vb: VarBuilder, cfg: &Dinov2Config) -> Result<Self> {
+        Self::with_gemm(vb, cfg, GemmPrecision::F32)
+    }
+
+    /// With the large GEMMs in `gemm` arithmetic (bf16 needs an mkl build on the CPU).
+    pub fn with_gemm(vb: VarBuilder, cfg: &Dinov2Config, gemm: GemmPrecision) -> Result<Self> {
         cfg.validate().map_err(candle_core::Error::msg)?;
         let d = cfg.hidden_size;
         let g = cfg.position_grid();
         let emb = vb.pp("embeddings");
-        let patch = PatchEmbeddings::new(emb.pp("patch_embeddings"), cfg)?;
+        let patch = PatchEmbeddings::new(emb.pp("patch_embeddings"), cfg, gemm)?;
         let cls_token = emb.get((1, 1, d), "cls_token")?;
         let position_embeddings = emb.get((1, 1 + g * g, d), "position_embeddings")?;
         let enc = vb.pp("encoder").pp("layer");
-        let layers = (0..cfg.num_hidden_layers).map(|i| Layer::new(enc.pp(i), cfg)).collect::<Result<Vec<_>>>()?;
+        let layers = (0..cfg.num_hidden_layers).map(|i| Layer::new(enc.pp(i), cfg, gemm)).collect::<Result<Vec<_>>>()?;
         let layernorm = layer_norm(d, cfg.layer_norm_eps, vb.pp("layernorm"))?;
         Ok(Self { cfg: cfg.clone(), patch, cls_token, position_embeddings, layers, layernorm, pos_cache: Mutex::new(HashMap::new()) })
     }

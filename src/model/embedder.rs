@@ -177,10 +177,12 @@ impl Embedder {
         dinov2_dir: &std::path::Path,
         aomsg_file: Option<&std::path::Path>,
         device: &Device,
-        dtype: DType,
+        numerics: impl Into<super::gemm::Numerics>,
     ) -> std::result::Result<Self, super::weights::WeightsError> {
         use super::weights::{load_aomsg, load_dinov2, WeightsError};
-        let backbone = load_dinov2(dinov2_dir, device, dtype)?;
+        let numerics = numerics.into();
+        let dtype = numerics.dtype;
+        let backbone = load_dinov2(dinov2_dir, device, numerics)?;
         let head = match mode {
             Mode::Direct => Head::Direct,
             Mode::Aomsg => {

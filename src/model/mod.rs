@@ -1,12 +1,15 @@
 //! Pure inference: preprocessing, DINOv2, RoIAlign, the AoMSG decoder, weight loading.
 //! No HTTP, no sessions.
 
+pub mod alloc;
 pub mod aomsg;
 pub mod bicubic;
+pub mod dense;
 pub mod dinov2;
 pub mod hub;
 pub mod ops;
 pub mod embedder;
+pub mod gemm;
 pub mod preprocess;
 pub mod pth;
 pub mod roi_align;

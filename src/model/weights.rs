@@ -13,6 +13,7 @@ use std::path::{Path, PathBuf};
 
 use super::aomsg::{self, Aomsg, AomsgConfig};
 use super::dinov2::{self, Dinov2, Dinov2Config};
+use super::gemm::Numerics;
 use super::pth;
 
 #[derive(Debug, thiserror::Error)]
@@ -352,7 +353,8 @@ pub fn dinov2_weights_file(dir: &Path) -> Result<PathBuf, WeightsError> {
 
 /// Loads DINOv2 from a folder with `config.json` and `model.safetensors` (or
 /// `pytorch_model.bin`), HF tensor names; `dinov2.` / `model.` name prefixes are accepted.
-pub fn load_dinov2(dir: &Path, device: &Device, dtype: DType) -> Result<Dinov2, WeightsError> {
+pub fn load_dinov2(dir: &Path, device: &Device, numerics: impl Into<Numerics>) -> Result<Dinov2, WeightsError> {
+    let Numerics { dtype, gemm } = numerics.into();
     let started = std::time::Instant::now();
     let cfg = read_dinov2_config(dir)?;
     let file = dinov2_weights_file(dir)?;
@@ -367,8 +369,8 @@ pub fn load_dinov2(dir: &Path, device: &Device, dtype: DType) -> Result<Dinov2, 
         .collect();
     check_tensors(&file, &tensors, &dinov2::expected_tensors(&cfg))?;
     let vb = VarBuilder::from_tensors(tensors, dtype, device);
-    let model = Dinov2::new(vb, &cfg).map_err(|e| WeightsError::Model { path: file.clone(), msg: e.to_string() })?;
-    tracing::info!(dir = %dir.display(), hidden = cfg.hidden_size, layers = cfg.num_hidden_layers, elapsed_ms = started.elapsed().as_millis() as u64, "loaded DINOv2");
+    let model = Dinov2::with_gemm(vb, &cfg, gemm).map_err(|e| WeightsError::Model { path: file.clone(), msg: e.to_string() })?;
+    tracing::info!(dir = %dir.display(), hidden = cfg.hidden_size, layers = cfg.num_hidden_layers, ?gemm, elapsed_ms = started.elapsed().as_millis() as u64, "loaded DINOv2");
     Ok(model)
 }
 

@@ -62,6 +62,9 @@ pub struct ServeArgs {
     /// Graph deltas kept per session for `/events` resumption (Last-Event-ID).
     #[arg(long, env = "MSG_EVENT_BUFFER", default_value_t = DEFAULT_EVENT_BUFFER)]
     pub event_buffer: usize,
+    /// `f32` (published numerics) or `bf16` (bf16 GEMMs: on the CPU needs an mkl build).
+    #[arg(long, env = "MSG_PRECISION", value_enum, default_value = "f32")]
+    pub precision: crate::cli::Precision,
     /// `cpu`, `cuda` or `cuda:N` (CUDA needs the `cuda` build feature).
     #[arg(long, env = "MSG_DEVICE", default_value = "cpu")]
     pub device: String,

@@ -27,6 +27,7 @@ pub use state::{AppState, ModelSpecs, ServerOptions, SharedState};
 
 use crate::engine::{Engine, EngineConfig, Loader};
 use crate::model::embedder::{Embedder, Head, Mode};
+use crate::model::gemm::Numerics;
 use crate::model::weights::{load_aomsg, load_dinov2};
 use crate::store::{MemoryStore, RedbStore, SessionStore, SnapshotPolicy};
 
@@ -52,11 +53,16 @@ pub fn parse_device(spec: &str) -> anyhow::Result<Device> {
 
 /// Loads the backbone and the head for the mode, in f32 (the published numerics).
 pub fn load_embedder(paths: &ModelPaths, device: &Device) -> anyhow::Result<Embedder> {
-    let backbone = load_dinov2(&paths.dinov2_dir, device, DType::F32)?;
+    load_embedder_with(paths, device, Numerics::from(DType::F32))
+}
+
+/// As [`load_embedder`], the backbone in `numerics` (the decoder stays in its dtype).
+pub fn load_embedder_with(paths: &ModelPaths, device: &Device, numerics: Numerics) -> anyhow::Result<Embedder> {
+    let backbone = load_dinov2(&paths.dinov2_dir, device, numerics)?;
     let head = match paths.mode {
         Mode::Aomsg => {
             let file = paths.aomsg_file.as_ref().context("aomsg mode needs an AoMSG checkpoint (--aomsg)")?;
-            Head::Aomsg(load_aomsg(file, device, DType::F32)?)
+            Head::Aomsg(load_aomsg(file, device, numerics.dtype)?)
         }
         Mode::Direct => Head::Direct,
     };
@@ -70,14 +76,14 @@ pub fn local_loader(paths: ModelPaths, device: Device) -> Loader {
 
 /// A loader that resolves the specs (local path or Hugging Face id; downloads happen on the
 /// engine thread, while /health already answers) and then loads.
-fn hub_loader(dinov2: String, aomsg: String, mode: Mode, device: Device) -> Loader {
+fn hub_loader(dinov2: String, aomsg: String, mode: Mode, device: Device, numerics: Numerics) -> Loader {
     Box::new(move || {
         let dinov2_dir = crate::model::hub::resolve_dinov2(&dinov2)?;
         let aomsg_file = match mode {
             Mode::Aomsg => Some(crate::model::hub::resolve_aomsg(&aomsg)?),
             Mode::Direct => None,
         };
-        load_embedder(&ModelPaths { dinov2_dir, aomsg_file, mode }, &device)
+        load_embedder_with(&ModelPaths { dinov2_dir, aomsg_file, mode }, &device, numerics)
     })
 }
 
@@ -185,9 +191,11 @@ pub async fn shutdown_signal() {
 /// Fails if the model cannot be loaded.
 pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     let device = parse_device(&args.device)?;
+    // Refused here, before listening, rather than after the weights are fetched.
+    let numerics = args.precision.numerics_on(&device)?;
     let limits = args.limits();
     let engine_config = EngineConfig { max_batch: args.max_batch, queue_capacity: args.queue_capacity };
-    let engine = Arc::new(Engine::start(hub_loader(args.dinov2.clone(), args.aomsg.clone(), args.mode, device), engine_config)?);
+    let engine = Arc::new(Engine::start(hub_loader(args.dinov2.clone(), args.aomsg.clone(), args.mode, device, numerics), engine_config)?);
     let specs = ModelSpecs {
         dinov2: args.dinov2.clone(),
         aomsg: (args.mode == Mode::Aomsg).then(|| args.aomsg.clone()),

@@ -233,7 +233,7 @@ fn embed_videos(args: &CalibrateArgs) -> Result<Vec<ReplayVideo>> {
         &args.dinov2,
         args.aomsg.as_deref(),
         &device,
-        args.precision.dtype_on(&device)?,
+        args.precision.numerics_on(&device)?,
     )?;
     let config = mapper_config(args.mode, None, None);
     let mut videos = Vec::new();

@@ -1,0 +1,505 @@
+//! Row-major GEMM kernels on CPU slices for the ViT's large products, where candle's generic
+//! matmul is slowest: Intel MKL (feature `mkl`) in f32, or in bf16 with f32 accumulation,
+//! which MKL runs on AMX tiles where the CPU has them. Threading is ours: the M rows are
+//! split across rayon's pool and each part calls sequential MKL.
+//!
+//! Without the `mkl` feature only [`GemmPrecision::F32`] exists in name: callers fall back
+//! to candle's matmul (see `dense.rs`).
+
+#[cfg(feature = "mkl")]
+use rayon::prelude::*;
+
+/// The arithmetic of the large GEMMs; everything else (norms, softmax, GELU, residuals)
+/// stays f32 in both.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum GemmPrecision {
+    /// f32 inputs and accumulation: the published numerics.
+    #[default]
+    F32,
+    /// Inputs rounded to bf16 (nearest even), products accumulated in f32: PyTorch's bf16
+    /// autocast for linear layers, but with f32 outputs.
+    Bf16,
+}
+
+/// The dtype the model's tensors are held in, and the arithmetic of its large GEMMs.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Numerics {
+    pub dtype: candle_core::DType,
+    pub gemm: GemmPrecision,
+}
+
+impl From<candle_core::DType> for Numerics {
+    fn from(dtype: candle_core::DType) -> Self {
+        Self { dtype, gemm: GemmPrecision::F32 }
+    }
+}
+
+/// Why a precision cannot run in this build on this CPU, if it cannot.
+pub fn unavailable_reason(p: GemmPrecision) -> Option<String> {
+    match p {
+        GemmPrecision::F32 => None,
+        GemmPrecision::Bf16 if !cfg!(feature = "mkl") => Some(
+            "bf16 on the CPU needs a build with --features mkl (MKL's bf16 GEMM; see README, Performance)".into(),
+        ),
+        GemmPrecision::Bf16 if !cpu_has_bf16() => Some("bf16 on the CPU needs AVX512-BF16 or AMX-BF16 (this CPU has neither)".into()),
+        GemmPrecision::Bf16 => None,
+    }
+}
+
+fn cpu_has_bf16() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // std has no stable detection for amx-bf16; avx512bf16 ships on every AMX CPU.
+        std::fs::read_to_string("/proc/cpuinfo").map(|s| s.contains(" avx512_bf16") || s.contains(" amx_bf16")).unwrap_or(false)
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
+/// True when this build carries the MKL kernels.
+pub const HAS_MKL: bool = cfg!(feature = "mkl");
+
+/// f32 -> bf16 bits, round to nearest even; NaN stays NaN.
+#[inline(always)]
+pub fn bf16_bits(x: f32) -> u16 {
+    let b = x.to_bits();
+    let round = 0x7fff + ((b >> 16) & 1);
+    let rounded = (b.wrapping_add(round) >> 16) as u16;
+    // A select, not a branch, so the conversion loops vectorise.
+    if x.is_nan() { ((b >> 16) | 0x40) as u16 } else { rounded }
+}
+
+super::ops::multiversion! {
+    pub fn to_bf16(src: &[f32], dst: &mut [u16]) {
+        for (d, &s) in dst.iter_mut().zip(src) {
+            *d = bf16_bits(s);
+        }
+    }
+}
+
+/// A matrix operand: row-major rows of `cols` values, `ld` apart.
+#[derive(Clone, Copy)]
+pub struct Operand<'a, T> {
+    pub data: &'a [T],
+    pub ld: usize,
+}
+
+#[cfg(feature = "mkl")]
+pub mod mkl {
+    //! The MKL entry points used (LP64: MKL_INT is i32), and safe row-major wrappers.
+    use super::Operand;
+
+    const ROW_MAJOR: i32 = 101;
+    const NO_TRANS: i32 = 111;
+    const TRANS: i32 = 112;
+
+    extern "C" {
+        fn syscall(number: i64, ...) -> i64;
+        fn cblas_sgemm(layout: i32, ta: i32, tb: i32, m: i32, n: i32, k: i32, alpha: f32, a: *const f32, lda: i32, b: *const f32, ldb: i32, beta: f32, c: *mut f32, ldc: i32);
+        fn cblas_sgemm_pack_get_size(identifier: i32, m: i32, n: i32, k: i32) -> usize;
+        fn cblas_sgemm_pack(layout: i32, identifier: i32, trans: i32, m: i32, n: i32, k: i32, alpha: f32, src: *const f32, ld: i32, dest: *mut f32);
+        fn cblas_sgemm_compute(layout: i32, ta: i32, tb: i32, m: i32, n: i32, k: i32, a: *const f32, lda: i32, b: *const f32, ldb: i32, beta: f32, c: *mut f32, ldc: i32);
+        fn cblas_gemm_bf16bf16f32_pack_get_size(identifier: i32, m: i32, n: i32, k: i32) -> usize;
+        fn cblas_gemm_bf16bf16f32_pack(layout: i32, identifier: i32, trans: i32, m: i32, n: i32, k: i32, src: *const u16, ld: i32, dest: *mut u16);
+        fn cblas_gemm_bf16bf16f32_compute(layout: i32, ta: i32, tb: i32, m: i32, n: i32, k: i32, alpha: f32, a: *const u16, lda: i32, b: *const u16, ldb: i32, beta: f32, c: *mut f32, ldc: i32);
+        fn cblas_gemm_bf16bf16f32(layout: i32, ta: i32, tb: i32, m: i32, n: i32, k: i32, alpha: f32, a: *const u16, lda: i32, b: *const u16, ldb: i32, beta: f32, c: *mut f32, ldc: i32);
+    }
+
+    /// Linux hands out AMX tile state only to processes that ask (arch_prctl
+    /// ARCH_REQ_XCOMP_PERM for XTILEDATA); without it MKL quietly runs AVX512-BF16 at a
+    /// fraction of the speed. Asked once; a refusal just leaves that fallback.
+    pub fn request_amx() -> bool {
+        static GRANTED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+        *GRANTED.get_or_init(|| {
+            #[cfg(all(target_os = "linux", target_arch = "x86_64"))]
+            {
+                const SYS_ARCH_PRCTL: i64 = 158;
+                const ARCH_REQ_XCOMP_PERM: i64 = 0x1023;
+                const XFEATURE_XTILEDATA: i64 = 18;
+                // SAFETY: a plain syscall with integer arguments; it touches no memory.
+                let rc = unsafe { syscall(SYS_ARCH_PRCTL, ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA) };
+                rc == 0
+            }
+            #[cfg(not(all(target_os = "linux", target_arch = "x86_64")))]
+            {
+                false
+            }
+        })
+    }
+
+    fn i(v: usize) -> i32 {
+        i32::try_from(v).expect("GEMM dimension exceeds MKL's LP64 range")
+    }
+
+    /// Checks that `op` holds `rows` rows of `cols` values at stride `op.ld`.
+    fn check<T>(op: &Operand<T>, rows: usize, cols: usize, what: &str) {
+        assert!(op.ld >= cols, "{what}: ld {} < cols {cols}", op.ld);
+        assert!(rows == 0 || op.data.len() >= (rows - 1) * op.ld + cols, "{what}: {} values for {rows}x{cols} at ld {}", op.data.len(), op.ld);
+    }
+
+    /// C (m x n) = A (m x k) . B' + beta C, where B' is B (k x n) or, with `b_transposed`,
+    /// B is (n x k) and B' its transpose.
+    #[allow(clippy::too_many_arguments)]
+    pub fn sgemm(m: usize, n: usize, k: usize, a: Operand<f32>, b: Operand<f32>, b_transposed: bool, beta: f32, c: &mut [f32], ldc: usize) {
+        check(&a, m, k, "A");
+        if b_transposed { check(&b, n, k, "B") } else { check(&b, k, n, "B") }
+        assert!(ldc >= n && (m == 0 || c.len() >= (m - 1) * ldc + n), "C too small");
+        if m == 0 || n == 0 {
+            return;
+        }
+        let tb = if b_transposed { TRANS } else { NO_TRANS };
+        // SAFETY: every operand was bounds-checked above for its row-major extent.
+        unsafe { cblas_sgemm(ROW_MAJOR, NO_TRANS, tb, i(m), i(n), i(k), 1.0, a.data.as_ptr(), i(a.ld), b.data.as_ptr(), i(b.ld), beta, c.as_mut_ptr(), i(ldc)) }
+    }
+
+    const B_MATRIX: i32 = 162;
+    const PACKED: i32 = 151;
+
+    /// A weight B (n x k, row-major, used transposed) in MKL's internal layout for A
+    /// operands of up to `m` rows: packed once, so no call re-lays it out.
+    pub enum Packed {
+        F32 { data: Vec<f32>, m: usize, n: usize, k: usize },
+        Bf16 { data: Vec<u16>, m: usize, n: usize, k: usize },
+    }
+
+    impl Packed {
+        pub fn f32(m: usize, n: usize, k: usize, b_nk: &[f32]) -> Self {
+            assert_eq!(b_nk.len(), n * k);
+            // SAFETY: integer-only query.
+            let bytes = unsafe { cblas_sgemm_pack_get_size(B_MATRIX, i(m), i(n), i(k)) };
+            let mut data = vec![0f32; bytes.div_ceil(4)];
+            // SAFETY: src holds n x k values at ld k; dest has the size MKL asked for.
+            unsafe { cblas_sgemm_pack(ROW_MAJOR, B_MATRIX, TRANS, i(m), i(n), i(k), 1.0, b_nk.as_ptr(), i(k), data.as_mut_ptr()) };
+            Packed::F32 { data, m, n, k }
+        }
+
+        pub fn bf16(m: usize, n: usize, k: usize, b_nk: &[u16]) -> Self {
+            assert_eq!(b_nk.len(), n * k);
+            request_amx();
+            // SAFETY: integer-only query.
+            let bytes = unsafe { cblas_gemm_bf16bf16f32_pack_get_size(B_MATRIX, i(m), i(n), i(k)) };
+            let mut data = vec![0u16; bytes.div_ceil(2)];
+            // SAFETY: as in `f32`.
+            unsafe { cblas_gemm_bf16bf16f32_pack(ROW_MAJOR, B_MATRIX, TRANS, i(m), i(n), i(k), b_nk.as_ptr(), i(k), data.as_mut_ptr()) };
+            Packed::Bf16 { data, m, n, k }
+        }
+
+        /// (max rows, n, k).
+        pub fn dims(&self) -> (usize, usize, usize) {
+            match *self {
+                Packed::F32 { m, n, k, .. } | Packed::Bf16 { m, n, k, .. } => (m, n, k),
+            }
+        }
+
+        /// As [`Packed::gemm`] for A already rounded to bf16 (bf16 weights only).
+        pub fn gemm_bf16_input(&self, rows: usize, a: Operand<u16>, beta: f32, c: &mut [f32], ldc: usize) {
+            let Packed::Bf16 { data, m, n, k } = self else { panic!("gemm_bf16_input on f32 weights") };
+            let (m, n, k) = (*m, *n, *k);
+            check(&a, rows, k, "A");
+            assert!(rows <= m, "packed for {m} rows, called with {rows}");
+            assert!(ldc >= n && (rows == 0 || c.len() >= (rows - 1) * ldc + n), "C too small");
+            if rows == 0 {
+                return;
+            }
+            // SAFETY: operands bounds-checked; B is MKL's own packed buffer for n, k.
+            unsafe { cblas_gemm_bf16bf16f32_compute(ROW_MAJOR, NO_TRANS, PACKED, i(rows), i(n), i(k), 1.0, a.data.as_ptr(), i(a.ld), data.as_ptr(), i(k), beta, c.as_mut_ptr(), i(ldc)) }
+        }
+
+        /// C (rows x n) = A (rows x k) . B^T + beta C. `a` is f32; the bf16 form rounds it
+        /// into `scratch` first.
+        pub fn gemm(&self, rows: usize, a: Operand<f32>, scratch: &mut Vec<u16>, beta: f32, c: &mut [f32], ldc: usize) {
+            let (m, n, k) = self.dims();
+            check(&a, rows, k, "A");
+            assert!(rows <= m, "packed for {m} rows, called with {rows}");
+            assert!(ldc >= n && (rows == 0 || c.len() >= (rows - 1) * ldc + n), "C too small");
+            if rows == 0 {
+                return;
+            }
+            match self {
+                // SAFETY: operands bounds-checked; B is MKL's own packed buffer for n, k.
+                Packed::F32 { data, .. } => unsafe {
+                    cblas_sgemm_compute(ROW_MAJOR, NO_TRANS, PACKED, i(rows), i(n), i(k), a.data.as_ptr(), i(a.ld), data.as_ptr(), i(k), beta, c.as_mut_ptr(), i(ldc))
+                },
+                Packed::Bf16 { data, .. } => {
+                    // Every element is overwritten below: grow without re-zeroing each call.
+                    if scratch.len() < rows * k {
+                        scratch.resize(rows * k, 0);
+                    }
+                    let scratch = &mut scratch[..rows * k];
+                    for (dst, src) in scratch.chunks_mut(k).zip(a.data.chunks(a.ld)) {
+                        super::to_bf16(&src[..k], dst);
+                    }
+                    // SAFETY: as above; scratch holds rows x k at ld k.
+                    unsafe {
+                        cblas_gemm_bf16bf16f32_compute(ROW_MAJOR, NO_TRANS, PACKED, i(rows), i(n), i(k), 1.0, scratch.as_ptr(), i(k), data.as_ptr(), i(k), beta, c.as_mut_ptr(), i(ldc))
+                    }
+                }
+            }
+        }
+    }
+
+    /// As [`sgemm`] with bf16 operands and f32 accumulation and output.
+    #[allow(clippy::too_many_arguments)]
+    pub fn gemm_bf16(m: usize, n: usize, k: usize, a: Operand<u16>, b: Operand<u16>, b_transposed: bool, beta: f32, c: &mut [f32], ldc: usize) {
+        check(&a, m, k, "A");
+        if b_transposed { check(&b, n, k, "B") } else { check(&b, k, n, "B") }
+        assert!(ldc >= n && (m == 0 || c.len() >= (m - 1) * ldc + n), "C too small");
+        if m == 0 || n == 0 {
+            return;
+        }
+        request_amx();
+        let tb = if b_transposed { TRANS } else { NO_TRANS };
+        // SAFETY: as in sgemm.
+        unsafe { cblas_gemm_bf16bf16f32(ROW_MAJOR, NO_TRANS, tb, i(m), i(n), i(k), 1.0, a.data.as_ptr(), i(a.ld), b.data.as_ptr(), i(b.ld), beta, c.as_mut_ptr(), i(ldc)) }
+    }
+}
+
+/// Rows per parallel task for an M-row product: one part per thread, in multiples of 16
+/// (AMX tile height, AVX-512 register count).
+pub fn rows_per_task(m: usize) -> usize {
+    let threads = rayon::current_num_threads().max(1);
+    m.div_ceil(threads).div_ceil(16).max(1) * 16
+}
+
+/// Weights of one projection, `n` outputs of `k` inputs given as (n x k) rows like
+/// PyTorch's `Linear.weight`, packed for MKL in the arithmetic they will be used in.
+#[cfg(feature = "mkl")]
+pub struct PackedWeight(mkl::Packed);
+
+#[cfg(feature = "mkl")]
+impl PackedWeight {
+    pub fn new(weight_nk: &[f32], n: usize, k: usize, precision: GemmPrecision) -> Self {
+        PackedWeight(match precision {
+            GemmPrecision::F32 => mkl::Packed::f32(BLOCK_ROWS, n, k, weight_nk),
+            GemmPrecision::Bf16 => {
+                let mut bits = vec![0u16; weight_nk.len()];
+                to_bf16(weight_nk, &mut bits);
+                mkl::Packed::bf16(BLOCK_ROWS, n, k, &bits)
+            }
+        })
+    }
+}
+
+#[cfg(feature = "mkl")]
+thread_local! {
+    /// Per-thread buffer for A rounded to bf16: reused across calls, never re-zeroed.
+    static BF16_SCRATCH: std::cell::RefCell<Vec<u16>> = const { std::cell::RefCell::new(Vec::new()) };
+}
+
+/// Rows of A per GEMM call: the (rows x n) f32 output block stays in L2 while the bias is
+/// written into it and MKL accumulates onto it, instead of streaming a 25 MB output three
+/// times through memory.
+#[cfg(feature = "mkl")]
+const BLOCK_ROWS: usize = 128;
+
+/// `y (m x n) = x (m x k) . W' + bias`, row blocks spread over the pool.
+#[cfg(feature = "mkl")]
+pub fn linear(x: &[f32], m: usize, w: &PackedWeight, bias: Option<&[f32]>) -> Vec<f32> {
+    let (_, n, k) = w.0.dims();
+    assert_eq!(x.len(), m * k, "linear: input is not m x k");
+    if let Some(b) = bias {
+        assert_eq!(b.len(), n, "linear: bias length");
+    }
+    let rows = rows_per_task(m).min(BLOCK_ROWS);
+    let mut y: Vec<f32> = Vec::with_capacity(m * n);
+    y.spare_capacity_mut()[..m * n].par_chunks_mut(rows * n).zip(x.par_chunks(rows * k)).for_each(|(block, x)| {
+        let block = fill_rows(block, n, bias);
+        BF16_SCRATCH.with_borrow_mut(|scratch| w.0.gemm(x.len() / k, Operand { data: x, ld: k }, scratch, 1.0, block, n));
+    });
+    // SAFETY: the blocks cover all m * n elements, each initialised in its task.
+    unsafe { y.set_len(m * n) };
+    y
+}
+
+/// Fills each row of `block` (rows of `bias.len()` values) with `bias`, or zeros.
+#[cfg(feature = "mkl")]
+fn fill_rows<'a>(block: &'a mut [std::mem::MaybeUninit<f32>], n: usize, bias: Option<&[f32]>) -> &'a mut [f32] {
+    for row in block.chunks_mut(n) {
+        match bias {
+            // SAFETY: `row` and `b` are both n long and do not overlap.
+            Some(b) => unsafe { std::ptr::copy_nonoverlapping(b.as_ptr(), row.as_mut_ptr() as *mut f32, n) },
+            None => row.iter_mut().for_each(|o| {
+                o.write(0.0);
+            }),
+        }
+    }
+    // SAFETY: every element was written just above.
+    unsafe { super::ops::assume_init_mut(block) }
+}
+
+#[cfg(feature = "mkl")]
+thread_local! {
+    /// Per-thread hidden activations of one row block of the fused MLP.
+    static MLP_HIDDEN: std::cell::RefCell<(Vec<f32>, Vec<u16>)> = const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
+}
+
+/// `fc2(gelu(fc1(x)))` one row block at a time, so the 4x-wide hidden activations of a
+/// block stay in cache between the two GEMMs instead of going through memory three times.
+#[cfg(feature = "mkl")]
+pub fn mlp(x: &[f32], m: usize, fc1: &PackedWeight, b1: Option<&[f32]>, fc2: &PackedWeight, b2: Option<&[f32]>) -> Vec<f32> {
+    let (_, hidden, k) = fc1.0.dims();
+    let (_, n, k2) = fc2.0.dims();
+    assert_eq!(k2, hidden, "mlp: fc2 takes {k2}, fc1 gives {hidden}");
+    assert_eq!(x.len(), m * k, "mlp: input is not m x k");
+    let rows = rows_per_task(m).min(BLOCK_ROWS);
+    let mut y: Vec<f32> = Vec::with_capacity(m * n);
+    y.spare_capacity_mut()[..m * n].par_chunks_mut(rows * n).zip(x.par_chunks(rows * k)).for_each(|(block, x)| {
+        let r = x.len() / k;
+        MLP_HIDDEN.with_borrow_mut(|(h, hb)| {
+            if h.len() < r * hidden {
+                h.resize(r * hidden, 0.0);
+            }
+            let h = &mut h[..r * hidden];
+            let h = fill_rows(super::ops::as_uninit_mut(h), hidden, b1);
+            BF16_SCRATCH.with_borrow_mut(|scratch| fc1.0.gemm(r, Operand { data: x, ld: k }, scratch, 1.0, h, hidden));
+            let out = fill_rows(block, n, b2);
+            match &fc2.0 {
+                mkl::Packed::F32 { .. } => {
+                    super::ops::gelu_erf_in_place(h);
+                    BF16_SCRATCH.with_borrow_mut(|scratch| fc2.0.gemm(r, Operand { data: h, ld: hidden }, scratch, 1.0, out, n));
+                }
+                mkl::Packed::Bf16 { .. } => {
+                    if hb.len() < r * hidden {
+                        hb.resize(r * hidden, 0);
+                    }
+                    let hb = &mut hb[..r * hidden];
+                    super::ops::gelu_erf_to_bf16(h, hb);
+                    fc2.0.gemm_bf16_input(r, Operand { data: hb, ld: hidden }, 1.0, out, n);
+                }
+            }
+        });
+    });
+    // SAFETY: the blocks cover all m * n elements, each initialised in its task.
+    unsafe { y.set_len(m * n) };
+    y
+}
+
+/// Self-attention over a packed (b, n, 3d) q|k|v buffer, d = heads * head_dim: per (image,
+/// head) `softmax(q k^T / sqrt(head_dim)) v`, read straight out of the packed rows (no
+/// head permutes) and returned as (b, n, d) with heads concatenated.
+#[cfg(feature = "mkl")]
+pub fn self_attention(qkv: &[f32], b: usize, n: usize, heads: usize, head_dim: usize, precision: GemmPrecision) -> Vec<f32> {
+    let d = heads * head_dim;
+    let row = 3 * d;
+    assert_eq!(qkv.len(), b * n * row, "attention: qkv is not (b, n, 3d)");
+    let scale = 1.0 / (head_dim as f32).sqrt();
+    let qkv_bf16: Vec<u16> = match precision {
+        GemmPrecision::F32 => Vec::new(),
+        GemmPrecision::Bf16 => {
+            let mut v = vec![0u16; qkv.len()];
+            v.par_chunks_mut(1 << 16).zip(qkv.par_chunks(1 << 16)).for_each(|(d, s)| to_bf16(s, d));
+            v
+        }
+    };
+    struct Scratch {
+        scores: Vec<f32>,
+        probs: Vec<f32>,
+        probs_bf16: Vec<u16>,
+    }
+    let parts: Vec<Vec<f32>> = (0..b * heads)
+        .into_par_iter()
+        .map_init(
+            || Scratch { scores: vec![0f32; n * n], probs: vec![0f32; n * n], probs_bf16: vec![0u16; n * n] },
+            |s, task| {
+                let (img, h) = (task / heads, task % heads);
+                let base = img * n * row + h * head_dim;
+                let mut ctx = vec![0f32; n * head_dim];
+                match precision {
+                    GemmPrecision::F32 => {
+                        let at = |off: usize| Operand { data: &qkv[base + off..], ld: row };
+                        mkl::sgemm(n, n, head_dim, at(0), at(d), true, 0.0, &mut s.scores, n);
+                        for (p, r) in s.probs.chunks_mut(n).zip(s.scores.chunks(n)) {
+                            super::ops::scaled_softmax_row(r, super::ops::as_uninit_mut(p), scale);
+                        }
+                        mkl::sgemm(n, head_dim, n, Operand { data: &s.probs, ld: n }, at(2 * d), false, 0.0, &mut ctx, head_dim);
+                    }
+                    GemmPrecision::Bf16 => {
+                        let at = |off: usize| Operand { data: &qkv_bf16[base + off..], ld: row };
+                        mkl::gemm_bf16(n, n, head_dim, at(0), at(d), true, 0.0, &mut s.scores, n);
+                        let p = &mut s.probs[..n];
+                        for (pb, r) in s.probs_bf16.chunks_mut(n).zip(s.scores.chunks(n)) {
+                            super::ops::scaled_softmax_row(r, super::ops::as_uninit_mut(p), scale);
+                            to_bf16(p, pb);
+                        }
+                        mkl::gemm_bf16(n, head_dim, n, Operand { data: &s.probs_bf16, ld: n }, at(2 * d), false, 0.0, &mut ctx, head_dim);
+                    }
+                }
+                ctx
+            },
+        )
+        .collect();
+    let mut out = vec![0f32; b * n * d];
+    for (task, ctx) in parts.iter().enumerate() {
+        let (img, h) = (task / heads, task % heads);
+        for (t, src) in ctx.chunks(head_dim).enumerate() {
+            let at = (img * n + t) * d + h * head_dim;
+            out[at..at + head_dim].copy_from_slice(src);
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn bf16_rounding_is_nearest_even() {
+        for x in [1.0f32, -2.5, 3.0e-3, 65504.0, f32::INFINITY, f32::MIN_POSITIVE, 0.0, -0.0, 1.0 + 1.0 / 256.0, 1.0 + 3.0 / 256.0] {
+            assert_eq!(bf16_bits(x), half::bf16::from_f32(x).to_bits(), "{x}");
+        }
+        assert!(half::bf16::from_bits(bf16_bits(f32::NAN)).is_nan());
+        let mut state = 0x1234_5678u32;
+        for _ in 0..100_000 {
+            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
+            let x = f32::from_bits(state);
+            if !x.is_nan() {
+                assert_eq!(bf16_bits(x), half::bf16::from_f32(x).to_bits(), "{x:e}");
+            }
+        }
+    }
+
+    #[test]
+    fn row_split_covers_m_in_tile_multiples() {
+        for m in [1, 15, 16, 17, 257, 2056] {
+            let r = rows_per_task(m);
+            assert_eq!(r % 16, 0);
+            assert!(r * rayon::current_num_threads() >= m);
+        }
+    }
+
+    #[test]
+    fn bf16_reported_unavailable_without_mkl() {
+        if !HAS_MKL {
+            assert!(unavailable_reason(GemmPrecision::Bf16).unwrap().contains("--features mkl"));
+        }
+        assert!(unavailable_reason(GemmPrecision::F32).is_none());
+    }
+
+    #[cfg(feature = "mkl")]
+    #[test]
+    fn mkl_linear_matches_naive() {
+        // m spans two blocks and ends in a short one; n, k are not multiples of 16.
+        let (m, k, n) = (37 + BLOCK_ROWS, 50, 23);
+        let x: Vec<f32> = (0..m * k).map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0).collect();
+        let w: Vec<f32> = (0..n * k).map(|i| ((i * 104_729) % 97) as f32 / 48.0 - 1.0).collect();
+        let bias: Vec<f32> = (0..n).map(|i| i as f32 * 0.1).collect();
+        let want: Vec<f64> = (0..m * n)
+            .map(|idx| {
+                let (r, c) = (idx / n, idx % n);
+                bias[c] as f64 + (0..k).map(|j| x[r * k + j] as f64 * w[c * k + j] as f64).sum::<f64>()
+            })
+            .collect();
+        let f = linear(&x, m, &PackedWeight::new(&w, n, k, GemmPrecision::F32), Some(&bias));
+        let err = f.iter().zip(&want).map(|(a, b)| (*a as f64 - b).abs()).fold(0.0, f64::max);
+        assert!(err < 1e-4, "f32 error {err}");
+        if unavailable_reason(GemmPrecision::Bf16).is_none() {
+            let h = linear(&x, m, &PackedWeight::new(&w, n, k, GemmPrecision::Bf16), Some(&bias));
+            let err = h.iter().zip(&want).map(|(a, b)| (*a as f64 - b).abs()).fold(0.0, f64::max);
+            // bf16 keeps 8 significant bits: |x|,|w| <= 1 over k = 50 terms.
+            assert!(err < 0.2 && err > 0.0, "bf16 error {err}");
+        }
+    }
+}
