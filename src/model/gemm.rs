@@ -256,11 +256,14 @@ pub mod mkl {
     }
 }
 
-/// Rows per parallel task for an M-row product: one part per thread, in multiples of 16
-/// (AMX tile height, AVX-512 register count).
-pub fn rows_per_task(m: usize) -> usize {
+/// Rows of A per GEMM call for an `m`-row product: at most [`BLOCK_ROWS`], and an equal
+/// number of near-equal blocks per thread, so no thread idles at the end (257 rows on two
+/// threads are four blocks of 65, not 128 + 128 + 1).
+#[cfg(feature = "mkl")]
+pub fn block_rows(m: usize) -> usize {
     let threads = rayon::current_num_threads().max(1);
-    m.div_ceil(threads).div_ceil(16).max(1) * 16
+    let blocks = threads * m.div_ceil(threads * BLOCK_ROWS).max(1);
+    m.div_ceil(blocks).max(1)
 }
 
 /// Weights of one projection, `n` outputs of `k` inputs given as (n x k) rows like
@@ -302,7 +305,7 @@ pub fn linear(x: &[f32], m: usize, w: &PackedWeight, bias: Option<&[f32]>) -> Ve
     if let Some(b) = bias {
         assert_eq!(b.len(), n, "linear: bias length");
     }
-    let rows = rows_per_task(m).min(BLOCK_ROWS);
+    let rows = block_rows(m);
     let mut y: Vec<f32> = Vec::with_capacity(m * n);
     y.spare_capacity_mut()[..m * n].par_chunks_mut(rows * n).zip(x.par_chunks(rows * k)).for_each(|(block, x)| {
         let block = fill_rows(block, n, bias);
@@ -343,7 +346,7 @@ pub fn mlp(x: &[f32], m: usize, fc1: &PackedWeight, b1: Option<&[f32]>, fc2: &Pa
     let (_, n, k2) = fc2.0.dims();
     assert_eq!(k2, hidden, "mlp: fc2 takes {k2}, fc1 gives {hidden}");
     assert_eq!(x.len(), m * k, "mlp: input is not m x k");
-    let rows = rows_per_task(m).min(BLOCK_ROWS);
+    let rows = block_rows(m);
     let mut y: Vec<f32> = Vec::with_capacity(m * n);
     y.spare_capacity_mut()[..m * n].par_chunks_mut(rows * n).zip(x.par_chunks(rows * k)).for_each(|(block, x)| {
         let r = x.len() / k;
@@ -461,12 +464,22 @@ mod tests {
         }
     }
 
+    #[cfg(feature = "mkl")]
     #[test]
-    fn row_split_covers_m_in_tile_multiples() {
-        for m in [1, 15, 16, 17, 257, 2056] {
-            let r = rows_per_task(m);
-            assert_eq!(r % 16, 0);
-            assert!(r * rayon::current_num_threads() >= m);
+    fn row_blocks_are_bounded_and_balanced_across_threads() {
+        let threads = rayon::current_num_threads();
+        for m in [1, 15, 16, 17, 257, 1000, 2056, 8 * 1370] {
+            let r = block_rows(m);
+            assert!(r >= 1 && r <= BLOCK_ROWS, "m {m}: {r} rows");
+            let blocks = m.div_ceil(r);
+            // Per thread, the busiest and the idlest differ by at most one block.
+            let per_thread = blocks.div_ceil(threads);
+            assert!(per_thread * threads - blocks < threads || blocks < threads, "m {m}: {blocks} blocks of {r}");
+        }
+        // The published batch shapes: 257 and 2056 rows on two threads.
+        if threads == 2 {
+            assert_eq!(block_rows(257), 65);
+            assert_eq!(block_rows(2056), 115);
         }
     }
 

@@ -134,7 +134,10 @@ fn exp_f32(x: f32) -> f32 {
     let z = r * r;
     let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1) * r + 5.000_000_1e-1;
     let y = p * z + r + 1.0;
-    y * f32::from_bits(((n as i32 + 127) as u32) << 23)
+    // 2^n from n's bits: adding 1.5 * 2^23 leaves the integer n in the low mantissa bits.
+    // (`n as i32` would be a saturating cast, which LLVM does not vectorise.)
+    let n_bits = (n + 12_582_912.0).to_bits().wrapping_sub(0x4B40_0000);
+    y * f32::from_bits(n_bits.wrapping_add(127) << 23)
 }
 
 multiversion! {
@@ -150,19 +153,24 @@ multiversion! {
             }
         }
         let max = chunks.remainder().iter().fold(lanes.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)), |a, &b| a.max(b)) * scale;
-        for (o, &v) in out.iter_mut().zip(row) {
-            o.write(exp_f32(v * scale - max));
-        }
-        // SAFETY: every element was written by the loop above.
-        let out = unsafe { assume_init_mut(&mut out[..row.len()]) };
         let mut sums = [0f32; L];
-        let mut chunks = out.chunks_exact(L);
-        for c in &mut chunks {
-            for (s, &v) in sums.iter_mut().zip(c) {
-                *s += v;
+        let n = row.len();
+        let whole = n - n % L;
+        for (oc, rc) in out[..whole].chunks_exact_mut(L).zip(row[..whole].chunks_exact(L)) {
+            for ((o, &v), s) in oc.iter_mut().zip(rc).zip(sums.iter_mut()) {
+                let e = exp_f32(v * scale - max);
+                o.write(e);
+                *s += e;
             }
         }
-        let sum: f32 = sums.iter().sum::<f32>() + chunks.remainder().iter().sum::<f32>();
+        let mut sum: f32 = sums.iter().sum();
+        for (o, &v) in out[whole..n].iter_mut().zip(&row[whole..]) {
+            let e = exp_f32(v * scale - max);
+            o.write(e);
+            sum += e;
+        }
+        // SAFETY: every element was written by the loops above.
+        let out = unsafe { assume_init_mut(&mut out[..n]) };
         let inv = 1.0 / sum;
         for o in out.iter_mut() {
             *o *= inv;
