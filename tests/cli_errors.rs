@@ -63,3 +63,19 @@ fn bf16_on_the_cpu_is_refused_with_a_reason() {
     assert!(!ok);
     assert!(last_line(&err).contains("bf16") && last_line(&err).contains("CUDA"), "{err}");
 }
+
+/// Without the mkl feature there is no CPU bf16 GEMM: every command that takes
+/// `--precision bf16` refuses it before loading anything, naming the build option.
+#[test]
+fn bf16_without_mkl_is_refused_up_front() {
+    if msg_server::model::gemm::HAS_MKL {
+        return; // bf16 runs in this build: tests/bf16_agreement.rs measures it.
+    }
+    let (ok, err) = run(&["bench", "--what", "model", "--precision", "bf16", "--batches", "1", "--iters", "1", "--backbone", "small"]);
+    assert!(!ok);
+    assert!(last_line(&err).contains("--features mkl"), "{err}");
+    let d = tempfile::tempdir().unwrap();
+    let (ok, err) = run(&["serve", "--precision", "bf16", "--in-memory", "--port", "0", "--dinov2", d.path().to_str().unwrap(), "--aomsg", d.path().join("x.pth").to_str().unwrap()]);
+    assert!(!ok, "serve must not start: {err}");
+    assert!(last_line(&err).contains("--features mkl"), "{err}");
+}

@@ -47,10 +47,6 @@ impl Dense {
         Ok(Self { n, k, kernel: Kernel::Candle { weight_t: weight.t()?.contiguous()?, bias: bias.cloned() } })
     }
 
-    pub fn out_features(&self) -> usize {
-        self.n
-    }
-
     /// (..., k) -> (..., n).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims().to_vec();
