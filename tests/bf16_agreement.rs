@@ -139,8 +139,9 @@ fn bf16_graphs_agree_with_f32_or_bf16_is_refused() {
     }
 }
 
-/// DINOv2 tokens of the fixture pixels, bf16 GEMMs vs f32. PyTorch's bf16 autocast on the
-/// same model and pixels gives CLS cosine 0.9996 (min 0.9993) and 2.8% relative error.
+/// DINOv2 tokens of the fixture pixels, bf16 GEMMs vs f32. PyTorch bf16 autocast on the
+/// same model and pixels gives CLS cosine 0.9996 (min 0.9993) and 2.8% relative error
+/// (`bench/torch_bf16_drift.py`).
 #[test]
 fn bf16_backbone_tokens_stay_close_to_f32() {
     let shared = require_shared!();

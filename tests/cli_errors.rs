@@ -57,13 +57,6 @@ fn missing_weights_fail_cleanly() {
     assert!(!err.contains("panicked"));
 }
 
-#[test]
-fn bf16_on_the_cpu_is_refused_with_a_reason() {
-    let (ok, err) = run(&["bench", "--what", "model", "--precision", "bf16", "--batches", "1"]);
-    assert!(!ok);
-    assert!(last_line(&err).contains("bf16") && last_line(&err).contains("CUDA"), "{err}");
-}
-
 /// Without the mkl feature there is no CPU bf16 GEMM: every command that takes
 /// `--precision bf16` refuses it before loading anything, naming the build option.
 #[test]

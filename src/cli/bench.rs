@@ -92,6 +92,18 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
+/// Median wall time of `iters` (at least one) runs of `f`, after one untimed warm-up run.
+fn median_secs(iters: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    f()?;
+    let mut times = Vec::new();
+    for _ in 0..iters.max(1) {
+        let t = Instant::now();
+        f()?;
+        times.push(t.elapsed().as_secs_f64());
+    }
+    Ok(median(times))
+}
+
 fn rss_kib() -> Option<u64> {
     let s = std::fs::read_to_string("/proc/self/status").ok()?;
     s.lines().find(|l| l.starts_with("VmRSS:"))?.split_whitespace().nth(1)?.parse().ok()
@@ -120,14 +132,8 @@ fn bench_model(args: &BenchArgs, backbone_only: bool) -> Result<serde_json::Valu
             }
             Ok(())
         };
-        run()?; // warm-up: caches position embeddings, faults in weights
-        let mut times = Vec::new();
-        for _ in 0..args.iters.max(1) {
-            let t = Instant::now();
-            run()?;
-            times.push(t.elapsed().as_secs_f64());
-        }
-        let secs = median(times);
+        // The warm-up caches position embeddings and faults in the weights.
+        let secs = median_secs(args.iters, run)?;
         tracing::info!(batch = b, ms = secs * 1e3, frames_per_s = b as f64 / secs, "timed");
         rows.push(serde_json::json!({"batch": b, "ms_per_batch": secs * 1e3, "frames_per_s": b as f64 / secs}));
     }
@@ -208,25 +214,14 @@ fn bench_gemm(args: &BenchArgs) -> Result<serde_json::Value> {
             x.matmul(&w_t)?;
             Ok(())
         };
-        candle()?;
-        let mut times = Vec::new();
-        for _ in 0..args.iters.max(1) {
-            let t = Instant::now();
-            candle()?;
-            times.push(t.elapsed().as_secs_f64());
-        }
-        let secs = median(times);
+        let secs = median_secs(args.iters, candle)?;
         rows.push(serde_json::json!({"kernel": "candle-f32", "m": m, "n": n, "k": k, "ms": secs * 1e3, "gflop_per_s": 2.0 * (m * n * k) as f64 / secs / 1e9}));
         for &(name, p) in &precisions {
             let dense = Dense::new(&w, None, p)?;
-            dense.forward(&x)?;
-            let mut times = Vec::new();
-            for _ in 0..args.iters.max(1) {
-                let t = Instant::now();
+            let secs = median_secs(args.iters, || -> Result<()> {
                 dense.forward(&x)?;
-                times.push(t.elapsed().as_secs_f64());
-            }
-            let secs = median(times);
+                Ok(())
+            })?;
             let gflops = 2.0 * (m * n * k) as f64 / secs / 1e9;
             tracing::info!(kernel = name, m, n, k, gflops, "timed");
             rows.push(serde_json::json!({"kernel": name, "m": m, "n": n, "k": k, "ms": secs * 1e3, "gflop_per_s": gflops}));

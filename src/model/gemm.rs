@@ -139,14 +139,20 @@ pub mod mkl {
         assert!(rows == 0 || op.data.len() >= (rows - 1) * op.ld + cols, "{what}: {} values for {rows}x{cols} at ld {}", op.data.len(), op.ld);
     }
 
+    /// Bounds of an unpacked product's operands; false when there is nothing to compute.
+    #[allow(clippy::too_many_arguments)]
+    fn check_unpacked<T>(m: usize, n: usize, k: usize, a: &Operand<T>, b: &Operand<T>, b_transposed: bool, c: &[f32], ldc: usize) -> bool {
+        check(a, m, k, "A");
+        if b_transposed { check(b, n, k, "B") } else { check(b, k, n, "B") }
+        assert!(ldc >= n && (m == 0 || c.len() >= (m - 1) * ldc + n), "C too small");
+        m > 0 && n > 0
+    }
+
     /// C (m x n) = A (m x k) . B' + beta C, where B' is B (k x n) or, with `b_transposed`,
     /// B is (n x k) and B' its transpose.
     #[allow(clippy::too_many_arguments)]
     pub fn sgemm(m: usize, n: usize, k: usize, a: Operand<f32>, b: Operand<f32>, b_transposed: bool, beta: f32, c: &mut [f32], ldc: usize) {
-        check(&a, m, k, "A");
-        if b_transposed { check(&b, n, k, "B") } else { check(&b, k, n, "B") }
-        assert!(ldc >= n && (m == 0 || c.len() >= (m - 1) * ldc + n), "C too small");
-        if m == 0 || n == 0 {
+        if !check_unpacked(m, n, k, &a, &b, b_transposed, c, ldc) {
             return;
         }
         let tb = if b_transposed { TRANS } else { NO_TRANS };
@@ -243,10 +249,7 @@ pub mod mkl {
     /// As [`sgemm`] with bf16 operands and f32 accumulation and output.
     #[allow(clippy::too_many_arguments)]
     pub fn gemm_bf16(m: usize, n: usize, k: usize, a: Operand<u16>, b: Operand<u16>, b_transposed: bool, beta: f32, c: &mut [f32], ldc: usize) {
-        check(&a, m, k, "A");
-        if b_transposed { check(&b, n, k, "B") } else { check(&b, k, n, "B") }
-        assert!(ldc >= n && (m == 0 || c.len() >= (m - 1) * ldc + n), "C too small");
-        if m == 0 || n == 0 {
+        if !check_unpacked(m, n, k, &a, &b, b_transposed, c, ldc) {
             return;
         }
         request_amx();
