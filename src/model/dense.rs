@@ -47,6 +47,15 @@ impl Dense {
         Ok(Self { n, k, kernel: Kernel::Candle { weight_t: weight.t()?.contiguous()?, bias: bias.cloned() } })
     }
 
+    /// The packed weight and bias, when this projection runs on MKL.
+    #[cfg(feature = "mkl")]
+    pub fn mkl_projection(&self) -> Option<super::fused_layer::Projection<'_>> {
+        match &self.kernel {
+            Kernel::Mkl { weight, bias } => Some(super::fused_layer::Projection { weight, bias: bias.as_deref() }),
+            Kernel::Candle { .. } => None,
+        }
+    }
+
     /// (..., k) -> (..., n).
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims().to_vec();

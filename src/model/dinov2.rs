@@ -255,6 +255,9 @@ struct Layer {
     norm2: LayerNorm,
     ffn: Ffn,
     scale2: Tensor,
+    /// The layer scales as f32 values, for the fused layer (mkl builds).
+    #[cfg(feature = "mkl")]
+    scales_f32: Option<(Vec<f32>, Vec<f32>)>,
 }
 
 fn layer_norm(d: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
@@ -264,13 +267,40 @@ fn layer_norm(d: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
 impl Layer {
     fn new(vb: VarBuilder, cfg: &Dinov2Config, gemm: GemmPrecision) -> Result<Self> {
         let d = cfg.hidden_size;
+        let scale1 = vb.get(d, "layer_scale1.lambda1")?;
+        let scale2 = vb.get(d, "layer_scale2.lambda1")?;
+        #[cfg(feature = "mkl")]
+        let scales_f32 = if scale1.dtype() == DType::F32 && scale1.device().is_cpu() { Some((scale1.to_vec1()?, scale2.to_vec1()?)) } else { None };
         Ok(Self {
             norm1: layer_norm(d, cfg.layer_norm_eps, vb.pp("norm1"))?,
             attention: Attention::new(vb.pp("attention"), cfg, gemm)?,
-            scale1: vb.get(d, "layer_scale1.lambda1")?,
+            scale1,
             norm2: layer_norm(d, cfg.layer_norm_eps, vb.pp("norm2"))?,
             ffn: Ffn::new(vb.clone(), cfg, gemm)?,
-            scale2: vb.get(d, "layer_scale2.lambda1")?,
+            scale2,
+            #[cfg(feature = "mkl")]
+            scales_f32,
+        })
+    }
+
+    /// This layer's parameters for the fused slice kernel, when every part runs on MKL.
+    #[cfg(feature = "mkl")]
+    fn fused(&self) -> Option<super::fused_layer::LayerParts<'_>> {
+        let Ffn::Mlp(mlp) = &self.ffn else { return None };
+        let (scale1, scale2) = self.scales_f32.as_ref()?;
+        let core = &self.attention.core;
+        Some(super::fused_layer::LayerParts {
+            norm1: &self.norm1,
+            qkv: self.attention.qkv.mkl_projection()?,
+            heads: core.heads,
+            head_dim: core.head_dim,
+            out: self.attention.out.mkl_projection()?,
+            scale1,
+            norm2: &self.norm2,
+            fc1: mlp.fc1.mkl_projection()?,
+            fc2: mlp.fc2.mkl_projection()?,
+            scale2,
+            precision: core.precision,
         })
     }
 
@@ -368,10 +398,80 @@ impl Dinov2 {
         let patches = self.patch.forward(&x)?;
         let cls = self.cls_token.broadcast_as((b, 1, self.cfg.hidden_size))?;
         let tokens = Tensor::cat(&[&cls, &patches], 1)?;
-        let mut hidden = tokens.broadcast_add(&self.position_embeddings_for(h, w)?)?;
+        let hidden = tokens.broadcast_add(&self.position_embeddings_for(h, w)?)?;
+        self.layernorm.forward(&self.encode(hidden, true)?)
+    }
+
+    /// The encoder layers; with `fuse`, fused per layer where this build and the weights
+    /// allow (same arithmetic, fewer passes over memory: `fused_layer.rs`).
+    fn encode(&self, mut hidden: Tensor, fuse: bool) -> Result<Tensor> {
+        #[cfg(feature = "mkl")]
+        if fuse && hidden.device().is_cpu() && hidden.dtype() == DType::F32 {
+            if let Some(parts) = self.layers.iter().map(Layer::fused).collect::<Option<Vec<_>>>() {
+                let (b, n, d) = hidden.dims3()?;
+                let mut h: Vec<f32> = hidden.flatten_all()?.to_vec1()?;
+                for p in &parts {
+                    h = super::fused_layer::forward(&h, b, n, p);
+                }
+                return Tensor::from_vec(h, (b, n, d), hidden.device());
+            }
+        }
+        let _ = fuse;
         for layer in &self.layers {
             hidden = layer.forward(&hidden)?;
         }
-        self.layernorm.forward(&hidden)
+        Ok(hidden)
+    }
+}
+
+#[cfg(all(test, feature = "mkl"))]
+mod tests {
+    use super::*;
+
+    fn random_model(gemm: GemmPrecision) -> Dinov2 {
+        let cfg = Dinov2Config {
+            hidden_size: 64,
+            num_hidden_layers: 2,
+            num_attention_heads: 4,
+            patch_size: 14,
+            image_size: 56,
+            num_channels: 3,
+            layer_norm_eps: 1e-6,
+            mlp_ratio: 4.0,
+            qkv_bias: true,
+            use_swiglu_ffn: false,
+            hidden_act: "gelu".into(),
+        };
+        let tensors: HashMap<String, Tensor> = expected_tensors(&cfg)
+            .into_iter()
+            .map(|(name, shape)| {
+                // Non-trivial scales and norms, so a residual or norm mix-up shows.
+                let t = Tensor::randn(0f32, 0.3, shape.as_slice(), &Device::Cpu).unwrap();
+                let t = if name.contains("norm") || name.ends_with("lambda1") { (t + 1.0).unwrap() } else { t };
+                (name, t)
+            })
+            .collect();
+        Dinov2::with_gemm(VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu), &cfg, gemm).unwrap()
+    }
+
+    /// The fused layer does the op-by-op path's arithmetic in the same order on the same row
+    /// blocks: identical in f32, and within bf16 rounding of it in bf16.
+    #[test]
+    fn fused_layers_equal_the_op_by_op_path() {
+        // 3 images of 1 + 8 x 8 tokens: 195 rows, several row blocks, a short last one.
+        let hidden = Tensor::randn(0f32, 1.0, (3, 65, 64), &Device::Cpu).unwrap();
+        for (gemm, tol) in [(GemmPrecision::F32, 0.0f32), (GemmPrecision::Bf16, 1e-6)] {
+            if super::super::gemm::unavailable_reason(gemm).is_some() {
+                continue;
+            }
+            let model = random_model(gemm);
+            assert!(model.layers.iter().all(|l| l.fused().is_some()), "{gemm:?}: every layer should take the fused path");
+            let fused: Vec<f32> = model.encode(hidden.clone(), true).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let plain: Vec<f32> = model.encode(hidden.clone(), false).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let worst = fused.iter().zip(&plain).map(|(a, b)| (a - b).abs() / (1.0 + b.abs())).fold(0f32, f32::max);
+            assert!(worst <= tol, "{gemm:?}: fused differs from op-by-op by {worst}");
+            let moved = fused.iter().zip(hidden.flatten_all().unwrap().to_vec1::<f32>().unwrap()).any(|(a, b)| (a - b).abs() > 1e-3);
+            assert!(moved, "{gemm:?}: the layers changed nothing");
+        }
     }
 }

@@ -305,18 +305,27 @@ const BLOCK_ROWS: usize = 128;
 pub fn linear(x: &[f32], m: usize, w: &PackedWeight, bias: Option<&[f32]>) -> Vec<f32> {
     let (_, n, k) = w.0.dims();
     assert_eq!(x.len(), m * k, "linear: input is not m x k");
-    if let Some(b) = bias {
-        assert_eq!(b.len(), n, "linear: bias length");
-    }
     let rows = block_rows(m);
     let mut y: Vec<f32> = Vec::with_capacity(m * n);
     y.spare_capacity_mut()[..m * n].par_chunks_mut(rows * n).zip(x.par_chunks(rows * k)).for_each(|(block, x)| {
-        let block = fill_rows(block, n, bias);
-        BF16_SCRATCH.with_borrow_mut(|scratch| w.0.gemm(x.len() / k, Operand { data: x, ld: k }, scratch, 1.0, block, n));
+        project_rows(x, w, bias, block);
     });
-    // SAFETY: the blocks cover all m * n elements, each initialised in its task.
+    // SAFETY: the blocks cover all m * n elements, each initialised by project_rows.
     unsafe { y.set_len(m * n) };
     y
+}
+
+/// `out = x W' + bias` for one block of at most [`BLOCK_ROWS`] rows, on this thread.
+#[cfg(feature = "mkl")]
+pub fn project_rows<'a>(x: &[f32], w: &PackedWeight, bias: Option<&[f32]>, out: &'a mut [std::mem::MaybeUninit<f32>]) -> &'a mut [f32] {
+    let (_, n, k) = w.0.dims();
+    assert!(x.len() % k == 0 && out.len() == x.len() / k * n, "project_rows: {} inputs and {} outputs for {k} -> {n}", x.len(), out.len());
+    if let Some(b) = bias {
+        assert_eq!(b.len(), n, "project_rows: bias length");
+    }
+    let out = fill_rows(out, n, bias);
+    BF16_SCRATCH.with_borrow_mut(|scratch| w.0.gemm(x.len() / k, Operand { data: x, ld: k }, scratch, 1.0, out, n));
+    out
 }
 
 /// Fills each row of `block` (rows of `bias.len()` values) with `bias`, or zeros.
@@ -345,41 +354,74 @@ thread_local! {
 /// block stay in cache between the two GEMMs instead of going through memory three times.
 #[cfg(feature = "mkl")]
 pub fn mlp(x: &[f32], m: usize, fc1: &PackedWeight, b1: Option<&[f32]>, fc2: &PackedWeight, b2: Option<&[f32]>) -> Vec<f32> {
-    let (_, hidden, k) = fc1.0.dims();
-    let (_, n, k2) = fc2.0.dims();
-    assert_eq!(k2, hidden, "mlp: fc2 takes {k2}, fc1 gives {hidden}");
+    let (_, _, k) = fc1.0.dims();
+    let (_, n, _) = fc2.0.dims();
     assert_eq!(x.len(), m * k, "mlp: input is not m x k");
     let rows = block_rows(m);
     let mut y: Vec<f32> = Vec::with_capacity(m * n);
     y.spare_capacity_mut()[..m * n].par_chunks_mut(rows * n).zip(x.par_chunks(rows * k)).for_each(|(block, x)| {
-        let r = x.len() / k;
-        MLP_HIDDEN.with_borrow_mut(|(h, hb)| {
-            if h.len() < r * hidden {
-                h.resize(r * hidden, 0.0);
-            }
-            let h = &mut h[..r * hidden];
-            let h = fill_rows(super::ops::as_uninit_mut(h), hidden, b1);
-            BF16_SCRATCH.with_borrow_mut(|scratch| fc1.0.gemm(r, Operand { data: x, ld: k }, scratch, 1.0, h, hidden));
-            let out = fill_rows(block, n, b2);
-            match &fc2.0 {
-                mkl::Packed::F32 { .. } => {
-                    super::ops::gelu_erf_in_place(h);
-                    BF16_SCRATCH.with_borrow_mut(|scratch| fc2.0.gemm(r, Operand { data: h, ld: hidden }, scratch, 1.0, out, n));
-                }
-                mkl::Packed::Bf16 { .. } => {
-                    if hb.len() < r * hidden {
-                        hb.resize(r * hidden, 0);
-                    }
-                    let hb = &mut hb[..r * hidden];
-                    super::ops::gelu_erf_to_bf16(h, hb);
-                    fc2.0.gemm_bf16_input(r, Operand { data: hb, ld: hidden }, 1.0, out, n);
-                }
-            }
-        });
+        mlp_rows(x, fc1, b1, fc2, b2, block);
     });
-    // SAFETY: the blocks cover all m * n elements, each initialised in its task.
+    // SAFETY: the blocks cover all m * n elements, each initialised by mlp_rows.
     unsafe { y.set_len(m * n) };
     y
+}
+
+/// `out = fc2(gelu(fc1(x)))` for one block of at most [`BLOCK_ROWS`] rows, on this thread.
+#[cfg(feature = "mkl")]
+pub fn mlp_rows<'a>(x: &[f32], fc1: &PackedWeight, b1: Option<&[f32]>, fc2: &PackedWeight, b2: Option<&[f32]>, out: &'a mut [std::mem::MaybeUninit<f32>]) -> &'a mut [f32] {
+    let (_, hidden, k) = fc1.0.dims();
+    let (_, n, k2) = fc2.0.dims();
+    assert_eq!(k2, hidden, "mlp: fc2 takes {k2}, fc1 gives {hidden}");
+    let r = x.len() / k;
+    MLP_HIDDEN.with_borrow_mut(|(h, hb)| {
+        if h.len() < r * hidden {
+            h.resize(r * hidden, 0.0);
+        }
+        let h = project_rows(x, fc1, b1, super::ops::as_uninit_mut(&mut h[..r * hidden]));
+        match &fc2.0 {
+            mkl::Packed::F32 { .. } => {
+                super::ops::gelu_erf_in_place(h);
+                project_rows(h, fc2, b2, out)
+            }
+            mkl::Packed::Bf16 { .. } => {
+                if hb.len() < r * hidden {
+                    hb.resize(r * hidden, 0);
+                }
+                let hb = &mut hb[..r * hidden];
+                super::ops::gelu_erf_to_bf16(h, hb);
+                let out = fill_rows(out, n, b2);
+                fc2.0.gemm_bf16_input(r, Operand { data: hb, ld: hidden }, 1.0, out, n);
+                out
+            }
+        }
+    })
+}
+
+/// The q|k|v projection of (b, n) tokens, (b, n, 3d) rows, in the arithmetic of the
+/// attention products that read it.
+#[cfg(feature = "mkl")]
+pub enum Qkv {
+    F32(Vec<f32>),
+    /// Rounded to bf16 (bits).
+    Bf16(Vec<u16>),
+}
+
+#[cfg(feature = "mkl")]
+impl Qkv {
+    pub fn rows(&self) -> QkvRows<'_> {
+        match self {
+            Qkv::F32(v) => QkvRows::F32(v),
+            Qkv::Bf16(v) => QkvRows::Bf16(v),
+        }
+    }
+}
+
+#[cfg(feature = "mkl")]
+#[derive(Clone, Copy)]
+pub enum QkvRows<'a> {
+    F32(&'a [f32]),
+    Bf16(&'a [u16]),
 }
 
 /// Self-attention over a packed (b, n, 3d) q|k|v buffer, d = heads * head_dim: per (image,
@@ -387,63 +429,89 @@ pub fn mlp(x: &[f32], m: usize, fc1: &PackedWeight, b1: Option<&[f32]>, fc2: &Pa
 /// head permutes) and returned as (b, n, d) with heads concatenated.
 #[cfg(feature = "mkl")]
 pub fn self_attention(qkv: &[f32], b: usize, n: usize, heads: usize, head_dim: usize, precision: GemmPrecision) -> Vec<f32> {
-    let d = heads * head_dim;
-    let row = 3 * d;
-    assert_eq!(qkv.len(), b * n * row, "attention: qkv is not (b, n, 3d)");
-    let scale = 1.0 / (head_dim as f32).sqrt();
-    let qkv_bf16: Vec<u16> = match precision {
-        GemmPrecision::F32 => Vec::new(),
+    match precision {
+        GemmPrecision::F32 => attention(QkvRows::F32(qkv), b, n, heads, head_dim),
         GemmPrecision::Bf16 => {
             let mut v = vec![0u16; qkv.len()];
             v.par_chunks_mut(1 << 16).zip(qkv.par_chunks(1 << 16)).for_each(|(d, s)| to_bf16(s, d));
-            v
+            attention(QkvRows::Bf16(&v), b, n, heads, head_dim)
         }
+    }
+}
+
+/// The output of parallel tasks that each write a disjoint set of its elements.
+#[cfg(feature = "mkl")]
+#[derive(Clone, Copy)]
+struct DisjointOut(*mut f32);
+
+#[cfg(feature = "mkl")]
+impl DisjointOut {
+    /// A method, not a field access, so closures capture the whole (Sync) wrapper.
+    fn at(self, offset: usize) -> *mut f32 {
+        self.0.wrapping_add(offset)
+    }
+}
+
+// SAFETY: only used by tasks that write pairwise-disjoint elements (see `attention`).
+#[cfg(feature = "mkl")]
+unsafe impl Send for DisjointOut {}
+#[cfg(feature = "mkl")]
+unsafe impl Sync for DisjointOut {}
+
+/// As [`self_attention`] on q|k|v already in the products' arithmetic. Each (image, head)
+/// task writes its context rows straight into its columns of the output.
+#[cfg(feature = "mkl")]
+pub fn attention(qkv: QkvRows, b: usize, n: usize, heads: usize, head_dim: usize) -> Vec<f32> {
+    let d = heads * head_dim;
+    let row = 3 * d;
+    let len = match qkv {
+        QkvRows::F32(v) => v.len(),
+        QkvRows::Bf16(v) => v.len(),
     };
+    assert_eq!(len, b * n * row, "attention: qkv is not (b, n, 3d)");
+    let scale = 1.0 / (head_dim as f32).sqrt();
     struct Scratch {
         scores: Vec<f32>,
-        probs: Vec<f32>,
         probs_bf16: Vec<u16>,
+        ctx: Vec<f32>,
     }
-    let parts: Vec<Vec<f32>> = (0..b * heads)
-        .into_par_iter()
-        .map_init(
-            || Scratch { scores: vec![0f32; n * n], probs: vec![0f32; n * n], probs_bf16: vec![0u16; n * n] },
-            |s, task| {
-                let (img, h) = (task / heads, task % heads);
-                let base = img * n * row + h * head_dim;
-                let mut ctx = vec![0f32; n * head_dim];
-                match precision {
-                    GemmPrecision::F32 => {
-                        let at = |off: usize| Operand { data: &qkv[base + off..], ld: row };
-                        mkl::sgemm(n, n, head_dim, at(0), at(d), true, 0.0, &mut s.scores, n);
-                        for (p, r) in s.probs.chunks_mut(n).zip(s.scores.chunks(n)) {
-                            super::ops::scaled_softmax_row(r, super::ops::as_uninit_mut(p), scale);
-                        }
-                        mkl::sgemm(n, head_dim, n, Operand { data: &s.probs, ld: n }, at(2 * d), false, 0.0, &mut ctx, head_dim);
+    let mut out: Vec<f32> = Vec::with_capacity(b * n * d);
+    let dst = DisjointOut(out.as_mut_ptr());
+    (0..b * heads).into_par_iter().for_each_init(
+        || Scratch { scores: vec![0f32; n * n], probs_bf16: Vec::new(), ctx: vec![0f32; n * head_dim] },
+        |s, task| {
+            let (img, h) = (task / heads, task % heads);
+            let base = img * n * row + h * head_dim;
+            match qkv {
+                QkvRows::F32(qkv) => {
+                    let at = |off: usize| Operand { data: &qkv[base + off..], ld: row };
+                    mkl::sgemm(n, n, head_dim, at(0), at(d), true, 0.0, &mut s.scores, n);
+                    for r in s.scores.chunks_mut(n) {
+                        super::ops::scaled_softmax_row_in_place(r, scale);
                     }
-                    GemmPrecision::Bf16 => {
-                        let at = |off: usize| Operand { data: &qkv_bf16[base + off..], ld: row };
-                        mkl::gemm_bf16(n, n, head_dim, at(0), at(d), true, 0.0, &mut s.scores, n);
-                        let p = &mut s.probs[..n];
-                        for (pb, r) in s.probs_bf16.chunks_mut(n).zip(s.scores.chunks(n)) {
-                            super::ops::scaled_softmax_row(r, super::ops::as_uninit_mut(p), scale);
-                            to_bf16(p, pb);
-                        }
-                        mkl::gemm_bf16(n, head_dim, n, Operand { data: &s.probs_bf16, ld: n }, at(2 * d), false, 0.0, &mut ctx, head_dim);
-                    }
+                    mkl::sgemm(n, head_dim, n, Operand { data: &s.scores, ld: n }, at(2 * d), false, 0.0, &mut s.ctx, head_dim);
                 }
-                ctx
-            },
-        )
-        .collect();
-    let mut out = vec![0f32; b * n * d];
-    for (task, ctx) in parts.iter().enumerate() {
-        let (img, h) = (task / heads, task % heads);
-        for (t, src) in ctx.chunks(head_dim).enumerate() {
-            let at = (img * n + t) * d + h * head_dim;
-            out[at..at + head_dim].copy_from_slice(src);
-        }
-    }
+                QkvRows::Bf16(qkv) => {
+                    let at = |off: usize| Operand { data: &qkv[base + off..], ld: row };
+                    mkl::gemm_bf16(n, n, head_dim, at(0), at(d), true, 0.0, &mut s.scores, n);
+                    s.probs_bf16.resize(n * n, 0);
+                    for (pb, r) in s.probs_bf16.chunks_mut(n).zip(s.scores.chunks_mut(n)) {
+                        super::ops::scaled_softmax_row_in_place(r, scale);
+                        to_bf16(r, pb);
+                    }
+                    mkl::gemm_bf16(n, head_dim, n, Operand { data: &s.probs_bf16, ld: n }, at(2 * d), false, 0.0, &mut s.ctx, head_dim);
+                }
+            }
+            for (t, src) in s.ctx.chunks(head_dim).enumerate() {
+                let at = (img * n + t) * d + h * head_dim;
+                // SAFETY: `out` has capacity b * n * d; task (img, h) alone writes rows
+                // img * n .. (img + 1) * n at columns h * head_dim .. (h + 1) * head_dim.
+                unsafe { std::ptr::copy_nonoverlapping(src.as_ptr(), dst.at(at), head_dim) };
+            }
+        },
+    );
+    // SAFETY: the b * heads tasks together wrote every (row, column) of the b * n x d output.
+    unsafe { out.set_len(b * n * d) };
     out
 }
 

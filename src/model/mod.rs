@@ -9,6 +9,8 @@ pub mod dinov2;
 pub mod hub;
 pub mod ops;
 pub mod embedder;
+#[cfg(feature = "mkl")]
+pub mod fused_layer;
 pub mod gemm;
 pub mod preprocess;
 pub mod pth;

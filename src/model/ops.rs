@@ -130,9 +130,9 @@ fn exp_f32(x: f32) -> f32 {
     const LOG2E: f32 = std::f32::consts::LOG2_E;
     let x = x.clamp(-87.3, 88.3);
     let n = (x * LOG2E + 0.5).floor();
-    let r = x - n * 0.693_359_4 - n * -2.121_944_4e-4;
+    let r = x - n * EXP_LN2_HI - n * EXP_LN2_LO;
     let z = r * r;
-    let p = ((((1.987_569_1e-4 * r + 1.398_199_9e-3) * r + 8.333_452e-3) * r + 4.166_579_6e-2) * r + 1.666_666_5e-1) * r + 5.000_000_1e-1;
+    let p = ((((EXP_POLY[0] * r + EXP_POLY[1]) * r + EXP_POLY[2]) * r + EXP_POLY[3]) * r + EXP_POLY[4]) * r + EXP_POLY[5];
     let y = p * z + r + 1.0;
     // 2^n from n's bits: adding 1.5 * 2^23 leaves the integer n in the low mantissa bits.
     // (`n as i32` would be a saturating cast, which LLVM does not vectorise.)
@@ -140,40 +140,91 @@ fn exp_f32(x: f32) -> f32 {
     y * f32::from_bits(n_bits.wrapping_add(127) << 23)
 }
 
-multiversion! {
-    /// `out = softmax(row * scale)` for a positive `scale`.
-    pub(crate) fn scaled_softmax_row(row: &[f32], out: &mut [MaybeUninit<f32>], scale: f32) {
-        // Lane-wise partial maxima and sums so the reductions vectorise too.
+/// ln 2 split so that `n * EXP_LN2_HI` is exact for the n of f32's range (Cephes).
+const EXP_LN2_HI: f32 = 0.693_359_4;
+const EXP_LN2_LO: f32 = -2.121_944_4e-4;
+/// Cephes' minimax polynomial for (e^r - 1 - r) / r^2 on |r| <= ln2 / 2, highest degree first.
+const EXP_POLY: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 5.000_000_1e-1];
+
+/// `row = softmax(row * scale)` in place, for a positive `scale`: explicit AVX-512 (FMA,
+/// masked tail) where the CPU has it, else a portable loop with the same polynomial.
+pub(crate) fn scaled_softmax_row_in_place(row: &mut [f32], scale: f32) {
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx512f") {
+        // SAFETY: avx512f was detected just above.
+        return unsafe { avx512::scaled_softmax_in_place(row, scale) };
+    }
+    scaled_softmax_portable(row, scale)
+}
+
+fn scaled_softmax_portable(row: &mut [f32], scale: f32) {
+    let max = row.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) * scale;
+    let mut sum = 0f32;
+    for v in row.iter_mut() {
+        *v = exp_f32(*v * scale - max);
+        sum += *v;
+    }
+    let inv = 1.0 / sum;
+    row.iter_mut().for_each(|v| *v *= inv);
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    //! The softmax row in AVX-512 intrinsics: LLVM's auto-vectorised loop could not use FMA
+    //! (Rust never contracts a * b + c) and ran the 257-long rows' tail scalar.
+    use super::{EXP_LN2_HI, EXP_LN2_LO, EXP_POLY};
+    use std::arch::x86_64::*;
+
+    /// Cephes expf on 16 lanes, 2^n applied by `scalef` (exact, no bit tricks).
+    #[inline(always)]
+    unsafe fn exp(x: __m512) -> __m512 {
+        let x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.3)), _mm512_set1_ps(88.3));
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)));
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(EXP_LN2_HI), x);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(EXP_LN2_LO), r);
+        let mut p = _mm512_set1_ps(EXP_POLY[0]);
+        for c in &EXP_POLY[1..] {
+            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(*c));
+        }
+        let y = _mm512_add_ps(_mm512_fmadd_ps(p, _mm512_mul_ps(r, r), r), _mm512_set1_ps(1.0));
+        _mm512_scalef_ps(y, n)
+    }
+
+    /// SAFETY: the CPU must have avx512f.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn scaled_softmax_in_place(row: &mut [f32], scale: f32) {
         const L: usize = 16;
-        let mut lanes = [f32::NEG_INFINITY; L];
-        let mut chunks = row.chunks_exact(L);
-        for c in &mut chunks {
-            for (m, &v) in lanes.iter_mut().zip(c) {
-                *m = m.max(v);
-            }
+        let (full, tail) = (row.len() / L, row.len() % L);
+        let mask: __mmask16 = ((1u32 << tail) - 1) as __mmask16;
+        let p = row.as_mut_ptr();
+        // SAFETY (all loads and stores): lanes i * 16 .. i * 16 + 16 for i < full are in
+        // the row, and the masked tail touches only the `tail` lanes after them.
+        let mut vmax = _mm512_set1_ps(f32::NEG_INFINITY);
+        for i in 0..full {
+            vmax = _mm512_max_ps(vmax, _mm512_loadu_ps(p.add(i * L)));
         }
-        let max = chunks.remainder().iter().fold(lanes.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)), |a, &b| a.max(b)) * scale;
-        let mut sums = [0f32; L];
-        let n = row.len();
-        let whole = n - n % L;
-        for (oc, rc) in out[..whole].chunks_exact_mut(L).zip(row[..whole].chunks_exact(L)) {
-            for ((o, &v), s) in oc.iter_mut().zip(rc).zip(sums.iter_mut()) {
-                let e = exp_f32(v * scale - max);
-                o.write(e);
-                *s += e;
-            }
+        if tail > 0 {
+            vmax = _mm512_mask_max_ps(vmax, mask, vmax, _mm512_maskz_loadu_ps(mask, p.add(full * L)));
         }
-        let mut sum: f32 = sums.iter().sum();
-        for (o, &v) in out[whole..n].iter_mut().zip(&row[whole..]) {
-            let e = exp_f32(v * scale - max);
-            o.write(e);
-            sum += e;
+        let neg_max = _mm512_set1_ps(-_mm512_reduce_max_ps(vmax) * scale);
+        let vscale = _mm512_set1_ps(scale);
+        let mut vsum = _mm512_setzero_ps();
+        for i in 0..full {
+            let e = exp(_mm512_fmadd_ps(_mm512_loadu_ps(p.add(i * L)), vscale, neg_max));
+            _mm512_storeu_ps(p.add(i * L), e);
+            vsum = _mm512_add_ps(vsum, e);
         }
-        // SAFETY: every element was written by the loops above.
-        let out = unsafe { assume_init_mut(&mut out[..n]) };
-        let inv = 1.0 / sum;
-        for o in out.iter_mut() {
-            *o *= inv;
+        if tail > 0 {
+            let e = exp(_mm512_fmadd_ps(_mm512_maskz_loadu_ps(mask, p.add(full * L)), vscale, neg_max));
+            _mm512_mask_storeu_ps(p.add(full * L), mask, e);
+            vsum = _mm512_mask_add_ps(vsum, mask, vsum, e);
+        }
+        let inv = _mm512_set1_ps(1.0 / _mm512_reduce_add_ps(vsum));
+        for i in 0..full {
+            _mm512_storeu_ps(p.add(i * L), _mm512_mul_ps(_mm512_loadu_ps(p.add(i * L)), inv));
+        }
+        if tail > 0 {
+            _mm512_mask_storeu_ps(p.add(full * L), mask, _mm512_mul_ps(_mm512_maskz_loadu_ps(mask, p.add(full * L)), inv));
         }
     }
 }
@@ -191,7 +242,14 @@ impl CustomOp1 for ScaledSoftmax {
         let x = contiguous_f32(s, l).ok_or_else(|| candle_core::Error::Msg("fused softmax: needs contiguous f32".into()))?;
         let n = l.shape().dims().last().copied().unwrap_or(1).max(1);
         let scale = self.scale;
-        let out = par_fill(x.len(), n, |start, o| scaled_softmax_row(&x[start..start + n], o, scale));
+        let out = par_fill(x.len(), n, |start, o| {
+            let src = &x[start..start + n];
+            for (o, &v) in o.iter_mut().zip(src) {
+                o.write(v);
+            }
+            // SAFETY: every element was written just above.
+            scaled_softmax_row_in_place(unsafe { assume_init_mut(o) }, scale)
+        });
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 }
@@ -231,7 +289,8 @@ multiversion! {
 }
 
 multiversion! {
-    fn add_scaled_rows(h: &[f32], a: &[f32], scale: &[f32], out: &mut [MaybeUninit<f32>]) {
+    /// `out = h + a * scale` row by row (`scale` is one row long).
+    pub(crate) fn add_scaled_rows(h: &[f32], a: &[f32], scale: &[f32], out: &mut [MaybeUninit<f32>]) {
         for ((o, hr), ar) in out.chunks_mut(scale.len()).zip(h.chunks(scale.len())).zip(a.chunks(scale.len())) {
             for (((o, &h), &a), &s) in o.iter_mut().zip(hr).zip(ar).zip(scale) {
                 o.write(h + a * s);
@@ -278,6 +337,15 @@ impl LayerNorm {
         })
     }
 
+    /// Normalises each row of `x` (rows of the normalised width) into `out`, on this thread.
+    pub(crate) fn rows(&self, x: &[f32], out: &mut [MaybeUninit<f32>]) {
+        let d = self.weight.len();
+        assert!(x.len() % d == 0 && out.len() == x.len(), "layer norm rows: {} values into {} for width {d}", x.len(), out.len());
+        for (o, x) in out.chunks_mut(d).zip(x.chunks(d)) {
+            layer_norm_row(x, &self.weight, &self.bias, self.eps, o);
+        }
+    }
+
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if x.device().is_cpu() && x.dtype() == DType::F32 && x.dim(candle_core::D::Minus1)? == self.weight.len() {
             x.contiguous()?.apply_op1_no_bwd(self)
@@ -296,12 +364,7 @@ impl CustomOp1 for LayerNorm {
         let x = contiguous_f32(s, l).ok_or_else(|| candle_core::Error::Msg("layer norm: needs contiguous f32".into()))?;
         let d = self.weight.len();
         let rows = (CHUNK / d).max(1) * d;
-        let out = par_fill(x.len(), rows, |start, o| {
-            let x = &x[start..start + o.len()];
-            for (o, x) in o.chunks_mut(d).zip(x.chunks(d)) {
-                layer_norm_row(x, &self.weight, &self.bias, self.eps, o);
-            }
-        });
+        let out = par_fill(x.len(), rows, |start, o| self.rows(&x[start..start + o.len()], o));
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
 }
@@ -355,6 +418,30 @@ mod tests {
             worst = worst.max(((got - want) / want).abs());
         }
         assert!(worst < 4e-7, "relative error {worst}");
+    }
+
+    #[test]
+    fn softmax_rows_match_f64_at_every_tail_length() {
+        for n in [1usize, 2, 15, 16, 17, 31, 257, 1370] {
+            let row: Vec<f32> = (0..n).map(|i| ((i * 7919) % 211) as f32 / 7.0 - 15.0).collect();
+            for scale in [0.125f32, 1.0, 40.0] {
+                let max = row.iter().fold(f64::NEG_INFINITY, |a, &b| a.max(b as f64 * scale as f64));
+                let e: Vec<f64> = row.iter().map(|&v| (v as f64 * scale as f64 - max).exp()).collect();
+                let sum: f64 = e.iter().sum();
+                let mut fast = row.clone();
+                scaled_softmax_row_in_place(&mut fast, scale);
+                let mut portable = row.clone();
+                scaled_softmax_portable(&mut portable, scale);
+                for (i, want) in e.iter().map(|v| v / sum).enumerate() {
+                    // f32 rounds the logit x * scale - max, so relative error grows with its
+                    // size; below e^-87.3 exp saturates at f32's smallest normal instead of 0.
+                    let tol = 2e-7 * (4.0 + (row[i] * scale).abs() as f64 + max.abs()) * want + 2e-38;
+                    for (which, got) in [("dispatched", fast[i]), ("portable", portable[i])] {
+                        assert!((got as f64 - want).abs() <= tol, "{which} n {n} scale {scale} [{i}]: {got} vs {want}");
+                    }
+                }
+            }
+        }
     }
 
     #[test]

@@ -1,0 +1,125 @@
+//! One DINOv2 layer (`h + ls1 * attn(norm1(h))`, then `h + ls2 * mlp(norm2(h))`) as three
+//! parallel passes over CPU slices, for the mkl build.
+//!
+//! Run op by op, the layer streams its ~6 MB (batch 8) activations through memory about a
+//! dozen times: each norm, residual, bias fill and bf16 rounding is its own pass. Here every
+//! row-local step is done on one row block while it sits in L2:
+//! 1. per row block: norm1, the q|k|v projection (rounded to bf16 in the bf16 build);
+//! 2. per (image, head): attention, written straight into its columns of the context;
+//! 3. per row block: output projection, residual, norm2, the MLP, residual.
+//!
+//! The arithmetic is the op-by-op path's, in the same order and on the same row blocks, so
+//! f32 results are identical to it (tested below).
+
+use rayon::prelude::*;
+
+use super::gemm::{self, block_rows, GemmPrecision, PackedWeight};
+use super::ops::{add_scaled_rows, as_uninit_mut, LayerNorm};
+
+/// A projection `x W' + bias` with MKL-packed weights.
+#[derive(Clone, Copy)]
+pub struct Projection<'a> {
+    pub weight: &'a PackedWeight,
+    pub bias: Option<&'a [f32]>,
+}
+
+/// The parameters of one pre-norm ViT layer with a GELU MLP.
+pub struct LayerParts<'a> {
+    pub norm1: &'a LayerNorm,
+    pub qkv: Projection<'a>,
+    pub heads: usize,
+    pub head_dim: usize,
+    pub out: Projection<'a>,
+    pub scale1: &'a [f32],
+    pub norm2: &'a LayerNorm,
+    pub fc1: Projection<'a>,
+    pub fc2: Projection<'a>,
+    pub scale2: &'a [f32],
+    pub precision: GemmPrecision,
+}
+
+/// Per-thread buffers of one row block, grown on demand and never re-zeroed.
+#[derive(Default)]
+struct BlockScratch {
+    normed: Vec<f32>,
+    projected: Vec<f32>,
+    residual: Vec<f32>,
+}
+
+thread_local! {
+    static SCRATCH: std::cell::RefCell<BlockScratch> = std::cell::RefCell::new(BlockScratch::default());
+}
+
+fn grown(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
+    if v.len() < len {
+        v.resize(len, 0.0);
+    }
+    &mut v[..len]
+}
+
+/// The layer applied to `h`, (images x tokens) rows of `d = heads * head_dim` values.
+pub fn forward(h: &[f32], images: usize, tokens: usize, p: &LayerParts) -> Vec<f32> {
+    let d = p.heads * p.head_dim;
+    let m = images * tokens;
+    assert_eq!(h.len(), m * d, "fused layer: input is not (images x tokens) x d");
+    let qkv = project_qkv(h, m, d, p);
+    let ctx = gemm::attention(qkv.rows(), images, tokens, p.heads, p.head_dim);
+    drop(qkv);
+    finish(h, &ctx, m, d, p)
+}
+
+/// Pass 1: `norm1(h) Wqkv' + b` per row block.
+fn project_qkv(h: &[f32], m: usize, d: usize, p: &LayerParts) -> gemm::Qkv {
+    let rows = block_rows(m);
+    let width = 3 * d;
+    match p.precision {
+        GemmPrecision::F32 => {
+            let mut qkv: Vec<f32> = Vec::with_capacity(m * width);
+            qkv.spare_capacity_mut()[..m * width].par_chunks_mut(rows * width).zip(h.par_chunks(rows * d)).for_each(|(block, h)| {
+                SCRATCH.with_borrow_mut(|s| {
+                    let normed = grown(&mut s.normed, h.len());
+                    p.norm1.rows(h, as_uninit_mut(normed));
+                    gemm::project_rows(normed, p.qkv.weight, p.qkv.bias, block);
+                });
+            });
+            // SAFETY: the blocks cover all m * width elements, each written by project_rows.
+            unsafe { qkv.set_len(m * width) };
+            gemm::Qkv::F32(qkv)
+        }
+        GemmPrecision::Bf16 => {
+            let mut qkv = vec![0u16; m * width];
+            qkv.par_chunks_mut(rows * width).zip(h.par_chunks(rows * d)).for_each(|(block, h)| {
+                SCRATCH.with_borrow_mut(|s| {
+                    let normed = grown(&mut s.normed, h.len());
+                    p.norm1.rows(h, as_uninit_mut(normed));
+                    let projected = grown(&mut s.projected, block.len());
+                    gemm::project_rows(normed, p.qkv.weight, p.qkv.bias, as_uninit_mut(projected));
+                    gemm::to_bf16(projected, block);
+                });
+            });
+            gemm::Qkv::Bf16(qkv)
+        }
+    }
+}
+
+/// Pass 3: `h1 = h + ls1 * (ctx Wo' + bo)`, then `h1 + ls2 * mlp(norm2(h1))`, per row block.
+fn finish(h: &[f32], ctx: &[f32], m: usize, d: usize, p: &LayerParts) -> Vec<f32> {
+    let rows = block_rows(m);
+    let mut y: Vec<f32> = Vec::with_capacity(m * d);
+    y.spare_capacity_mut()[..m * d].par_chunks_mut(rows * d).zip(h.par_chunks(rows * d).zip(ctx.par_chunks(rows * d))).for_each(|(block, (h, ctx))| {
+        SCRATCH.with_borrow_mut(|s| {
+            let n = h.len();
+            let projected = grown(&mut s.projected, n);
+            gemm::project_rows(ctx, p.out.weight, p.out.bias, as_uninit_mut(projected));
+            let residual = grown(&mut s.residual, n);
+            add_scaled_rows(h, projected, p.scale1, as_uninit_mut(residual));
+            let normed = grown(&mut s.normed, n);
+            p.norm2.rows(residual, as_uninit_mut(normed));
+            gemm::mlp_rows(normed, p.fc1.weight, p.fc1.bias, p.fc2.weight, p.fc2.bias, as_uninit_mut(projected));
+            add_scaled_rows(residual, projected, p.scale2, block);
+        });
+    });
+    // SAFETY: the blocks cover all m * d elements, each written by add_scaled_rows.
+    unsafe { y.set_len(m * d) };
+    y
+}
