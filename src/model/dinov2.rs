@@ -458,7 +458,7 @@ mod tests {
     /// blocks: identical in f32, and within bf16 rounding of it in bf16.
     #[test]
     fn fused_layers_equal_the_op_by_op_path() {
-        // 3 images of 1 + 8 x 8 tokens: 195 rows, several row blocks, a short last one.
+        // 3 images of 1 + 8 x 8 tokens: 195 rows, one block per thread, the last one short.
         let hidden = Tensor::randn(0f32, 1.0, (3, 65, 64), &Device::Cpu).unwrap();
         for (gemm, tol) in [(GemmPrecision::F32, 0.0f32), (GemmPrecision::Bf16, 1e-6)] {
             if super::super::gemm::unavailable_reason(gemm).is_some() {

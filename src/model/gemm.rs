@@ -259,14 +259,17 @@ pub mod mkl {
     }
 }
 
-/// Rows of A per GEMM call for an `m`-row product: at most [`BLOCK_ROWS`], and an equal
-/// number of near-equal blocks per thread, so no thread idles at the end (257 rows on two
-/// threads are four blocks of 65, not 128 + 128 + 1).
+/// Rows of A per GEMM call for an `m`-row product: an equal number of near-equal blocks
+/// per thread, so no thread idles at the end, of about [`BLOCK_ROWS`] rows, or up to
+/// [`MAX_BLOCK_ROWS`] when that saves a round. One image (257 rows) on two threads is two
+/// blocks of 129: every call streams all of W, so 65-row blocks ran ~10% slower. A batch of
+/// 8 (2056 rows) is 18 blocks of 115.
 #[cfg(feature = "mkl")]
 pub fn block_rows(m: usize) -> usize {
     let threads = rayon::current_num_threads().max(1);
-    let blocks = threads * m.div_ceil(threads * BLOCK_ROWS).max(1);
-    m.div_ceil(blocks).max(1)
+    let per_thread = m.div_ceil(threads);
+    let rounds = if per_thread <= MAX_BLOCK_ROWS { 1 } else { per_thread.div_ceil(BLOCK_ROWS) };
+    m.div_ceil(threads * rounds).max(1)
 }
 
 /// Weights of one projection, `n` outputs of `k` inputs given as (n x k) rows like
@@ -278,11 +281,11 @@ pub struct PackedWeight(mkl::Packed);
 impl PackedWeight {
     pub fn new(weight_nk: &[f32], n: usize, k: usize, precision: GemmPrecision) -> Self {
         PackedWeight(match precision {
-            GemmPrecision::F32 => mkl::Packed::f32(BLOCK_ROWS, n, k, weight_nk),
+            GemmPrecision::F32 => mkl::Packed::f32(MAX_BLOCK_ROWS, n, k, weight_nk),
             GemmPrecision::Bf16 => {
                 let mut bits = vec![0u16; weight_nk.len()];
                 to_bf16(weight_nk, &mut bits);
-                mkl::Packed::bf16(BLOCK_ROWS, n, k, &bits)
+                mkl::Packed::bf16(MAX_BLOCK_ROWS, n, k, &bits)
             }
         })
     }
@@ -300,6 +303,11 @@ thread_local! {
 #[cfg(feature = "mkl")]
 const BLOCK_ROWS: usize = 128;
 
+/// The most rows per GEMM call (and the row count weights are packed for): a 160-row fc1
+/// output block is 2 MB, about one core's L2.
+#[cfg(feature = "mkl")]
+const MAX_BLOCK_ROWS: usize = 160;
+
 /// `y (m x n) = x (m x k) . W' + bias`, row blocks spread over the pool.
 #[cfg(feature = "mkl")]
 pub fn linear(x: &[f32], m: usize, w: &PackedWeight, bias: Option<&[f32]>) -> Vec<f32> {
@@ -315,7 +323,7 @@ pub fn linear(x: &[f32], m: usize, w: &PackedWeight, bias: Option<&[f32]>) -> Ve
     y
 }
 
-/// `out = x W' + bias` for one block of at most [`BLOCK_ROWS`] rows, on this thread.
+/// `out = x W' + bias` for one block of at most [`MAX_BLOCK_ROWS`] rows, on this thread.
 #[cfg(feature = "mkl")]
 pub fn project_rows<'a>(x: &[f32], w: &PackedWeight, bias: Option<&[f32]>, out: &'a mut [std::mem::MaybeUninit<f32>]) -> &'a mut [f32] {
     let (_, n, k) = w.0.dims();
@@ -367,7 +375,7 @@ pub fn mlp(x: &[f32], m: usize, fc1: &PackedWeight, b1: Option<&[f32]>, fc2: &Pa
     y
 }
 
-/// `out = fc2(gelu(fc1(x)))` for one block of at most [`BLOCK_ROWS`] rows, on this thread.
+/// `out = fc2(gelu(fc1(x)))` for one block of at most [`MAX_BLOCK_ROWS`] rows, on this thread.
 #[cfg(feature = "mkl")]
 pub fn mlp_rows<'a>(x: &[f32], fc1: &PackedWeight, b1: Option<&[f32]>, fc2: &PackedWeight, b2: Option<&[f32]>, out: &'a mut [std::mem::MaybeUninit<f32>]) -> &'a mut [f32] {
     let (_, hidden, k) = fc1.0.dims();
@@ -541,7 +549,7 @@ mod tests {
         let threads = rayon::current_num_threads();
         for m in [1, 15, 16, 17, 257, 1000, 2056, 8 * 1370] {
             let r = block_rows(m);
-            assert!(r >= 1 && r <= BLOCK_ROWS, "m {m}: {r} rows");
+            assert!(r >= 1 && r <= MAX_BLOCK_ROWS, "m {m}: {r} rows");
             let blocks = m.div_ceil(r);
             // Per thread, the busiest and the idlest differ by at most one block.
             let per_thread = blocks.div_ceil(threads);
@@ -549,8 +557,10 @@ mod tests {
         }
         // The published batch shapes: 257 and 2056 rows on two threads.
         if threads == 2 {
-            assert_eq!(block_rows(257), 65);
+            assert_eq!(block_rows(257), 129);
             assert_eq!(block_rows(2056), 115);
+            assert_eq!(block_rows(320), 160);
+            assert_eq!(block_rows(321), 81);
         }
     }
 
@@ -566,7 +576,7 @@ mod tests {
     #[test]
     fn mkl_linear_matches_naive() {
         // m spans two blocks and ends in a short one; n, k are not multiples of 16.
-        let (m, k, n) = (37 + BLOCK_ROWS, 50, 23);
+        let (m, k, n) = (37 + 2 * MAX_BLOCK_ROWS * rayon::current_num_threads(), 50, 23);
         let x: Vec<f32> = (0..m * k).map(|i| ((i * 7919) % 101) as f32 / 50.0 - 1.0).collect();
         let w: Vec<f32> = (0..n * k).map(|i| ((i * 104_729) % 97) as f32 / 48.0 - 1.0).collect();
         let bias: Vec<f32> = (0..n).map(|i| i as f32 * 0.1).collect();
