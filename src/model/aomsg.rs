@@ -5,6 +5,8 @@
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{LayerNorm, Linear, VarBuilder};
 
+use super::dense::Dense;
+use super::gemm::GemmPrecision;
 use super::preprocess::MODEL_SIZE;
 
 /// Decoder dimensions. Everything but `num_heads` is read off the tensor shapes; the
@@ -61,10 +63,10 @@ pub fn expected_tensors(cfg: &AomsgConfig) -> Vec<(String, Vec<usize>)> {
 
 /// `nn.MultiheadAttention` with packed `in_proj_weight` rows [Wq; Wk; Wv].
 struct MultiheadAttention {
-    wq: Linear,
-    wk: Linear,
-    wv: Linear,
-    out: Linear,
+    wq: Dense,
+    wk: Dense,
+    wv: Dense,
+    out: Dense,
     heads: usize,
 }
 
@@ -72,8 +74,8 @@ impl MultiheadAttention {
     fn new(vb: VarBuilder, h: usize, heads: usize) -> Result<Self> {
         let w = vb.get((3 * h, h), "in_proj_weight")?;
         let b = vb.get(3 * h, "in_proj_bias")?;
-        let part = |i: usize| -> Result<Linear> { Ok(Linear::new(w.narrow(0, i * h, h)?, Some(b.narrow(0, i * h, h)?))) };
-        Ok(Self { wq: part(0)?, wk: part(1)?, wv: part(2)?, out: candle_nn::linear(h, h, vb.pp("out_proj"))?, heads })
+        let part = |i: usize| -> Result<Dense> { f32_dense(&w.narrow(0, i * h, h)?, Some(&b.narrow(0, i * h, h)?)) };
+        Ok(Self { wq: part(0)?, wk: part(1)?, wv: part(2)?, out: linear(vb.pp("out_proj"), h, h)?, heads })
     }
 
     fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
@@ -101,11 +103,22 @@ impl MultiheadAttention {
 struct DecoderLayer {
     self_attn: MultiheadAttention,
     cross_attn: MultiheadAttention,
-    linear1: Linear,
-    linear2: Linear,
+    linear1: Dense,
+    linear2: Dense,
     norm1: LayerNorm,
     norm2: LayerNorm,
     norm3: LayerNorm,
+}
+
+/// The decoder's projections stay f32 in every precision (`--precision bf16` is the
+/// backbone's); [`Dense`] runs them on MKL in an mkl build, else on candle's matmul.
+fn f32_dense(weight: &Tensor, bias: Option<&Tensor>) -> Result<Dense> {
+    Dense::new(weight, bias, GemmPrecision::F32)
+}
+
+/// `nn.Linear(inp, out)` with bias, from `weight` (out x inp) and `bias`.
+fn linear(vb: VarBuilder, inp: usize, out: usize) -> Result<Dense> {
+    f32_dense(&vb.get((out, inp), "weight")?, Some(&vb.get(out, "bias")?))
 }
 
 fn layer_norm(h: usize, vb: VarBuilder) -> Result<LayerNorm> {
@@ -118,8 +131,8 @@ impl DecoderLayer {
         Ok(Self {
             self_attn: MultiheadAttention::new(vb.pp("self_attn"), h, cfg.num_heads)?,
             cross_attn: MultiheadAttention::new(vb.pp("multihead_attn"), h, cfg.num_heads)?,
-            linear1: candle_nn::linear(h, 4 * h, vb.pp("linear1"))?,
-            linear2: candle_nn::linear(4 * h, h, vb.pp("linear2"))?,
+            linear1: linear(vb.pp("linear1"), h, 4 * h)?,
+            linear2: linear(vb.pp("linear2"), 4 * h, h)?,
             norm1: layer_norm(h, vb.pp("norm1"))?,
             norm2: layer_norm(h, vb.pp("norm2"))?,
             norm3: layer_norm(h, vb.pp("norm3"))?,
@@ -155,8 +168,8 @@ pub struct Aomsg {
     whole_box: Tensor,
     pos_embed: Tensor,
     box_emb: Linear,
-    object_proj: Linear,
-    place_proj: Linear,
+    object_proj: Dense,
+    place_proj: Dense,
     object_head: Linear,
     place_head: Linear,
     layers: Vec<DecoderLayer>,
@@ -179,8 +192,8 @@ impl Aomsg {
             whole_box: vb.get(4, "whole_box")?,
             pos_embed: vb.get((1, cfg.num_positions, h), "pos_embed")?,
             box_emb: no_bias("box_emb", h, 4)?,
-            object_proj: no_bias("object_proj", h, cfg.feature_dim)?,
-            place_proj: no_bias("place_proj", h, cfg.feature_dim)?,
+            object_proj: f32_dense(&vb.get((h, cfg.feature_dim), "object_proj.weight")?, None)?,
+            place_proj: f32_dense(&vb.get((h, cfg.feature_dim), "place_proj.weight")?, None)?,
             object_head: candle_nn::linear(h, cfg.output_dim, vb.pp("object_head"))?,
             place_head: candle_nn::linear(h, cfg.output_dim, vb.pp("place_head"))?,
             layers,
