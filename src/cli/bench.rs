@@ -55,19 +55,7 @@ pub fn dinov2_config(name: &str) -> Result<Dinov2Config> {
         "large" => (1024, 24, 16),
         other => anyhow::bail!("unknown backbone {other:?} (small, base, large)"),
     };
-    Ok(Dinov2Config {
-        hidden_size: hidden,
-        num_hidden_layers: layers,
-        num_attention_heads: heads,
-        patch_size: 14,
-        image_size: 518,
-        num_channels: 3,
-        layer_norm_eps: 1e-6,
-        mlp_ratio: 4.0,
-        qkv_bias: true,
-        use_swiglu_ffn: false,
-        hidden_act: "gelu".into(),
-    })
+    Ok(Dinov2Config::standard(hidden, layers, heads, 518))
 }
 
 /// AoMSG-S-4: hidden 384, 6 heads, 4 layers, output 1024.

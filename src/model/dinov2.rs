@@ -61,6 +61,24 @@ fn default_act() -> String {
 }
 
 impl Dinov2Config {
+    /// A DINOv2 ViT as published (patch 14, RGB, GELU MLP of ratio 4, q/k/v bias, eps 1e-6)
+    /// of the given size; `image_size` fixes the learned position grid (518 for the hub's).
+    pub fn standard(hidden_size: usize, num_hidden_layers: usize, num_attention_heads: usize, image_size: usize) -> Self {
+        Self {
+            hidden_size,
+            num_hidden_layers,
+            num_attention_heads,
+            patch_size: 14,
+            image_size,
+            num_channels: 3,
+            layer_norm_eps: 1e-6,
+            mlp_ratio: 4.0,
+            qkv_bias: true,
+            use_swiglu_ffn: false,
+            hidden_act: "gelu".into(),
+        }
+    }
+
     pub fn head_dim(&self) -> usize {
         self.hidden_size / self.num_attention_heads
     }
@@ -429,19 +447,7 @@ mod tests {
     use super::*;
 
     fn random_model(gemm: GemmPrecision) -> Dinov2 {
-        let cfg = Dinov2Config {
-            hidden_size: 64,
-            num_hidden_layers: 2,
-            num_attention_heads: 4,
-            patch_size: 14,
-            image_size: 56,
-            num_channels: 3,
-            layer_norm_eps: 1e-6,
-            mlp_ratio: 4.0,
-            qkv_bias: true,
-            use_swiglu_ffn: false,
-            hidden_act: "gelu".into(),
-        };
+        let cfg = Dinov2Config::standard(64, 2, 4, 56);
         let tensors: HashMap<String, Tensor> = expected_tensors(&cfg)
             .into_iter()
             .map(|(name, shape)| {

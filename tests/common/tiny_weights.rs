@@ -68,20 +68,8 @@ fn random_tensors(expected: &[(String, Vec<usize>)], rng: &mut Normal) -> HashMa
 }
 
 pub fn tiny_dinov2_config() -> Dinov2Config {
-    Dinov2Config {
-        hidden_size: 32,
-        num_hidden_layers: 2,
-        num_attention_heads: 2,
-        patch_size: 14,
-        // A 4x4 learned grid, interpolated to the 16x16 grid of a 224 input like the real 37x37.
-        image_size: 56,
-        num_channels: 3,
-        layer_norm_eps: 1e-6,
-        mlp_ratio: 4.0,
-        qkv_bias: true,
-        use_swiglu_ffn: false,
-        hidden_act: "gelu".into(),
-    }
+    // A 4x4 learned grid (image size 56), interpolated to the 16x16 grid of a 224 input like the real 37x37.
+    Dinov2Config::standard(32, 2, 2, 56)
 }
 
 pub fn tiny_aomsg_config(feature_dim: usize) -> AomsgConfig {
