@@ -36,7 +36,12 @@ pub enum DetectionError {
 }
 
 /// Checks detections against the image they belong to.
-pub fn validate_detections(dets: &[Detection], width: usize, height: usize, max_boxes: usize) -> Result<(), DetectionError> {
+pub fn validate_detections(
+    dets: &[Detection],
+    width: usize,
+    height: usize,
+    max_boxes: usize,
+) -> Result<(), DetectionError> {
     if dets.len() > max_boxes {
         return Err(DetectionError::TooMany { count: dets.len(), limit: max_boxes });
     }
@@ -85,7 +90,13 @@ impl FrameSubmission {
 }
 
 /// The mapper's view of a frame once the model has run on it.
-pub fn mapper_input(frame_id: &str, image_size: (u32, u32), detections: &[Detection], prepared: &PreparedFrame, vectors: FrameVectors) -> FrameInput {
+pub fn mapper_input(
+    frame_id: &str,
+    image_size: (u32, u32),
+    detections: &[Detection],
+    prepared: &PreparedFrame,
+    vectors: FrameVectors,
+) -> FrameInput {
     FrameInput {
         frame_id: frame_id.to_string(),
         place: vectors.place,
@@ -93,7 +104,13 @@ pub fn mapper_input(frame_id: &str, image_size: (u32, u32), detections: &[Detect
             .iter()
             .zip(&prepared.boxes_224)
             .zip(vectors.objects)
-            .map(|((d, b), vector)| DetectionInput { bbox: *b, vector, label: d.label, score: d.score, uniq: d.uniq.clone() })
+            .map(|((d, b), vector)| DetectionInput {
+                bbox: *b,
+                vector,
+                label: d.label,
+                score: d.score,
+                uniq: d.uniq.clone(),
+            })
             .collect(),
         image_size,
     }
@@ -122,7 +139,12 @@ mod tests {
     #[test]
     fn prepare_scales_boxes_by_source() {
         let image = RgbFrame::new(256, 192, vec![0; 256 * 192 * 3]);
-        let mut s = FrameSubmission { frame_id: "1".into(), image, detections: vec![det([10.5, 20.0, 100.0, 150.0])], box_source: BoxSource::GroundTruth };
+        let mut s = FrameSubmission {
+            frame_id: "1".into(),
+            image,
+            detections: vec![det([10.5, 20.0, 100.0, 150.0])],
+            box_source: BoxSource::GroundTruth,
+        };
         assert_eq!(s.prepare().boxes_224[0], [9.0, 23.0, 87.0, 175.0]);
         s.box_source = BoxSource::Detector;
         assert!((s.prepare().boxes_224[0][0] - 9.1875).abs() < 1e-6);

@@ -8,11 +8,11 @@ use candle_nn::VarBuilder;
 use std::collections::HashMap;
 use std::time::Instant;
 
-use super::Precision;
 use crate::graph::mapper::{DetectionInput, FrameInput, Mapper, MapperConfig};
 use crate::model::aomsg::{self, Aomsg, AomsgConfig};
 use crate::model::dinov2::{self, Dinov2, Dinov2Config};
 use crate::model::embedder::{Embedder, Head, PreparedFrame};
+use crate::model::spec::ComputeArgs;
 
 #[derive(clap::Args, Debug)]
 pub struct BenchArgs {
@@ -25,8 +25,8 @@ pub struct BenchArgs {
     /// Timed repetitions per batch size (after one warm-up).
     #[arg(long, default_value_t = 5)]
     pub iters: usize,
-    #[arg(long, value_enum, default_value = "f32")]
-    pub precision: Precision,
+    #[command(flatten)]
+    pub compute: ComputeArgs,
     /// Frames in the synthetic mapper session.
     #[arg(long, default_value_t = 10_000)]
     pub frames: usize,
@@ -69,7 +69,11 @@ pub fn random_weights(shapes: &[(String, Vec<usize>)], device: &Device) -> Resul
         .iter()
         .map(|(name, shape)| {
             let unit = (name.ends_with(".weight") && name.contains("norm")) || name.ends_with("lambda1");
-            let t = if unit { Tensor::ones(shape.as_slice(), DType::F32, device)? } else { Tensor::randn(0f32, 0.02, shape.as_slice(), device)? };
+            let t = if unit {
+                Tensor::ones(shape.as_slice(), DType::F32, device)?
+            } else {
+                Tensor::randn(0f32, 0.02, shape.as_slice(), device)?
+            };
             Ok((name.clone(), t))
         })
         .collect()
@@ -98,19 +102,33 @@ fn rss_kib() -> Option<u64> {
 }
 
 fn bench_model(args: &BenchArgs, backbone_only: bool) -> Result<serde_json::Value> {
-    let device = super::device()?;
-    let numerics = args.precision.numerics_on(&device)?;
+    let (device, numerics) = args.compute.resolve()?;
     let dtype = numerics.dtype;
     let dcfg = dinov2_config(&args.backbone)?;
-    let dinov2 = Dinov2::with_gemm(VarBuilder::from_tensors(random_weights(&dinov2::expected_tensors(&dcfg), &device)?, dtype, &device), &dcfg, numerics.gemm)?;
+    let dinov2 = Dinov2::with_gemm(
+        VarBuilder::from_tensors(random_weights(&dinov2::expected_tensors(&dcfg), &device)?, dtype, &device),
+        &dcfg,
+        numerics.gemm,
+    )?;
     let acfg = aomsg_s4_config(dcfg.hidden_size);
-    let decoder = Aomsg::new(VarBuilder::from_tensors(random_weights(&aomsg::expected_tensors(&acfg), &device)?, dtype, &device), &acfg)?;
-    let embedder = Embedder { backbone: dinov2, head: Head::Aomsg(decoder), crop_batch: 16 };
-    let boxes = vec![[10.0, 20.0, 100.0, 150.0], [120.0, 30.0, 200.0, 90.0], [0.0, 100.0, 224.0, 224.0], [60.0, 60.0, 90.0, 200.0]];
+    let decoder = Aomsg::new(
+        VarBuilder::from_tensors(random_weights(&aomsg::expected_tensors(&acfg), &device)?, dtype, &device),
+        &acfg,
+    )?;
+    let embedder = Embedder::assemble(dinov2, Head::Aomsg(decoder)).map_err(anyhow::Error::msg)?;
+    let boxes = vec![
+        [10.0, 20.0, 100.0, 150.0],
+        [120.0, 30.0, 200.0, 90.0],
+        [0.0, 100.0, 224.0, 224.0],
+        [60.0, 60.0, 90.0, 200.0],
+    ];
     let mut rows = Vec::new();
     for &b in &args.batches {
         let frames: Vec<PreparedFrame> = (0..b)
-            .map(|i| PreparedFrame { pixels: (0..3 * 224 * 224).map(|j| ((i * 31 + j) % 97) as f32 / 50.0 - 1.0).collect(), boxes_224: boxes.clone() })
+            .map(|i| PreparedFrame {
+                pixels: (0..3 * 224 * 224).map(|j| ((i * 31 + j) % 97) as f32 / 50.0 - 1.0).collect(),
+                boxes_224: boxes.clone(),
+            })
             .collect();
         let run = || -> Result<()> {
             if backbone_only {
@@ -127,7 +145,7 @@ fn bench_model(args: &BenchArgs, backbone_only: bool) -> Result<serde_json::Valu
     }
     Ok(serde_json::json!({
         "target": if backbone_only { "backbone" } else { "model" },
-        "backbone": args.backbone, "precision": args.precision, "threads": candle_core::utils::get_num_threads(),
+        "backbone": args.backbone, "precision": args.compute.precision, "threads": candle_core::utils::get_num_threads(),
         "boxes_per_frame": if backbone_only { 0 } else { boxes.len() }, "results": rows,
     }))
 }
@@ -157,7 +175,13 @@ fn bench_mapper(args: &BenchArgs) -> Result<serde_json::Value> {
             frame_id: format!("{i:08}"),
             place: rng.vec(dim),
             detections: (0..4)
-                .map(|k| DetectionInput { bbox: [k as f32 * 10.0, 0.0, k as f32 * 10.0 + 50.0, 60.0], vector: rng.vec(dim), label: Some(3), score: Some(1.0), uniq: None })
+                .map(|k| DetectionInput {
+                    bbox: [k as f32 * 10.0, 0.0, k as f32 * 10.0 + 50.0, 60.0],
+                    vector: rng.vec(dim),
+                    label: Some(3),
+                    score: Some(1.0),
+                    uniq: None,
+                })
                 .collect(),
             image_size: (256, 192),
         };
@@ -212,14 +236,18 @@ fn bench_gemm(args: &BenchArgs) -> Result<serde_json::Value> {
             })?;
             let gflops = 2.0 * (m * n * k) as f64 / secs / 1e9;
             tracing::info!(kernel = name, m, n, k, gflops, "timed");
-            rows.push(serde_json::json!({"kernel": name, "m": m, "n": n, "k": k, "ms": secs * 1e3, "gflop_per_s": gflops}));
+            rows.push(
+                serde_json::json!({"kernel": name, "m": m, "n": n, "k": k, "ms": secs * 1e3, "gflop_per_s": gflops}),
+            );
         }
     }
     #[cfg(feature = "mkl")]
     let amx = gemm::mkl::request_amx();
     #[cfg(not(feature = "mkl"))]
     let amx = false;
-    Ok(serde_json::json!({"target": "gemm", "threads": rayon::current_num_threads(), "amx_granted": amx, "results": rows}))
+    Ok(
+        serde_json::json!({"target": "gemm", "threads": rayon::current_num_threads(), "amx_granted": amx, "results": rows}),
+    )
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {

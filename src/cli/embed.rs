@@ -7,18 +7,13 @@ use std::path::PathBuf;
 
 use super::infer::mapper_config;
 use super::video::{run_video, DetectionSource};
-use super::Precision;
 use crate::eval::dataset::GtVideo;
-use crate::model::embedder::{Embedder, Mode};
+use crate::model::spec::ModelArgs;
 
 #[derive(clap::Args, Debug)]
 pub struct EmbedArgs {
-    #[arg(long)]
-    pub dinov2: PathBuf,
-    #[arg(long)]
-    pub aomsg: Option<PathBuf>,
-    #[arg(long, default_value = "aomsg")]
-    pub mode: Mode,
+    #[command(flatten)]
+    pub model: ModelArgs,
     /// Folder of frames named `<anything>_<frame_id>.png` (e.g. `<vid>_frames/lowres_wide`).
     #[arg(long)]
     pub frames_dir: PathBuf,
@@ -27,8 +22,6 @@ pub struct EmbedArgs {
     pub gt: PathBuf,
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
-    #[arg(long, value_enum, default_value = "f32")]
-    pub precision: Precision,
     /// Output .safetensors: place_embeddings, object_embeddings, object_offsets, boxes_224.
     #[arg(long)]
     pub out: PathBuf,
@@ -48,8 +41,7 @@ fn frame_files(dir: &std::path::Path) -> Result<HashMap<String, PathBuf>> {
 }
 
 pub fn run(args: EmbedArgs) -> Result<()> {
-    let device = super::device()?;
-    let embedder = Embedder::load(args.mode, &args.dinov2, args.aomsg.as_deref(), &device, args.precision.numerics_on(&device)?)?;
+    let (embedder, _device) = args.model.load_on_device()?;
     let text = std::fs::read_to_string(&args.gt).with_context(|| format!("{}: cannot read", args.gt.display()))?;
     let dir = args.gt.parent().map(|p| p.to_path_buf()).unwrap_or_default();
     let video_id = dir.file_name().and_then(|n| n.to_str()).unwrap_or("video").to_string();
@@ -58,7 +50,14 @@ pub fn run(args: EmbedArgs) -> Result<()> {
     if let Some(missing) = gt.frames.iter().find(|f| !files.contains_key(*f)) {
         anyhow::bail!("{}: no frame file for frame id {missing}", args.frames_dir.display());
     }
-    let run = run_video(&embedder, &gt, &|f| files[f].clone(), &DetectionSource::GroundTruth, mapper_config(args.mode, None, None), args.batch)?;
+    let run = run_video(
+        &embedder,
+        &gt,
+        &|f| files[f].clone(),
+        &DetectionSource::GroundTruth,
+        mapper_config(args.model.mode, None, None),
+        args.batch,
+    )?;
     run.embeddings.save(&args.out, embedder.output_dim())?;
     tracing::info!(frames = run.frames, seconds = run.seconds, "wrote {}", args.out.display());
     Ok(())

@@ -5,26 +5,19 @@ use anyhow::{Context, Result};
 use std::path::PathBuf;
 
 use super::video::{read_detections_file, run_video, DetectionSource};
-use super::Precision;
 use crate::eval::dataset::{video_dirs, GtVideo};
 use crate::graph::mapper::MapperConfig;
 use crate::graph::scene_graph::results_json;
-use crate::model::embedder::{published_thresholds, Embedder, Mode};
+use crate::model::embedder::Mode;
+use crate::model::spec::ModelArgs;
 
 #[derive(clap::Args, Debug)]
 pub struct InferArgs {
     /// MSG-format dataset folder: one subfolder per video with refine_topo_gt.json.
     #[arg(long)]
     pub dataset: PathBuf,
-    /// DINOv2 folder (config.json + model.safetensors). dinov2-base for AoMSG, dinov2-small
-    /// for the direct baseline.
-    #[arg(long)]
-    pub dinov2: PathBuf,
-    /// AoMSG checkpoint (.pth as published, or .safetensors); needed for --mode aomsg.
-    #[arg(long)]
-    pub aomsg: Option<PathBuf>,
-    #[arg(long, default_value = "aomsg")]
-    pub mode: Mode,
+    #[command(flatten)]
+    pub model: ModelArgs,
     /// Place similarity threshold (strict); default: the mode's published value.
     #[arg(long)]
     pub pp_threshold: Option<f32>,
@@ -38,15 +31,13 @@ pub struct InferArgs {
     /// Frames per model batch.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
-    #[arg(long, value_enum, default_value = "f32")]
-    pub precision: Precision,
     /// Output folder.
     #[arg(long)]
     pub out: PathBuf,
 }
 
 pub fn mapper_config(mode: Mode, pp: Option<f32>, obj: Option<f32>) -> MapperConfig {
-    let (dp, dobj) = published_thresholds(mode);
+    let (dp, dobj) = mode.published_thresholds();
     MapperConfig { pp_threshold: pp.unwrap_or(dp), object_threshold: obj.unwrap_or(dobj) }
 }
 
@@ -62,9 +53,8 @@ pub fn prediction_file(dir: &std::path::Path, video: &str) -> Result<PathBuf> {
 }
 
 pub fn run(args: InferArgs) -> Result<()> {
-    let device = super::device()?;
-    let embedder = Embedder::load(args.mode, &args.dinov2, args.aomsg.as_deref(), &device, args.precision.numerics_on(&device)?)?;
-    let config = mapper_config(args.mode, args.pp_threshold, args.object_threshold);
+    let (embedder, _device) = args.model.load_on_device()?;
+    let config = mapper_config(args.model.mode, args.pp_threshold, args.object_threshold);
     let dirs = video_dirs(&args.dataset)?;
     if dirs.is_empty() {
         anyhow::bail!("{}: no video folders with refine_topo_gt.json", args.dataset.display());
@@ -89,7 +79,8 @@ pub fn run(args: InferArgs) -> Result<()> {
         std::fs::create_dir_all(&out).with_context(|| format!("{}: cannot create", out.display()))?;
         let results = results_json(&run.mapper, &gt.video_id, true);
         let path = out.join("results.json");
-        std::fs::write(&path, serde_json::to_vec(&results)?).with_context(|| format!("{}: cannot write", path.display()))?;
+        std::fs::write(&path, serde_json::to_vec(&results)?)
+            .with_context(|| format!("{}: cannot write", path.display()))?;
         run.embeddings.save(&out.join("embeddings.safetensors"), embedder.output_dim())?;
         tracing::info!(
             video = %gt.video_id,

@@ -31,7 +31,8 @@ pub enum DetectionSource {
 /// `{"detections": {frame_id: {obj_id: {"bbox": [..], "label"?, "score"?, "uniq"?}}}}`.
 pub fn read_detections_file(path: &Path) -> Result<HashMap<String, Vec<Detection>>> {
     let text = std::fs::read_to_string(path).with_context(|| format!("{}: cannot read", path.display()))?;
-    let v: serde_json::Value = serde_json::from_str(&text).with_context(|| format!("{}: not valid JSON", path.display()))?;
+    let v: serde_json::Value =
+        serde_json::from_str(&text).with_context(|| format!("{}: not valid JSON", path.display()))?;
     let dets = v
         .get("detections")
         .and_then(|d| d.as_object())
@@ -45,8 +46,9 @@ pub fn read_detections_file(path: &Path) -> Result<HashMap<String, Vec<Detection
         for (obj, d) in objs {
             // The published format allows a list of boxes per object; its evaluator takes the first.
             let d = if let Some(a) = d.as_array() { a.first().cloned().unwrap_or_default() } else { d.clone() };
-            let det: Detection = serde_json::from_value(d)
-                .with_context(|| format!("{}: field \"detections.{frame}.{obj}\" is not a detection", path.display()))?;
+            let det: Detection = serde_json::from_value(d).with_context(|| {
+                format!("{}: field \"detections.{frame}.{obj}\" is not a detection", path.display())
+            })?;
             list.push(det);
         }
         out.insert(frame.clone(), list);
@@ -107,7 +109,12 @@ fn load_frame(gt: &GtVideo, frame_path: &Path, frame: &str, source: &DetectionSo
                 .gt_detections(frame, size)
                 .with_context(|| format!("{}: frame {frame}", gt.dir.display()))?
                 .into_iter()
-                .map(|d| Detection { bbox: d.bbox.map(|v| v as f32), label: Some(d.label), score: Some(1.0), uniq: Some(d.uniq) })
+                .map(|d| Detection {
+                    bbox: d.bbox.map(|v| v as f32),
+                    label: Some(d.label),
+                    score: Some(1.0),
+                    uniq: Some(d.uniq),
+                })
                 .collect();
             (dets, BoxSource::GroundTruth)
         }

@@ -50,7 +50,13 @@ pub(super) struct Job {
 }
 
 impl Job {
-    pub fn new(frames: Vec<PreparedFrame>, completion: Box<dyn Completion>, cancel: Option<CancelFlag>, permit: OwnedSemaphorePermit, submitted: Instant) -> Job {
+    pub fn new(
+        frames: Vec<PreparedFrame>,
+        completion: Box<dyn Completion>,
+        cancel: Option<CancelFlag>,
+        permit: OwnedSemaphorePermit,
+        submitted: Instant,
+    ) -> Job {
         Job { frames, submitted, completion: Some(completion), cancel, _permit: permit }
     }
 

@@ -125,7 +125,8 @@ impl Engine {
         let (status_tx, status_rx) = watch::channel(EngineStatus::Loading);
         let stats = Arc::new(EngineStats::default());
         let worker = worker::Worker { rx, max_batch: config.max_batch, stats: stats.clone() };
-        let thread = std::thread::Builder::new().name("msg-engine".into()).spawn(move || worker.run(loader, status_tx))?;
+        let thread =
+            std::thread::Builder::new().name("msg-engine".into()).spawn(move || worker.run(loader, status_tx))?;
         Ok(Engine {
             tx: std::sync::Mutex::new(Some(tx)),
             permits: Arc::new(Semaphore::new(config.queue_capacity)),
@@ -179,7 +180,12 @@ impl Engine {
     /// engine thread exactly once, in submission order relative to every other job: with the vectors, or with
     /// the reason the job did not run. Its result is sent to the returned receiver; drop
     /// the receiver to abandon the job (it is then skipped if it has not started).
-    pub fn submit<T, F>(&self, frames: Vec<PreparedFrame>, cancel: Option<CancelFlag>, complete: F) -> Result<oneshot::Receiver<T>, SubmitError>
+    pub fn submit<T, F>(
+        &self,
+        frames: Vec<PreparedFrame>,
+        cancel: Option<CancelFlag>,
+        complete: F,
+    ) -> Result<oneshot::Receiver<T>, SubmitError>
     where
         T: Send + 'static,
         F: FnOnce(Result<JobOutput, EngineError>) -> T + Send + 'static,

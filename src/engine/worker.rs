@@ -25,7 +25,7 @@ fn warmup_frame() -> PreparedFrame {
 }
 
 fn model_info(embedder: &Embedder, load_ms: u64, warmup_ms: u64) -> ModelInfo {
-    let cfg = embedder.backbone.config();
+    let cfg = embedder.backbone().config();
     ModelInfo {
         mode: embedder.mode(),
         output_dim: embedder.output_dim(),
@@ -33,7 +33,7 @@ fn model_info(embedder: &Embedder, load_ms: u64, warmup_ms: u64) -> ModelInfo {
         backbone_layers: cfg.num_hidden_layers,
         backbone_heads: cfg.num_attention_heads,
         patch_size: cfg.patch_size,
-        decoder: match &embedder.head {
+        decoder: match embedder.head() {
             Head::Aomsg(a) => Some(a.config().clone()),
             Head::Direct => None,
         },
@@ -126,7 +126,12 @@ impl Worker {
                 let mut it = vectors.into_iter();
                 for (mut job, n) in live.into_iter().zip(counts) {
                     let queued_ms = started.duration_since(job.submitted).as_secs_f64() * 1e3;
-                    let out = JobOutput { vectors: it.by_ref().take(n).collect(), queued_ms, model_ms, batch_frames: frames.len() };
+                    let out = JobOutput {
+                        vectors: it.by_ref().take(n).collect(),
+                        queued_ms,
+                        model_ms,
+                        batch_frames: frames.len(),
+                    };
                     job.finish(Ok(out));
                 }
             }
@@ -147,7 +152,9 @@ impl Worker {
             // Input is validated before it is queued; a panic here would still take the
             // only model thread down with it, so it becomes an ordinary error instead.
             let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| embedder.embed(chunk)));
-            out.extend(run.unwrap_or_else(|_| Err(candle_core::Error::Msg("the model panicked on this batch".into())))?);
+            out.extend(
+                run.unwrap_or_else(|_| Err(candle_core::Error::Msg("the model panicked on this batch".into())))?,
+            );
         }
         Ok(out)
     }

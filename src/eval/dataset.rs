@@ -25,27 +25,13 @@ pub const PUBLISHED_IMAGE_SIZE: (u32, u32) = (256, 192);
 #[derive(Debug, Error)]
 pub enum DatasetError {
     #[error("{path}: {source}")]
-    Io {
-        path: PathBuf,
-        source: std::io::Error,
-    },
+    Io { path: PathBuf, source: std::io::Error },
     #[error("{path}: invalid JSON: {source}")]
-    Json {
-        path: PathBuf,
-        source: serde_json::Error,
-    },
+    Json { path: PathBuf, source: serde_json::Error },
     #[error("{path}: field {field:?}: {message}")]
-    Field {
-        path: PathBuf,
-        field: String,
-        message: String,
-    },
+    Field { path: PathBuf, field: String, message: String },
     #[error("{path}: line {line}: {message}")]
-    Line {
-        path: PathBuf,
-        line: usize,
-        message: String,
-    },
+    Line { path: PathBuf, line: usize, message: String },
     #[error("{path}: no video folder with {GT_FILE} found")]
     NoVideos { path: PathBuf },
     #[error("frame {frame_id:?} is not a sampled frame of video {video_id}")]
@@ -125,22 +111,14 @@ pub struct GtVideo {
 }
 
 fn field_error(path: &Path, field: &str, message: impl Into<String>) -> DatasetError {
-    DatasetError::Field {
-        path: path.to_path_buf(),
-        field: field.to_string(),
-        message: message.into(),
-    }
+    DatasetError::Field { path: path.to_path_buf(), field: field.to_string(), message: message.into() }
 }
 
 fn to_index(path: &Path, field: &str, v: f64) -> Result<usize, DatasetError> {
     if v.is_finite() && v >= 0.0 && v.fract() == 0.0 {
         Ok(v as usize)
     } else {
-        Err(field_error(
-            path,
-            field,
-            format!("expected a non-negative integer, got {v}"),
-        ))
+        Err(field_error(path, field, format!("expected a non-negative integer, got {v}")))
     }
 }
 
@@ -153,32 +131,20 @@ fn int_matrix(
     cols: usize,
 ) -> Result<Vec<Vec<i64>>, DatasetError> {
     if m.len() != rows {
-        return Err(field_error(
-            path,
-            field,
-            format!("expected {rows} rows, got {}", m.len()),
-        ));
+        return Err(field_error(path, field, format!("expected {rows} rows, got {}", m.len())));
     }
     m.iter()
         .enumerate()
         .map(|(i, row)| {
             if row.len() != cols {
-                return Err(field_error(
-                    path,
-                    field,
-                    format!("row {i}: expected {cols} columns, got {}", row.len()),
-                ));
+                return Err(field_error(path, field, format!("row {i}: expected {cols} columns, got {}", row.len())));
             }
             row.iter()
                 .map(|&v| {
                     if v.is_finite() {
                         Ok(v as i64)
                     } else {
-                        Err(field_error(
-                            path,
-                            field,
-                            format!("row {i}: non-finite value"),
-                        ))
+                        Err(field_error(path, field, format!("row {i}: non-finite value")))
                     }
                 })
                 .collect()
@@ -200,53 +166,29 @@ impl GtVideo {
     pub fn load(dir: impl AsRef<Path>) -> Result<Self, DatasetError> {
         let dir = dir.as_ref();
         let path = dir.join(GT_FILE);
-        let text = fs::read_to_string(&path).map_err(|source| DatasetError::Io {
-            path: path.clone(),
-            source,
-        })?;
-        let video_id = dir
-            .file_name()
-            .map(|n| n.to_string_lossy().into_owned())
-            .unwrap_or_default();
+        let text = fs::read_to_string(&path).map_err(|source| DatasetError::Io { path: path.clone(), source })?;
+        let video_id = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
         Self::from_json_str(&video_id, dir, &path, &text)
     }
 
     /// Parses ground truth text; `path` is only used in error messages.
-    pub fn from_json_str(
-        video_id: &str,
-        dir: &Path,
-        path: &Path,
-        text: &str,
-    ) -> Result<Self, DatasetError> {
-        let raw: RawGt = serde_json::from_str(text).map_err(|source| DatasetError::Json {
-            path: path.to_path_buf(),
-            source,
-        })?;
+    pub fn from_json_str(video_id: &str, dir: &Path, path: &Path, text: &str) -> Result<Self, DatasetError> {
+        let raw: RawGt =
+            serde_json::from_str(text).map_err(|source| DatasetError::Json { path: path.to_path_buf(), source })?;
         let n = raw.sampled_frames.len();
 
         let mut frames = raw.sampled_frames.clone();
         frames.sort();
         if let Some(w) = frames.windows(2).find(|w| w[0] == w[1]) {
-            return Err(field_error(
-                path,
-                "sampled_frames",
-                format!("frame {:?} is listed twice", w[0]),
-            ));
+            return Err(field_error(path, "sampled_frames", format!("frame {:?} is listed twice", w[0])));
         }
-        let frame_rows: HashMap<String, usize> = frames
-            .iter()
-            .enumerate()
-            .map(|(i, f)| (f.clone(), i))
-            .collect();
+        let frame_rows: HashMap<String, usize> = frames.iter().enumerate().map(|(i, f)| (f.clone(), i)).collect();
 
         let pp = int_matrix(path, "p-p", &raw.pp, n, n)?;
 
         let mut obj2col = Vec::with_capacity(raw.obj2col.len());
         for (uid, &col) in raw.obj2col.iter() {
-            obj2col.push((
-                uid.to_string(),
-                to_index(path, &format!("obj2col.{uid}"), col)?,
-            ));
+            obj2col.push((uid.to_string(), to_index(path, &format!("obj2col.{uid}"), col)?));
         }
         let columns: HashMap<String, usize> = obj2col.iter().cloned().collect();
         let num_columns = obj2col.iter().map(|(_, c)| c + 1).max().unwrap_or(0);
@@ -259,11 +201,7 @@ impl GtVideo {
         let mut labels = HashMap::new();
         for (class, uids) in raw.uidmap.iter() {
             let label = class_label(class).ok_or_else(|| {
-                field_error(
-                    path,
-                    &format!("uidmap.{class}"),
-                    "class is not in the published class list",
-                )
+                field_error(path, &format!("uidmap.{class}"), "class is not in the published class list")
             })?;
             for uid in uids {
                 labels.insert(uid.clone(), (class.to_string(), label));
@@ -273,11 +211,7 @@ impl GtVideo {
         let mut annotations = Vec::with_capacity(raw.annotations.len());
         for (frame, boxes) in raw.annotations.iter() {
             if !frame_rows.contains_key(frame) {
-                return Err(field_error(
-                    path,
-                    &format!("annotations.{frame}"),
-                    "frame is not in sampled_frames",
-                ));
+                return Err(field_error(path, &format!("annotations.{frame}"), "frame is not in sampled_frames"));
             }
             let mut list = Vec::with_capacity(boxes.len());
             for (uid, b) in boxes.iter() {
@@ -286,18 +220,11 @@ impl GtVideo {
                     return Err(field_error(path, &field, "object uid is not in obj2col"));
                 }
                 let bbox = parse_box(b).map_err(|m| field_error(path, &field, m))?;
-                list.push(GtBox {
-                    uid: uid.to_string(),
-                    bbox,
-                });
+                list.push(GtBox { uid: uid.to_string(), bbox });
             }
             annotations.push((frame.to_string(), list));
         }
-        let annotation_index = annotations
-            .iter()
-            .enumerate()
-            .map(|(i, (f, _))| (f.clone(), i))
-            .collect();
+        let annotation_index = annotations.iter().enumerate().map(|(i, (f, _))| (f.clone(), i)).collect();
 
         Ok(Self {
             video_id: video_id.to_string(),
@@ -339,9 +266,7 @@ impl GtVideo {
 
     /// The frame's GT boxes in annotation order (empty for frames without annotations).
     pub fn boxes(&self, frame_id: &str) -> &[GtBox] {
-        self.annotation_index
-            .get(frame_id)
-            .map_or(&[], |&i| &self.annotations[i].1)
+        self.annotation_index.get(frame_id).map_or(&[], |&i| &self.annotations[i].1)
     }
 
     /// GT place-object matrix rebuilt from the annotations (rows: sorted frames, columns:
@@ -367,34 +292,21 @@ impl GtVideo {
     }
 
     pub fn trajectory_path(&self) -> PathBuf {
-        self.dir
-            .join(format!("{}_frames", self.video_id))
-            .join("lowres_wide.traj")
+        self.dir.join(format!("{}_frames", self.video_id)).join("lowres_wide.traj")
     }
 
     /// The frame's GT boxes as the published inference feeds them to the model: annotation
     /// order, label from `uidmap` + class list, `uniq = "<class>:<column>"`, and the box in
     /// 224 space as `(x * (224 / W) in f32) as int`.
-    pub fn gt_detections(
-        &self,
-        frame_id: &str,
-        image_size: (u32, u32),
-    ) -> Result<Vec<GtDetection>, DatasetError> {
+    pub fn gt_detections(&self, frame_id: &str, image_size: (u32, u32)) -> Result<Vec<GtDetection>, DatasetError> {
         if self.frame_row(frame_id).is_none() {
-            return Err(DatasetError::UnknownFrame {
-                video_id: self.video_id.clone(),
-                frame_id: frame_id.to_string(),
-            });
+            return Err(DatasetError::UnknownFrame { video_id: self.video_id.clone(), frame_id: frame_id.to_string() });
         }
         self.boxes(frame_id)
             .iter()
             .map(|b| {
                 let (class_name, label) = self.labels.get(&b.uid).cloned().ok_or_else(|| {
-                    field_error(
-                        &self.dir.join(GT_FILE),
-                        "uidmap",
-                        format!("object uid {:?} has no class", b.uid),
-                    )
+                    field_error(&self.dir.join(GT_FILE), "uidmap", format!("object uid {:?} has no class", b.uid))
                 })?;
                 let column = self.columns[&b.uid];
                 Ok(GtDetection {
@@ -424,10 +336,7 @@ impl GtVideo {
 /// Every video folder under `root` (subfolders with a `refine_topo_gt.json`), sorted by name.
 pub fn video_dirs(root: impl AsRef<Path>) -> Result<Vec<PathBuf>, DatasetError> {
     let root = root.as_ref();
-    let io = |source| DatasetError::Io {
-        path: root.to_path_buf(),
-        source,
-    };
+    let io = |source| DatasetError::Io { path: root.to_path_buf(), source };
     let mut dirs = Vec::new();
     for entry in fs::read_dir(root).map_err(io)? {
         let path = entry.map_err(io)?.path();
@@ -437,9 +346,7 @@ pub fn video_dirs(root: impl AsRef<Path>) -> Result<Vec<PathBuf>, DatasetError> 
     }
     dirs.sort();
     if dirs.is_empty() {
-        return Err(DatasetError::NoVideos {
-            path: root.to_path_buf(),
-        });
+        return Err(DatasetError::NoVideos { path: root.to_path_buf() });
     }
     Ok(dirs)
 }
@@ -479,41 +386,23 @@ fn axis_angle_to_matrix(w: [f64; 3]) -> [[f64; 3]; 3] {
     let (s, c) = theta.sin_cos();
     let v = 1.0 - c;
     [
-        [
-            c + k[0] * k[0] * v,
-            k[0] * k[1] * v - k[2] * s,
-            k[0] * k[2] * v + k[1] * s,
-        ],
-        [
-            k[1] * k[0] * v + k[2] * s,
-            c + k[1] * k[1] * v,
-            k[1] * k[2] * v - k[0] * s,
-        ],
-        [
-            k[2] * k[0] * v - k[1] * s,
-            k[2] * k[1] * v + k[0] * s,
-            c + k[2] * k[2] * v,
-        ],
+        [c + k[0] * k[0] * v, k[0] * k[1] * v - k[2] * s, k[0] * k[2] * v + k[1] * s],
+        [k[1] * k[0] * v + k[2] * s, c + k[1] * k[1] * v, k[1] * k[2] * v - k[0] * s],
+        [k[2] * k[0] * v - k[1] * s, k[2] * k[1] * v + k[0] * s, c + k[2] * k[2] * v],
     ]
 }
 
 /// Reads `ts ax ay az tx ty tz` lines.
 pub fn read_trajectory(path: &Path) -> Result<Vec<TrajectoryPose>, DatasetError> {
-    let text = fs::read_to_string(path).map_err(|source| DatasetError::Io {
-        path: path.to_path_buf(),
-        source,
-    })?;
+    let text = fs::read_to_string(path).map_err(|source| DatasetError::Io { path: path.to_path_buf(), source })?;
     let mut poses = Vec::new();
     for (i, line) in text.lines().enumerate() {
         if line.trim().is_empty() {
             continue;
         }
         let values: Result<Vec<f64>, _> = line.split_whitespace().map(str::parse::<f64>).collect();
-        let values = values.map_err(|e| DatasetError::Line {
-            path: path.to_path_buf(),
-            line: i + 1,
-            message: e.to_string(),
-        })?;
+        let values =
+            values.map_err(|e| DatasetError::Line { path: path.to_path_buf(), line: i + 1, message: e.to_string() })?;
         if values.len() != 7 || values.iter().any(|v| !v.is_finite()) {
             return Err(DatasetError::Line {
                 path: path.to_path_buf(),
@@ -532,11 +421,7 @@ pub fn read_trajectory(path: &Path) -> Result<Vec<TrajectoryPose>, DatasetError>
 
 /// The pose whose timestamp is closest to `timestamp` (frame ids are rounded timestamps).
 pub fn nearest_pose(poses: &[TrajectoryPose], timestamp: f64) -> Option<&TrajectoryPose> {
-    poses.iter().min_by(|a, b| {
-        (a.timestamp - timestamp)
-            .abs()
-            .total_cmp(&(b.timestamp - timestamp).abs())
-    })
+    poses.iter().min_by(|a, b| (a.timestamp - timestamp).abs().total_cmp(&(b.timestamp - timestamp).abs()))
 }
 
 /// `2 * asin(min(||R1 - R2||_F / (2 sqrt 2), 1))`, the GT rotation distance in radians.
@@ -565,12 +450,7 @@ mod tests {
     }"#;
 
     fn load(text: &str) -> Result<GtVideo, DatasetError> {
-        GtVideo::from_json_str(
-            "v",
-            Path::new("v"),
-            Path::new("v/refine_topo_gt.json"),
-            text,
-        )
+        GtVideo::from_json_str("v", Path::new("v"), Path::new("v/refine_topo_gt.json"), text)
     }
 
     #[test]
@@ -580,51 +460,30 @@ mod tests {
         assert_eq!(v.sampled_frames[0], "2.0");
         let dets = v.gt_detections("1.0", PUBLISHED_IMAGE_SIZE).unwrap();
         // Annotation order, not sorted by uid or column.
-        assert_eq!(
-            dets.iter().map(|d| d.uniq.as_str()).collect::<Vec<_>>(),
-            vec!["sofa:1", "cabinet:0"]
-        );
+        assert_eq!(dets.iter().map(|d| d.uniq.as_str()).collect::<Vec<_>>(), vec!["sofa:1", "cabinet:0"]);
         assert_eq!((dets[0].label, dets[1].label), (11, 3));
         assert_eq!(v.po_matrix(), vec![vec![1, 1], vec![1, 0], vec![0, 0]]);
         let d = &v.gt_detections("2.0", PUBLISHED_IMAGE_SIZE).unwrap()[0];
         // 120 * (224/192 rounded to f32) is 139.9999957 in exact arithmetic, rounded to 140 in f32.
         assert_eq!(d.bbox_224, [8.0, 23.0, 87.0, 140.0]);
-        assert!(v
-            .gt_detections("3.0", PUBLISHED_IMAGE_SIZE)
-            .unwrap()
-            .is_empty());
-        assert!(matches!(
-            v.gt_detections("9.0", PUBLISHED_IMAGE_SIZE),
-            Err(DatasetError::UnknownFrame { .. })
-        ));
+        assert!(v.gt_detections("3.0", PUBLISHED_IMAGE_SIZE).unwrap().is_empty());
+        assert!(matches!(v.gt_detections("9.0", PUBLISHED_IMAGE_SIZE), Err(DatasetError::UnknownFrame { .. })));
     }
 
     #[test]
     fn errors_name_file_and_field() {
-        let bad_pp = GT.replace(
-            r#""p-p": [[0, 1, 0], [1, 0, 0], [0, 0, 0]]"#,
-            r#""p-p": [[0, 1, 0]]"#,
-        );
+        let bad_pp = GT.replace(r#""p-p": [[0, 1, 0], [1, 0, 0], [0, 0, 0]]"#, r#""p-p": [[0, 1, 0]]"#);
         let e = load(&bad_pp).unwrap_err().to_string();
-        assert_eq!(
-            e,
-            r#"v/refine_topo_gt.json: field "p-p": expected 3 rows, got 1"#
-        );
+        assert_eq!(e, r#"v/refine_topo_gt.json: field "p-p": expected 3 rows, got 1"#);
         let bad_box = GT.replace("[10, 20, 100, 120]", "[10, 20, 100]");
         assert!(load(&bad_box)
             .unwrap_err()
             .to_string()
             .contains(r#"field "annotations.2.0.zz": box must have 4 numbers"#));
         let bad_uid = GT.replace(r#""aa": [0, 0, 5, 5]"#, r#""qq": [0, 0, 5, 5]"#);
-        assert!(load(&bad_uid)
-            .unwrap_err()
-            .to_string()
-            .contains("not in obj2col"));
+        assert!(load(&bad_uid).unwrap_err().to_string().contains("not in obj2col"));
         let bad_class = GT.replace(r#""sofa": ["aa"]"#, r#""spaceship": ["aa"]"#);
-        assert!(load(&bad_class)
-            .unwrap_err()
-            .to_string()
-            .contains("uidmap.spaceship"));
+        assert!(load(&bad_class).unwrap_err().to_string().contains("uidmap.spaceship"));
         assert!(matches!(load("{").unwrap_err(), DatasetError::Json { .. }));
     }
 
@@ -633,16 +492,11 @@ mod tests {
         let a = axis_angle_to_matrix([0.0, 0.0, 0.0]);
         let b = axis_angle_to_matrix([0.0, 0.0, 0.5]);
         assert!((rotation_distance(&a, &b) - 0.5).abs() < 1e-12);
-        let pose = TrajectoryPose {
-            timestamp: 0.0,
-            rotation: b,
-            translation: [1.0, 2.0, 3.0],
-        };
+        let pose = TrajectoryPose { timestamp: 0.0, rotation: b, translation: [1.0, 2.0, 3.0] };
         let (r, c) = pose.camera_to_world();
         // Applying world->camera to the camera centre gives the origin.
-        let back: Vec<f64> = (0..3)
-            .map(|i| (0..3).map(|j| b[i][j] * c[j]).sum::<f64>() + 1.0 * [1.0, 2.0, 3.0][i])
-            .collect();
+        let back: Vec<f64> =
+            (0..3).map(|i| (0..3).map(|j| b[i][j] * c[j]).sum::<f64>() + 1.0 * [1.0, 2.0, 3.0][i]).collect();
         assert!(back.iter().all(|x| x.abs() < 1e-12), "{back:?} {r:?}");
     }
 }

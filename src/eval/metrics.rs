@@ -17,26 +17,13 @@ use crate::graph::scene_graph::{OrderedMap, ResultsJson};
 #[derive(Debug, Error)]
 pub enum MetricsError {
     #[error("{source_name}: {source}")]
-    Io {
-        source_name: String,
-        source: std::io::Error,
-    },
+    Io { source_name: String, source: std::io::Error },
     #[error("{source_name}: invalid JSON: {source}")]
-    Json {
-        source_name: String,
-        source: serde_json::Error,
-    },
+    Json { source_name: String, source: serde_json::Error },
     #[error("{source_name}: field {field:?}: {message}")]
-    Field {
-        source_name: String,
-        field: String,
-        message: String,
-    },
+    Field { source_name: String, field: String, message: String },
     #[error("{source_name}: object matching failed: {source}")]
-    Assignment {
-        source_name: String,
-        source: AssignmentError,
-    },
+    Assignment { source_name: String, source: AssignmentError },
 }
 
 /// One predicted appearance; the evaluator only reads the box.
@@ -70,21 +57,16 @@ pub struct Prediction {
 
 impl Prediction {
     pub fn from_json_str(text: &str, source_name: &str) -> Result<Self, MetricsError> {
-        let mut p: Prediction =
-            serde_json::from_str(text).map_err(|source| MetricsError::Json {
-                source_name: source_name.to_string(),
-                source,
-            })?;
+        let mut p: Prediction = serde_json::from_str(text)
+            .map_err(|source| MetricsError::Json { source_name: source_name.to_string(), source })?;
         p.source_name = source_name.to_string();
         Ok(p)
     }
 
     pub fn load(path: &Path) -> Result<Self, MetricsError> {
         let source_name = path.display().to_string();
-        let text = fs::read_to_string(path).map_err(|source| MetricsError::Io {
-            source_name: source_name.clone(),
-            source,
-        })?;
+        let text =
+            fs::read_to_string(path).map_err(|source| MetricsError::Io { source_name: source_name.clone(), source })?;
         Self::from_json_str(&text, &source_name)
     }
 
@@ -114,11 +96,7 @@ impl Prediction {
     }
 
     fn field_error(&self, field: &str, message: impl Into<String>) -> MetricsError {
-        MetricsError::Field {
-            source_name: self.source_name.clone(),
-            field: field.to_string(),
-            message: message.into(),
-        }
+        MetricsError::Field { source_name: self.source_name.clone(), field: field.to_string(), message: message.into() }
     }
 }
 
@@ -202,10 +180,7 @@ struct Trajectory<'a> {
 
 impl<'a> Trajectory<'a> {
     fn new() -> Self {
-        Self {
-            frames: Vec::new(),
-            boxes: HashMap::new(),
-        }
+        Self { frames: Vec::new(), boxes: HashMap::new() }
     }
     fn insert(&mut self, frame: &'a str, bbox: [f64; 4]) {
         if self.boxes.insert(frame, bbox).is_none() {
@@ -223,11 +198,7 @@ struct Trajectories<'a> {
 
 impl<'a> Trajectories<'a> {
     fn new() -> Self {
-        Self {
-            ids: Vec::new(),
-            tracks: Vec::new(),
-            index: HashMap::new(),
-        }
+        Self { ids: Vec::new(), tracks: Vec::new(), index: HashMap::new() }
     }
     fn insert(&mut self, object: &'a str, frame: &'a str, bbox: [f64; 4]) {
         let k = *self.index.entry(object).or_insert_with(|| {
@@ -308,10 +279,7 @@ fn pp_matrix(pred: &Prediction, n: usize) -> Result<Vec<Vec<i64>>, MetricsError>
         .enumerate()
         .map(|(i, row)| {
             if row.len() != n {
-                return Err(pred.field_error(
-                    "p-p",
-                    format!("row {i}: expected {n} columns, got {}", row.len()),
-                ));
+                return Err(pred.field_error("p-p", format!("row {i}: expected {n} columns, got {}", row.len())));
             }
             row.iter()
                 .map(|&v| {
@@ -365,10 +333,7 @@ fn recall_at_1(gt: &GtVideo, pred: &Prediction) -> Result<Option<f64>, MetricsEr
 }
 
 /// Evaluates one prediction against its ground truth; returns the metrics and the counts.
-pub fn evaluate_video_counts(
-    gt: &GtVideo,
-    pred: &Prediction,
-) -> Result<(VideoMetrics, IouCounts), MetricsError> {
+pub fn evaluate_video_counts(gt: &GtVideo, pred: &Prediction) -> Result<(VideoMetrics, IouCounts), MetricsError> {
     let n = gt.num_frames();
     let pred_pp = pp_matrix(pred, n)?;
 
@@ -383,21 +348,15 @@ pub fn evaluate_video_counts(
     let mut pred_traj = Trajectories::new();
     for (frame, objs) in pred.detections.iter() {
         if gt.frame_row(frame).is_none() {
-            return Err(pred.field_error(
-                &format!("detections.{frame}"),
-                "frame is not a sampled frame of the video",
-            ));
+            return Err(pred.field_error(&format!("detections.{frame}"), "frame is not a sampled frame of the video"));
         }
         for (obj, entry) in objs.iter() {
             let field = format!("detections.{frame}.{obj}");
             let first = match entry {
                 PredictedEntry::One(b) => b,
-                PredictedEntry::Many(list) => list
-                    .first()
-                    .ok_or_else(|| pred.field_error(&field, "empty list"))?,
+                PredictedEntry::Many(list) => list.first().ok_or_else(|| pred.field_error(&field, "empty list"))?,
             };
-            let bbox = parse_box(&first.bbox)
-                .map_err(|m| pred.field_error(&format!("{field}.bbox"), m))?;
+            let bbox = parse_box(&first.bbox).map_err(|m| pred.field_error(&format!("{field}.bbox"), m))?;
             pred_traj.insert(obj, frame, bbox);
         }
     }
@@ -410,29 +369,19 @@ pub fn evaluate_video_counts(
             let score = trajectory_score(gt_track, pred_track).map_err(|m| {
                 pred.field_error(
                     "detections",
-                    format!(
-                        "GT object {} vs predicted object {}: {m}",
-                        gt_traj.ids[gi], pred_traj.ids[pi]
-                    ),
+                    format!("GT object {} vs predicted object {}: {m}", gt_traj.ids[gi], pred_traj.ids[pi]),
                 )
             })?;
             cost.push(1.0 - score);
         }
     }
-    let pairs =
-        linear_sum_assignment(&cost, g, p, false).map_err(|source| MetricsError::Assignment {
-            source_name: pred.source_name.clone(),
-            source,
-        })?;
+    let pairs = linear_sum_assignment(&cost, g, p, false)
+        .map_err(|source| MetricsError::Assignment { source_name: pred.source_name.clone(), source })?;
     let matched_preds: HashSet<usize> = pairs.iter().map(|&(_, c)| c).collect();
     let unmatched: Vec<usize> = (0..p).filter(|c| !matched_preds.contains(c)).collect();
 
     // Predicted PO: matched objects in GT-row order, then the unmatched ones.
-    let pred_cols: Vec<usize> = pairs
-        .iter()
-        .map(|&(_, c)| c)
-        .chain(unmatched.iter().copied())
-        .collect();
+    let pred_cols: Vec<usize> = pairs.iter().map(|&(_, c)| c).chain(unmatched.iter().copied()).collect();
     let mut pred_po = vec![vec![0u8; pred_cols.len()]; n];
     for (col, &k) in pred_cols.iter().enumerate() {
         for frame in &pred_traj.tracks[k].frames {
@@ -442,18 +391,10 @@ pub fn evaluate_video_counts(
     // GT PO: matched GT columns in the same order, then the remaining columns ascending.
     let gt_po_orig = gt.po_matrix();
     let num_gt_cols = gt_po_orig.first().map_or(0, Vec::len);
-    let matched_cols: Vec<usize> = pairs
-        .iter()
-        .map(|&(r, _)| {
-            gt.column(gt_traj.ids[r])
-                .expect("annotation uids are in obj2col")
-        })
-        .collect();
-    let gt_cols: Vec<usize> = matched_cols
-        .iter()
-        .copied()
-        .chain((0..num_gt_cols).filter(|c| !matched_cols.contains(c)))
-        .collect();
+    let matched_cols: Vec<usize> =
+        pairs.iter().map(|&(r, _)| gt.column(gt_traj.ids[r]).expect("annotation uids are in obj2col")).collect();
+    let gt_cols: Vec<usize> =
+        matched_cols.iter().copied().chain((0..num_gt_cols).filter(|c| !matched_cols.contains(c))).collect();
 
     // Published: compare the first min(#gt cols, #pred cols) columns, count the rest as
     // residual (equal to "matched pairs" whenever every GT object is annotated somewhere).
@@ -470,20 +411,12 @@ pub fn evaluate_video_counts(
                 po_r += gv;
             }
         }
-        po_r += pred_po[row][min_col..]
-            .iter()
-            .map(|&v| i64::from(v))
-            .sum::<i64>();
+        po_r += pred_po[row][min_col..].iter().map(|&v| i64::from(v)).sum::<i64>();
     }
 
     let (pp_i, pp_u) = pp_counts(gt, &pred_pp);
-    let counts = IouCounts {
-        pp_intersection: pp_i,
-        pp_union: pp_u,
-        po_intersection: po_i,
-        po_union: po_u,
-        po_residual: po_r,
-    };
+    let counts =
+        IouCounts { pp_intersection: pp_i, pp_union: pp_u, po_intersection: po_i, po_union: po_u, po_residual: po_r };
     let metrics = VideoMetrics {
         pp_iou: ratio(pp_i, pp_u),
         po_iou: ratio(po_i, po_u + po_r),
@@ -532,15 +465,9 @@ mod tests {
 
     #[test]
     fn giou_known_values() {
-        assert_eq!(
-            generalized_iou(&[0.0, 0.0, 2.0, 2.0], &[0.0, 0.0, 2.0, 2.0]),
-            1.0
-        );
+        assert_eq!(generalized_iou(&[0.0, 0.0, 2.0, 2.0], &[0.0, 0.0, 2.0, 2.0]), 1.0);
         // Disjoint unit squares 1 apart: IoU 0, enclosing 3, union 2 -> -1/3.
-        assert!(
-            (generalized_iou(&[0.0, 0.0, 1.0, 1.0], &[2.0, 0.0, 3.0, 1.0]) + 1.0 / 3.0).abs()
-                < 1e-15
-        );
+        assert!((generalized_iou(&[0.0, 0.0, 1.0, 1.0], &[2.0, 0.0, 3.0, 1.0]) + 1.0 / 3.0).abs() < 1e-15);
     }
 
     #[test]
@@ -551,21 +478,9 @@ mod tests {
         );
         let (m, c) = evaluate_video_counts(&gt(), &p).unwrap();
         assert_eq!((m.pp_iou, m.po_iou, m.graph_iou), (1.0, 1.0, 1.0));
-        assert_eq!(
-            c,
-            IouCounts {
-                pp_intersection: 4,
-                pp_union: 4,
-                po_intersection: 3,
-                po_union: 3,
-                po_residual: 0
-            }
-        );
+        assert_eq!(c, IouCounts { pp_intersection: 4, pp_union: 4, po_intersection: 3, po_union: 3, po_residual: 0 });
         assert_eq!(m.recall_at_1, Some(1.0));
-        assert_eq!(
-            (m.num_pred_obj, m.num_unmatched_pred_obj, m.num_gt_obj),
-            (2, 0, 2)
-        );
+        assert_eq!((m.num_pred_obj, m.num_unmatched_pred_obj, m.num_gt_obj), (2, 0, 2));
     }
 
     #[test]
@@ -590,27 +505,17 @@ mod tests {
     fn malformed_predictions_name_the_field() {
         let g = gt();
         let e = evaluate_video(&g, &pred(r#"{"p-p": [[0]], "detections": {}}"#)).unwrap_err();
-        assert_eq!(
-            e.to_string(),
-            r#"pred.json: field "p-p": expected 3 rows, got 1"#
-        );
+        assert_eq!(e.to_string(), r#"pred.json: field "p-p": expected 3 rows, got 1"#);
+        let e =
+            evaluate_video(&g, &pred(r#"{"p-p": [[0,0,0],[0,0,0],[0,0,0]], "detections": {"9": {}}}"#)).unwrap_err();
+        assert!(e.to_string().contains(r#"field "detections.9""#));
         let e = evaluate_video(
             &g,
-            &pred(r#"{"p-p": [[0,0,0],[0,0,0],[0,0,0]], "detections": {"9": {}}}"#),
+            &pred(r#"{"p-p": [[0,0,0],[0,0,0],[0,0,0]], "detections": {"1": {"0": {"bbox": [1,2]}}}}"#),
         )
         .unwrap_err();
-        assert!(e.to_string().contains(r#"field "detections.9""#));
-        let e = evaluate_video(&g, &pred(r#"{"p-p": [[0,0,0],[0,0,0],[0,0,0]], "detections": {"1": {"0": {"bbox": [1,2]}}}}"#))
-            .unwrap_err();
-        assert!(
-            e.to_string()
-                .contains(r#"field "detections.1.0.bbox": box must have 4 numbers"#),
-            "{e}"
-        );
-        assert!(matches!(
-            Prediction::from_json_str("[]", "x"),
-            Err(MetricsError::Json { .. })
-        ));
+        assert!(e.to_string().contains(r#"field "detections.1.0.bbox": box must have 4 numbers"#), "{e}");
+        assert!(matches!(Prediction::from_json_str("[]", "x"), Err(MetricsError::Json { .. })));
     }
 
     #[test]
@@ -624,16 +529,10 @@ mod tests {
             num_unmatched_pred_obj: 1,
             num_gt_obj: 2,
         };
-        let s = summarize(BTreeMap::from([
-            ("a".into(), v(0.2, Some(1.0))),
-            ("b".into(), v(0.4, Some(0.0))),
-        ]));
+        let s = summarize(BTreeMap::from([("a".into(), v(0.2, Some(1.0))), ("b".into(), v(0.4, Some(0.0)))]));
         assert!((s.mean.pp_iou - 0.3).abs() < 1e-15);
         assert_eq!(s.mean.recall_at_1, Some(0.5));
-        let s = summarize(BTreeMap::from([
-            ("a".into(), v(0.2, Some(1.0))),
-            ("b".into(), v(0.4, None)),
-        ]));
+        let s = summarize(BTreeMap::from([("a".into(), v(0.2, Some(1.0))), ("b".into(), v(0.4, None))]));
         assert_eq!(s.mean.recall_at_1, None);
     }
 }

@@ -14,11 +14,7 @@ use thiserror::Error;
 #[derive(Debug, Clone, PartialEq, Error)]
 pub enum AssignmentError {
     #[error("cost matrix has {len} entries, expected {nrows} x {ncols} = {}", nrows * ncols)]
-    ShapeMismatch {
-        len: usize,
-        nrows: usize,
-        ncols: usize,
-    },
+    ShapeMismatch { len: usize, nrows: usize, ncols: usize },
     #[error("cost matrix entry ({row}, {col}) is not finite: {value}")]
     NonFinite { row: usize, col: usize, value: f64 },
 }
@@ -36,18 +32,10 @@ pub fn linear_sum_assignment(
     maximize: bool,
 ) -> Result<Vec<(usize, usize)>, AssignmentError> {
     if cost.len() != nrows * ncols {
-        return Err(AssignmentError::ShapeMismatch {
-            len: cost.len(),
-            nrows,
-            ncols,
-        });
+        return Err(AssignmentError::ShapeMismatch { len: cost.len(), nrows, ncols });
     }
     if let Some(k) = cost.iter().position(|c| !c.is_finite()) {
-        return Err(AssignmentError::NonFinite {
-            row: k / ncols,
-            col: k % ncols,
-            value: cost[k],
-        });
+        return Err(AssignmentError::NonFinite { row: k / ncols, col: k % ncols, value: cost[k] });
     }
     if nrows == 0 || ncols == 0 {
         return Ok(Vec::new());
@@ -55,11 +43,7 @@ pub fn linear_sum_assignment(
 
     // scipy solves the wide problem; a tall matrix is transposed first.
     let transpose = ncols < nrows;
-    let (nr, nc) = if transpose {
-        (ncols, nrows)
-    } else {
-        (nrows, ncols)
-    };
+    let (nr, nc) = if transpose { (ncols, nrows) } else { (nrows, ncols) };
     let sign = if maximize { -1.0 } else { 1.0 };
     let mut work = vec![0.0; nr * nc];
     for i in 0..nrows {
@@ -220,14 +204,8 @@ mod tests {
     #[test]
     fn maximize_picks_largest_total() {
         let cost = [0.1, 0.9, 0.8, 0.2];
-        assert_eq!(
-            linear_sum_assignment(&cost, 2, 2, true).unwrap(),
-            vec![(0, 1), (1, 0)]
-        );
-        assert_eq!(
-            linear_sum_assignment(&cost, 2, 2, false).unwrap(),
-            vec![(0, 0), (1, 1)]
-        );
+        assert_eq!(linear_sum_assignment(&cost, 2, 2, true).unwrap(), vec![(0, 1), (1, 0)]);
+        assert_eq!(linear_sum_assignment(&cost, 2, 2, false).unwrap(), vec![(0, 0), (1, 1)]);
     }
 
     /// Tie cases whose expected pairs came from scipy 1.17.1
@@ -236,60 +214,21 @@ mod tests {
     fn tie_breaking_matches_scipy() {
         type Case = (&'static [&'static [f64]], bool, &'static [(usize, usize)]);
         let cases: [Case; 8] = [
+            (&[&[0.0, 0.0, 0.0], &[0.0, 0.0, 0.0]], false, &[(0, 0), (1, 1)]),
+            (&[&[1.0, 1.0], &[1.0, 1.0], &[1.0, 1.0]], false, &[(0, 0), (1, 1)]),
+            (&[&[0.0, 0.5, 0.0], &[0.5, 0.0, 0.5], &[0.0, 0.0, 0.0]], false, &[(0, 0), (1, 1), (2, 2)]),
+            (&[&[1.0, 0.0, 1.0, 0.0], &[0.0, 1.0, 0.0, 1.0], &[1.0, 1.0, 0.0, 0.0]], true, &[(0, 0), (1, 3), (2, 1)]),
             (
-                &[&[0.0, 0.0, 0.0], &[0.0, 0.0, 0.0]],
-                false,
-                &[(0, 0), (1, 1)],
-            ),
-            (
-                &[&[1.0, 1.0], &[1.0, 1.0], &[1.0, 1.0]],
-                false,
-                &[(0, 0), (1, 1)],
-            ),
-            (
-                &[&[0.0, 0.5, 0.0], &[0.5, 0.0, 0.5], &[0.0, 0.0, 0.0]],
-                false,
-                &[(0, 0), (1, 1), (2, 2)],
-            ),
-            (
-                &[
-                    &[1.0, 0.0, 1.0, 0.0],
-                    &[0.0, 1.0, 0.0, 1.0],
-                    &[1.0, 1.0, 0.0, 0.0],
-                ],
-                true,
-                &[(0, 0), (1, 3), (2, 1)],
-            ),
-            (
-                &[
-                    &[0.5, 0.5, 1.0],
-                    &[0.5, 0.5, 1.0],
-                    &[1.0, 0.5, 0.5],
-                    &[0.0, 0.0, 0.0],
-                ],
+                &[&[0.5, 0.5, 1.0], &[0.5, 0.5, 1.0], &[1.0, 0.5, 0.5], &[0.0, 0.0, 0.0]],
                 true,
                 &[(0, 1), (1, 2), (2, 0)],
             ),
             (
-                &[
-                    &[0.0, 1.0, 0.5, 0.5, 1.0],
-                    &[1.0, 0.0, 0.5, 0.0, 1.0],
-                    &[0.5, 0.5, 0.5, 0.5, 0.5],
-                ],
+                &[&[0.0, 1.0, 0.5, 0.5, 1.0], &[1.0, 0.0, 0.5, 0.0, 1.0], &[0.5, 0.5, 0.5, 0.5, 0.5]],
                 false,
                 &[(0, 0), (1, 1), (2, 2)],
             ),
-            (
-                &[
-                    &[0.0, 0.0],
-                    &[0.0, 1.0],
-                    &[1.0, 0.0],
-                    &[0.0, 0.0],
-                    &[1.0, 1.0],
-                ],
-                true,
-                &[(1, 1), (2, 0)],
-            ),
+            (&[&[0.0, 0.0], &[0.0, 1.0], &[1.0, 0.0], &[0.0, 0.0], &[1.0, 1.0]], true, &[(1, 1), (2, 0)]),
             (
                 &[
                     &[1.0, 1.0, 0.0, 0.0, 1.0, 0.0],
@@ -320,62 +259,32 @@ mod tests {
             transpose: bool,
             maximize: bool,
         ) -> f64 {
-            let (outer, inner) = if transpose {
-                (ncols, nrows)
-            } else {
-                (nrows, ncols)
-            };
+            let (outer, inner) = if transpose { (ncols, nrows) } else { (nrows, ncols) };
             if row == outer {
                 return 0.0;
             }
-            let mut best = if maximize {
-                f64::NEG_INFINITY
-            } else {
-                f64::INFINITY
-            };
+            let mut best = if maximize { f64::NEG_INFINITY } else { f64::INFINITY };
             for k in 0..inner {
                 if used[k] {
                     continue;
                 }
                 used[k] = true;
-                let c = if transpose {
-                    cost[k * ncols + row]
-                } else {
-                    cost[row * ncols + k]
-                };
+                let c = if transpose { cost[k * ncols + row] } else { cost[row * ncols + k] };
                 let total = c + go(cost, nrows, ncols, row + 1, used, transpose, maximize);
-                best = if maximize {
-                    best.max(total)
-                } else {
-                    best.min(total)
-                };
+                best = if maximize { best.max(total) } else { best.min(total) };
                 used[k] = false;
             }
             best
         }
         let transpose = ncols < nrows;
         let inner = nrows.max(ncols);
-        go(
-            cost,
-            nrows,
-            ncols,
-            0,
-            &mut vec![false; inner],
-            transpose,
-            maximize,
-        )
+        go(cost, nrows, ncols, 0, &mut vec![false; inner], transpose, maximize)
     }
 
-    fn matrix(
-        values: &'static [f64],
-    ) -> impl proptest::strategy::Strategy<Value = (usize, usize, Vec<f64>)> {
+    fn matrix(values: &'static [f64]) -> impl proptest::strategy::Strategy<Value = (usize, usize, Vec<f64>)> {
         use proptest::prelude::*;
         (1usize..=5, 1usize..=6).prop_flat_map(move |(r, c)| {
-            (
-                Just(r),
-                Just(c),
-                proptest::collection::vec(proptest::sample::select(values), r * c),
-            )
+            (Just(r), Just(c), proptest::collection::vec(proptest::sample::select(values), r * c))
         })
     }
 
@@ -388,22 +297,14 @@ mod tests {
         use proptest::prelude::*;
         let pairs = linear_sum_assignment(cost, r, c, maximize).unwrap();
         prop_assert_eq!(pairs.len(), r.min(c));
-        prop_assert!(
-            pairs.windows(2).all(|w| w[0].0 < w[1].0),
-            "rows sorted and distinct"
-        );
+        prop_assert!(pairs.windows(2).all(|w| w[0].0 < w[1].0), "rows sorted and distinct");
         let mut cols: Vec<usize> = pairs.iter().map(|p| p.1).collect();
         cols.sort_unstable();
         cols.dedup();
         prop_assert_eq!(cols.len(), pairs.len(), "columns distinct");
         let total: f64 = pairs.iter().map(|&(i, j)| cost[i * c + j]).sum();
         let best = brute_force(cost, r, c, maximize);
-        prop_assert!(
-            (total - best).abs() < 1e-9,
-            "total {} vs brute force {}",
-            total,
-            best
-        );
+        prop_assert!((total - best).abs() < 1e-9, "total {} vs brute force {}", total, best);
         Ok(())
     }
 
@@ -432,10 +333,7 @@ mod tests {
             linear_sum_assignment(&[0.0, f64::NAN], 1, 2, false),
             Err(AssignmentError::NonFinite { row: 0, col: 1, .. })
         ));
-        assert!(matches!(
-            linear_sum_assignment(&[f64::INFINITY], 1, 1, false),
-            Err(AssignmentError::NonFinite { .. })
-        ));
+        assert!(matches!(linear_sum_assignment(&[f64::INFINITY], 1, 1, false), Err(AssignmentError::NonFinite { .. })));
         assert!(matches!(
             linear_sum_assignment(&[0.0; 5], 2, 3, false),
             Err(AssignmentError::ShapeMismatch { len: 5, .. })

@@ -17,11 +17,7 @@ pub enum LocalizeError {
     #[error("place vector has dimension {got}, the graph uses {expected}")]
     PlaceDimension { expected: usize, got: usize },
     #[error("query box {query}: vector has dimension {got}, the graph uses {expected}")]
-    ObjectDimension {
-        query: usize,
-        expected: usize,
-        got: usize,
-    },
+    ObjectDimension { query: usize, expected: usize, got: usize },
     #[error("assignment failed: {0}")]
     Assignment(#[from] AssignmentError),
 }
@@ -70,10 +66,7 @@ fn validate(mapper: &Mapper, place: &[f32], objects: &[Vec<f32>]) -> Result<(), 
     check("place vector", place)?;
     if let Some(p) = mapper.places().first() {
         if p.vector.len() != place.len() {
-            return Err(LocalizeError::PlaceDimension {
-                expected: p.vector.len(),
-                got: place.len(),
-            });
+            return Err(LocalizeError::PlaceDimension { expected: p.vector.len(), got: place.len() });
         }
     }
     let object_dim = mapper.objects().first().map(|o| o.feature.len());
@@ -81,11 +74,7 @@ fn validate(mapper: &Mapper, place: &[f32], objects: &[Vec<f32>]) -> Result<(), 
         check(&format!("query box {q} vector"), v)?;
         if let Some(expected) = object_dim {
             if v.len() != expected {
-                return Err(LocalizeError::ObjectDimension {
-                    query: q,
-                    expected,
-                    got: v.len(),
-                });
+                return Err(LocalizeError::ObjectDimension { query: q, expected, got: v.len() });
             }
         }
     }
@@ -94,17 +83,9 @@ fn validate(mapper: &Mapper, place: &[f32], objects: &[Vec<f32>]) -> Result<(), 
 
 /// Ranks the places by similarity to `place` (top `k`) and assigns `objects` one-to-one to
 /// the object bank as the mapper would. The mapper is only read.
-pub fn localize(
-    mapper: &Mapper,
-    place: &[f32],
-    objects: &[Vec<f32>],
-    k: usize,
-) -> Result<Localization, LocalizeError> {
+pub fn localize(mapper: &Mapper, place: &[f32], objects: &[Vec<f32>], k: usize) -> Result<Localization, LocalizeError> {
     validate(mapper, place, objects)?;
-    Ok(Localization {
-        places: rank_places(mapper, place, k),
-        objects: match_objects(mapper, objects)?,
-    })
+    Ok(Localization { places: rank_places(mapper, place, k), objects: match_objects(mapper, objects)? })
 }
 
 fn rank_places(mapper: &Mapper, place: &[f32], k: usize) -> Vec<PlaceMatch> {
@@ -129,12 +110,7 @@ fn match_objects(mapper: &Mapper, queries: &[Vec<f32>]) -> Result<Vec<ObjectMatc
     let bank = mapper.objects();
     let threshold = mapper.config().object_threshold;
     let mut out: Vec<ObjectMatch> = (0..queries.len())
-        .map(|query| ObjectMatch {
-            query,
-            object_id: None,
-            similarity: None,
-            above_threshold: false,
-        })
+        .map(|query| ObjectMatch { query, object_id: None, similarity: None, above_threshold: false })
         .collect();
     if bank.is_empty() || queries.is_empty() {
         return Ok(out);
@@ -145,9 +121,7 @@ fn match_objects(mapper: &Mapper, queries: &[Vec<f32>]) -> Result<Vec<ObjectMatc
         .iter()
         .flat_map(|q| {
             let qn = clamped_norm(q);
-            bank.iter()
-                .zip(&bank_norms)
-                .map(move |(o, &on)| normalized_dot(q, qn, &o.feature, on))
+            bank.iter().zip(&bank_norms).map(move |(o, &on)| normalized_dot(q, qn, &o.feature, on))
         })
         .collect();
     let cost: Vec<f64> = sims.iter().map(|&s| f64::from(s)).collect();
@@ -166,13 +140,7 @@ mod tests {
     use crate::graph::mapper::{DetectionInput, FrameInput, MapperConfig};
 
     fn det(vector: Vec<f32>) -> DetectionInput {
-        DetectionInput {
-            bbox: [0.0, 0.0, 10.0, 10.0],
-            vector,
-            label: None,
-            score: None,
-            uniq: None,
-        }
+        DetectionInput { bbox: [0.0, 0.0, 10.0, 10.0], vector, label: None, score: None, uniq: None }
     }
 
     fn frame(id: &str, place: Vec<f32>, dets: Vec<Vec<f32>>) -> FrameInput {
@@ -186,15 +154,10 @@ mod tests {
 
     /// Three places at 0, 60 and 120 degrees; objects along x and y.
     fn graph() -> Mapper {
-        let mut m = Mapper::new(MapperConfig {
-            pp_threshold: 0.3,
-            object_threshold: 0.5,
-        });
+        let mut m = Mapper::new(MapperConfig { pp_threshold: 0.3, object_threshold: 0.5 });
         let deg = |d: f32| vec![d.to_radians().cos(), d.to_radians().sin()];
-        m.update(frame("a", deg(0.0), vec![vec![1.0, 0.0]]))
-            .unwrap();
-        m.update(frame("b", deg(60.0), vec![vec![0.0, 1.0]]))
-            .unwrap();
+        m.update(frame("a", deg(0.0), vec![vec![1.0, 0.0]])).unwrap();
+        m.update(frame("b", deg(60.0), vec![vec![0.0, 1.0]])).unwrap();
         m.update(frame("c", deg(120.0), vec![])).unwrap();
         m
     }
@@ -228,10 +191,7 @@ mod tests {
         // More boxes than objects: the leftover gets nothing.
         let three = vec![vec![1.0, 0.0], vec![0.0, 1.0], vec![-1.0, 0.0]];
         let loc = localize(&m, &[1.0, 0.0], &three, 1).unwrap();
-        assert_eq!(
-            loc.objects.iter().filter(|o| o.object_id.is_none()).count(),
-            1
-        );
+        assert_eq!(loc.objects.iter().filter(|o| o.object_id.is_none()).count(), 1);
     }
 
     #[test]
@@ -271,22 +231,13 @@ mod tests {
         let m = graph();
         assert!(matches!(
             localize(&m, &[1.0, 0.0, 0.0], &[], 1),
-            Err(LocalizeError::PlaceDimension {
-                expected: 2,
-                got: 3
-            })
+            Err(LocalizeError::PlaceDimension { expected: 2, got: 3 })
         ));
         assert!(matches!(
             localize(&m, &[1.0, 0.0], &[vec![1.0]], 1),
             Err(LocalizeError::ObjectDimension { query: 0, .. })
         ));
-        assert!(matches!(
-            localize(&m, &[f32::NAN, 0.0], &[], 1),
-            Err(LocalizeError::NonFinite { .. })
-        ));
-        assert!(matches!(
-            localize(&m, &[], &[], 1),
-            Err(LocalizeError::EmptyVector { .. })
-        ));
+        assert!(matches!(localize(&m, &[f32::NAN, 0.0], &[], 1), Err(LocalizeError::NonFinite { .. })));
+        assert!(matches!(localize(&m, &[], &[], 1), Err(LocalizeError::EmptyVector { .. })));
     }
 }

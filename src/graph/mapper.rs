@@ -34,10 +34,7 @@ pub struct MapperConfig {
 impl Default for MapperConfig {
     /// The published AoMSG thresholds.
     fn default() -> Self {
-        Self {
-            pp_threshold: 0.3,
-            object_threshold: 0.2,
-        }
+        Self { pp_threshold: 0.3, object_threshold: 0.2 }
     }
 }
 
@@ -68,33 +65,17 @@ pub enum MapperError {
     #[error("frame {frame_id:?} was already added to this graph")]
     DuplicateFrame { frame_id: String },
     #[error("frame {frame_id:?}: place vector has dimension {got}, the graph uses {expected}")]
-    PlaceDimension {
-        frame_id: String,
-        expected: usize,
-        got: usize,
-    },
+    PlaceDimension { frame_id: String, expected: usize, got: usize },
     #[error("frame {frame_id:?}: detection {detection} vector has dimension {got}, the graph uses {expected}")]
-    ObjectDimension {
-        frame_id: String,
-        detection: usize,
-        expected: usize,
-        got: usize,
-    },
+    ObjectDimension { frame_id: String, detection: usize, expected: usize, got: usize },
     #[error("frame {frame_id:?}: {what} is empty")]
     EmptyVector { frame_id: String, what: String },
     #[error("frame {frame_id:?}: {what} contains a non-finite value")]
     NonFinite { frame_id: String, what: String },
     #[error("frame {frame_id:?}: image size {width}x{height} must be positive")]
-    ImageSize {
-        frame_id: String,
-        width: u32,
-        height: u32,
-    },
+    ImageSize { frame_id: String, width: u32, height: u32 },
     #[error("frame {frame_id:?}: assignment failed: {source}")]
-    Assignment {
-        frame_id: String,
-        source: AssignmentError,
-    },
+    Assignment { frame_id: String, source: AssignmentError },
 }
 
 /// A place (one frame) in the graph.
@@ -213,10 +194,7 @@ impl TryFrom<MapperState> for Mapper {
         let mut frame_index = HashMap::with_capacity(n);
         for (i, p) in s.places.iter().enumerate() {
             if frame_index.insert(p.frame_id.clone(), i).is_some() {
-                return Err(format!(
-                    "mapper state: frame {:?} appears twice",
-                    p.frame_id
-                ));
+                return Err(format!("mapper state: frame {:?} appears twice", p.frame_id));
             }
             let bad_edge = p.edges.iter().any(|e| e.other >= n || e.other == i);
             if Some(p.vector.len()) != s.place_dim || bad_edge {
@@ -282,12 +260,7 @@ impl Mapper {
     /// Adds one frame. Validates everything first, so a rejected frame changes nothing.
     pub fn update(&mut self, frame: FrameInput) -> Result<GraphDelta, MapperError> {
         self.validate(&frame)?;
-        let FrameInput {
-            frame_id,
-            place,
-            detections,
-            image_size,
-        } = frame;
+        let FrameInput { frame_id, place, detections, image_size } = frame;
 
         let place_index = self.places.len();
         let place_edges = self.add_place(&frame_id, place, image_size);
@@ -307,17 +280,11 @@ impl Mapper {
     fn validate(&self, frame: &FrameInput) -> Result<(), MapperError> {
         let frame_id = &frame.frame_id;
         if self.frame_index.contains_key(frame_id) {
-            return Err(MapperError::DuplicateFrame {
-                frame_id: frame_id.clone(),
-            });
+            return Err(MapperError::DuplicateFrame { frame_id: frame_id.clone() });
         }
         let (width, height) = frame.image_size;
         if width == 0 || height == 0 {
-            return Err(MapperError::ImageSize {
-                frame_id: frame_id.clone(),
-                width,
-                height,
-            });
+            return Err(MapperError::ImageSize { frame_id: frame_id.clone(), width, height });
         }
         check_vector(frame_id, "place vector", &frame.place)?;
         if let Some(expected) = self.place_dim {
@@ -333,10 +300,7 @@ impl Mapper {
         for (k, det) in frame.detections.iter().enumerate() {
             check_vector(frame_id, &format!("detection {k} vector"), &det.vector)?;
             if det.bbox.iter().any(|v| !v.is_finite()) {
-                return Err(MapperError::NonFinite {
-                    frame_id: frame_id.clone(),
-                    what: format!("detection {k} bbox"),
-                });
+                return Err(MapperError::NonFinite { frame_id: frame_id.clone(), what: format!("detection {k} bbox") });
             }
             if det.score.is_some_and(|s| !s.is_finite()) {
                 return Err(MapperError::NonFinite {
@@ -358,12 +322,7 @@ impl Mapper {
     }
 
     /// Stores the place and links it to every earlier place above the threshold.
-    fn add_place(
-        &mut self,
-        frame_id: &str,
-        vector: Vec<f32>,
-        image_size: (u32, u32),
-    ) -> Vec<PlaceEdgeDelta> {
+    fn add_place(&mut self, frame_id: &str, vector: Vec<f32>, image_size: (u32, u32)) -> Vec<PlaceEdgeDelta> {
         self.place_dim = Some(vector.len());
         let index = self.places.len();
         let norm = clamped_norm(&vector);
@@ -373,10 +332,7 @@ impl Mapper {
             let similarity = normalized_dot(&vector, norm, &existing.vector, existing.norm);
             if similarity > self.config.pp_threshold {
                 edges.push(PlaceEdge { other, similarity });
-                existing.edges.push(PlaceEdge {
-                    other: index,
-                    similarity,
-                });
+                existing.edges.push(PlaceEdge { other: index, similarity });
                 delta.push(PlaceEdgeDelta {
                     other_index: other,
                     other_frame_id: existing.frame_id.clone(),
@@ -384,13 +340,7 @@ impl Mapper {
                 });
             }
         }
-        self.places.push(PlaceNode {
-            frame_id: frame_id.to_string(),
-            image_size,
-            vector,
-            norm,
-            edges,
-        });
+        self.places.push(PlaceNode { frame_id: frame_id.to_string(), image_size, vector, norm, edges });
         self.frame_index.insert(frame_id.to_string(), index);
         delta
     }
@@ -411,11 +361,7 @@ impl Mapper {
 
         // Similarities against the bank as it was before this frame (K x M, f32 like torch).
         let m = self.objects.len();
-        let bank_norms: Vec<f32> = self
-            .objects
-            .iter()
-            .map(|o| clamped_norm(&o.feature))
-            .collect();
+        let bank_norms: Vec<f32> = self.objects.iter().map(|o| clamped_norm(&o.feature)).collect();
         let sims: Vec<f32> = detections
             .iter()
             .flat_map(|det| {
@@ -431,12 +377,8 @@ impl Mapper {
         let mut accepted = vec![false; k];
         if m > 0 {
             let cost: Vec<f64> = sims.iter().map(|&s| f64::from(s)).collect();
-            let pairs = linear_sum_assignment(&cost, k, m, true).map_err(|source| {
-                MapperError::Assignment {
-                    frame_id: frame_id.to_string(),
-                    source,
-                }
-            })?;
+            let pairs = linear_sum_assignment(&cost, k, m, true)
+                .map_err(|source| MapperError::Assignment { frame_id: frame_id.to_string(), source })?;
             for (q, c) in pairs {
                 let s = sims[q * m + c];
                 target[q] = Some((c, s));
@@ -452,23 +394,15 @@ impl Mapper {
                 let det = dets[q].take().expect("each detection is used once");
                 self.extend_object(c, appearance(place, q, image_size, &det), &det.vector);
                 delta.objects_extended.push(c);
-                assignments[q] = Some(DetectionAssignment {
-                    detection: q,
-                    object_id: c,
-                    created: false,
-                    similarity: Some(s),
-                });
+                assignments[q] =
+                    Some(DetectionAssignment { detection: q, object_id: c, created: false, similarity: Some(s) });
             }
         }
         for q in 0..k {
             if let Some(det) = dets[q].take() {
                 let id = self.objects.len();
                 let app = appearance(place, q, image_size, &det);
-                self.objects.push(ObjectTrack {
-                    id,
-                    feature: det.vector,
-                    appearances: vec![app],
-                });
+                self.objects.push(ObjectTrack { id, feature: det.vector, appearances: vec![app] });
                 delta.objects_created.push(id);
                 assignments[q] = Some(DetectionAssignment {
                     detection: q,
@@ -478,10 +412,7 @@ impl Mapper {
                 });
             }
         }
-        delta.assignments = assignments
-            .into_iter()
-            .map(|a| a.expect("all assigned"))
-            .collect();
+        delta.assignments = assignments.into_iter().map(|a| a.expect("all assigned")).collect();
         Ok(())
     }
 
@@ -497,12 +428,7 @@ impl Mapper {
     }
 }
 
-fn appearance(
-    place: usize,
-    detection: usize,
-    image_size: (u32, u32),
-    det: &DetectionInput,
-) -> Appearance {
+fn appearance(place: usize, detection: usize, image_size: (u32, u32), det: &DetectionInput) -> Appearance {
     Appearance {
         place,
         detection,
@@ -525,16 +451,10 @@ pub fn bbox_to_original(bbox: [f32; 4], (width, height): (u32, u32)) -> [i64; 4]
 
 fn check_vector(frame_id: &str, what: &str, v: &[f32]) -> Result<(), MapperError> {
     if v.is_empty() {
-        return Err(MapperError::EmptyVector {
-            frame_id: frame_id.to_string(),
-            what: what.to_string(),
-        });
+        return Err(MapperError::EmptyVector { frame_id: frame_id.to_string(), what: what.to_string() });
     }
     if v.iter().any(|x| !x.is_finite()) {
-        return Err(MapperError::NonFinite {
-            frame_id: frame_id.to_string(),
-            what: what.to_string(),
-        });
+        return Err(MapperError::NonFinite { frame_id: frame_id.to_string(), what: what.to_string() });
     }
     Ok(())
 }
@@ -570,41 +490,21 @@ mod tests {
     use super::*;
 
     fn det(vector: Vec<f32>) -> DetectionInput {
-        DetectionInput {
-            bbox: [0.0, 0.0, 112.0, 112.0],
-            vector,
-            label: Some(3),
-            score: None,
-            uniq: None,
-        }
+        DetectionInput { bbox: [0.0, 0.0, 112.0, 112.0], vector, label: Some(3), score: None, uniq: None }
     }
 
     fn frame(id: &str, place: Vec<f32>, dets: Vec<DetectionInput>) -> FrameInput {
-        FrameInput {
-            frame_id: id.into(),
-            place,
-            detections: dets,
-            image_size: (256, 192),
-        }
+        FrameInput { frame_id: id.into(), place, detections: dets, image_size: (256, 192) }
     }
 
     fn mapper() -> Mapper {
-        Mapper::new(MapperConfig {
-            pp_threshold: 0.5,
-            object_threshold: 0.5,
-        })
+        Mapper::new(MapperConfig { pp_threshold: 0.5, object_threshold: 0.5 })
     }
 
     #[test]
     fn first_frame_creates_objects_in_detection_order() {
         let mut m = mapper();
-        let d = m
-            .update(frame(
-                "1",
-                vec![1.0, 0.0],
-                vec![det(vec![1.0, 0.0]), det(vec![0.0, 1.0])],
-            ))
-            .unwrap();
+        let d = m.update(frame("1", vec![1.0, 0.0], vec![det(vec![1.0, 0.0]), det(vec![0.0, 1.0])])).unwrap();
         assert_eq!(d.objects_created, vec![0, 1]);
         assert!(d.place_edges.is_empty());
         assert_eq!(m.objects()[1].appearances[0].bbox, [0, 0, 128, 96]);
@@ -613,16 +513,9 @@ mod tests {
     #[test]
     fn matching_uses_bank_before_frame_and_running_mean() {
         let mut m = mapper();
-        m.update(frame("1", vec![1.0, 0.0], vec![det(vec![1.0, 0.0])]))
-            .unwrap();
+        m.update(frame("1", vec![1.0, 0.0], vec![det(vec![1.0, 0.0])])).unwrap();
         // Two detections similar to object 0: only one may join, the other is new.
-        let d = m
-            .update(frame(
-                "2",
-                vec![1.0, 0.1],
-                vec![det(vec![1.0, 0.2]), det(vec![1.0, 0.0])],
-            ))
-            .unwrap();
+        let d = m.update(frame("2", vec![1.0, 0.1], vec![det(vec![1.0, 0.2]), det(vec![1.0, 0.0])])).unwrap();
         assert_eq!(d.objects_extended, vec![0]);
         assert_eq!(d.objects_created, vec![1]);
         assert_eq!(d.assignments[1].object_id, 0);
@@ -635,32 +528,20 @@ mod tests {
 
     #[test]
     fn running_mean_weights_by_count_after_append() {
-        let mut m = Mapper::new(MapperConfig {
-            pp_threshold: 0.5,
-            object_threshold: -2.0,
-        });
-        m.update(frame("1", vec![1.0], vec![det(vec![3.0, 0.0])]))
-            .unwrap();
-        m.update(frame("2", vec![1.0], vec![det(vec![0.0, 3.0])]))
-            .unwrap();
+        let mut m = Mapper::new(MapperConfig { pp_threshold: 0.5, object_threshold: -2.0 });
+        m.update(frame("1", vec![1.0], vec![det(vec![3.0, 0.0])])).unwrap();
+        m.update(frame("2", vec![1.0], vec![det(vec![0.0, 3.0])])).unwrap();
         assert_eq!(m.objects()[0].feature, vec![2.0, 1.0]);
-        m.update(frame("3", vec![1.0], vec![det(vec![0.0, 6.0])]))
-            .unwrap();
+        m.update(frame("3", vec![1.0], vec![det(vec![0.0, 6.0])])).unwrap();
         // n = 3 after appending: (3*[2,1] + [0,6]) / 4.
         assert_eq!(m.objects()[0].feature, vec![1.5, 2.25]);
     }
 
     #[test]
     fn thresholds_are_strict() {
-        let mut m = Mapper::new(MapperConfig {
-            pp_threshold: 1.0,
-            object_threshold: 1.0,
-        });
-        m.update(frame("1", vec![1.0, 0.0], vec![det(vec![1.0, 0.0])]))
-            .unwrap();
-        let d = m
-            .update(frame("2", vec![1.0, 0.0], vec![det(vec![1.0, 0.0])]))
-            .unwrap();
+        let mut m = Mapper::new(MapperConfig { pp_threshold: 1.0, object_threshold: 1.0 });
+        m.update(frame("1", vec![1.0, 0.0], vec![det(vec![1.0, 0.0])])).unwrap();
+        let d = m.update(frame("2", vec![1.0, 0.0], vec![det(vec![1.0, 0.0])])).unwrap();
         assert!(d.place_edges.is_empty());
         assert_eq!(d.objects_created, vec![1]);
     }
@@ -670,9 +551,7 @@ mod tests {
         let mut m = mapper();
         m.update(frame("1", vec![1.0], vec![])).unwrap();
         assert!(m.objects().is_empty());
-        let d = m
-            .update(frame("2", vec![1.0], vec![det(vec![1.0])]))
-            .unwrap();
+        let d = m.update(frame("2", vec![1.0], vec![det(vec![1.0])])).unwrap();
         assert_eq!(d.objects_created, vec![0]);
         assert_eq!(d.assignments[0].similarity, None);
     }
@@ -680,8 +559,7 @@ mod tests {
     #[test]
     fn invalid_frames_are_rejected_without_changes() {
         let mut m = mapper();
-        m.update(frame("1", vec![1.0, 0.0], vec![det(vec![1.0, 0.0])]))
-            .unwrap();
+        m.update(frame("1", vec![1.0, 0.0], vec![det(vec![1.0, 0.0])])).unwrap();
         let before = m.clone();
         let cases = [
             frame("1", vec![1.0, 0.0], vec![]),
@@ -691,29 +569,11 @@ mod tests {
             frame("2", vec![1.0, 0.0], vec![det(vec![f32::INFINITY, 0.0])]),
             frame("2", vec![], vec![]),
         ];
-        let errors: Vec<MapperError> = cases
-            .into_iter()
-            .map(|f| m.update(f).unwrap_err())
-            .collect();
+        let errors: Vec<MapperError> = cases.into_iter().map(|f| m.update(f).unwrap_err()).collect();
         assert!(matches!(errors[0], MapperError::DuplicateFrame { .. }));
-        assert!(matches!(
-            errors[1],
-            MapperError::PlaceDimension {
-                expected: 2,
-                got: 1,
-                ..
-            }
-        ));
+        assert!(matches!(errors[1], MapperError::PlaceDimension { expected: 2, got: 1, .. }));
         assert!(matches!(errors[2], MapperError::NonFinite { .. }));
-        assert!(matches!(
-            errors[3],
-            MapperError::ObjectDimension {
-                detection: 0,
-                expected: 2,
-                got: 1,
-                ..
-            }
-        ));
+        assert!(matches!(errors[3], MapperError::ObjectDimension { detection: 0, expected: 2, got: 1, .. }));
         assert!(matches!(errors[4], MapperError::NonFinite { .. }));
         assert!(matches!(errors[5], MapperError::EmptyVector { .. }));
         assert_eq!(m, before);
@@ -735,13 +595,9 @@ mod tests {
         for f in &frames[..3] {
             live.update(f.clone()).unwrap();
         }
-        let mut restored: Mapper =
-            serde_json::from_str(&serde_json::to_string(&live).unwrap()).unwrap();
+        let mut restored: Mapper = serde_json::from_str(&serde_json::to_string(&live).unwrap()).unwrap();
         for f in &frames[3..] {
-            assert_eq!(
-                live.update(f.clone()).unwrap(),
-                restored.update(f.clone()).unwrap()
-            );
+            assert_eq!(live.update(f.clone()).unwrap(), restored.update(f.clone()).unwrap());
         }
         assert_eq!(restored, live);
         assert_eq!(restored.place_index("4"), Some(4));
@@ -751,23 +607,16 @@ mod tests {
     #[test]
     fn inconsistent_saved_state_is_rejected() {
         let mut m = mapper();
-        m.update(frame("1", vec![1.0, 0.0], vec![det(vec![1.0, 0.0])]))
-            .unwrap();
+        m.update(frame("1", vec![1.0, 0.0], vec![det(vec![1.0, 0.0])])).unwrap();
         let mut state = serde_json::to_value(&m).unwrap();
         state["objects"][0]["appearances"][0]["place"] = serde_json::json!(7);
         let err = serde_json::from_value::<Mapper>(state).unwrap_err();
-        assert!(
-            err.to_string().contains("object 0 is inconsistent"),
-            "{err}"
-        );
+        assert!(err.to_string().contains("object 0 is inconsistent"), "{err}");
     }
 
     #[test]
     fn bbox_rescale_matches_f32_truncation() {
         // 182 * 224/256 -> 159 in 224 space; back: 159 * (256/224 in f32) = 181.71... -> 181.
-        assert_eq!(
-            bbox_to_original([159.0, 0.0, 222.0, 56.0], (256, 192)),
-            [181, 0, 253, 48]
-        );
+        assert_eq!(bbox_to_original([159.0, 0.0, 222.0, 56.0], (256, 192)), [181, 0, 253, 48]);
     }
 }

@@ -16,7 +16,7 @@ pub mod subgraph;
 
 pub use assignment::{linear_sum_assignment, AssignmentError};
 pub use mapper::{
-    bbox_to_original, Appearance, DetectionAssignment, DetectionInput, FrameInput, GraphDelta,
-    Mapper, MapperConfig, MapperError, ObjectTrack, PlaceEdge, PlaceEdgeDelta, PlaceNode,
+    bbox_to_original, Appearance, DetectionAssignment, DetectionInput, FrameInput, GraphDelta, Mapper, MapperConfig,
+    MapperError, ObjectTrack, PlaceEdge, PlaceEdgeDelta, PlaceNode,
 };
 pub use scene_graph::{OrderedMap, ResultsDetection, ResultsJson};

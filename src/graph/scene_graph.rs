@@ -44,16 +44,11 @@ pub const UNKNOWN_LABEL: i64 = 18;
 pub const DETECTOR_SOURCE_ID: i64 = 1;
 
 pub fn class_name(label: i64) -> Option<&'static str> {
-    usize::try_from(label)
-        .ok()
-        .and_then(|i| CLASS_NAMES.get(i).copied())
+    usize::try_from(label).ok().and_then(|i| CLASS_NAMES.get(i).copied())
 }
 
 pub fn class_label(name: &str) -> Option<i64> {
-    CLASS_NAMES
-        .iter()
-        .position(|c| *c == name)
-        .map(|i| i as i64)
+    CLASS_NAMES.iter().position(|c| *c == name).map(|i| i as i64)
 }
 
 /// A JSON object that keeps its keys in document order.
@@ -111,10 +106,7 @@ impl<'de, V: Deserialize<'de>> Deserialize<'de> for OrderedMap<V> {
                 let mut entries = Vec::with_capacity(access.size_hint().unwrap_or(0));
                 while let Some((k, v)) = access.next_entry::<String, V>()? {
                     // A repeated key overwrites in place, as a Python dict does.
-                    match entries
-                        .iter_mut()
-                        .find(|(key, _): &&mut (String, V)| *key == k)
-                    {
+                    match entries.iter_mut().find(|(key, _): &&mut (String, V)| *key == k) {
                         Some(slot) => slot.1 = v,
                         None => entries.push((k, v)),
                     }
@@ -160,37 +152,22 @@ fn integral_number<'de, D: Deserializer<'de>>(deserializer: D) -> Result<i64, D:
     }
     match n.as_f64() {
         Some(f) if f.fract() == 0.0 && f.abs() < 9.0e15 => Ok(f as i64),
-        _ => Err(serde::de::Error::custom(format!(
-            "expected an integer label, got {n}"
-        ))),
+        _ => Err(serde::de::Error::custom(format!("expected an integer label, got {n}"))),
     }
 }
 
 /// Places ordered by frame id as strings: the published row order.
 fn sorted_places(mapper: &Mapper) -> Vec<usize> {
     let mut order: Vec<usize> = (0..mapper.places().len()).collect();
-    order.sort_by(|&a, &b| {
-        mapper.places()[a]
-            .frame_id
-            .cmp(&mapper.places()[b].frame_id)
-    });
+    order.sort_by(|&a, &b| mapper.places()[a].frame_id.cmp(&mapper.places()[b].frame_id));
     order
 }
 
 fn detection_record(app: &Appearance) -> ResultsDetection {
     let label = app.label.unwrap_or(UNKNOWN_LABEL);
-    let uniq = app.uniq.clone().unwrap_or_else(|| {
-        format!(
-            "{}:{DETECTOR_SOURCE_ID}",
-            class_name(label).unwrap_or("unknown")
-        )
-    });
-    ResultsDetection {
-        bbox: app.bbox,
-        label,
-        score: app.score.map_or(1.0, f64::from),
-        uniq,
-    }
+    let uniq =
+        app.uniq.clone().unwrap_or_else(|| format!("{}:{DETECTOR_SOURCE_ID}", class_name(label).unwrap_or("unknown")));
+    ResultsDetection { bbox: app.bbox, label, score: app.score.map_or(1.0, f64::from), uniq }
 }
 
 /// The published `results.json`. `with_pp_sim` adds the similarity matrix, as the
@@ -201,15 +178,8 @@ pub fn results_json(mapper: &Mapper, video_id: &str, with_pp_sim: bool) -> Resul
     let mut pp = Vec::with_capacity(order.len());
     let mut sims = Vec::with_capacity(if with_pp_sim { order.len() } else { 0 });
     for &a in &order {
-        let row: Vec<f32> = order
-            .iter()
-            .map(|&b| mapper.place_similarity(a, b))
-            .collect();
-        pp.push(
-            row.iter()
-                .map(|&s| if s > threshold { 1.0 } else { 0.0 })
-                .collect(),
-        );
+        let row: Vec<f32> = order.iter().map(|&b| mapper.place_similarity(a, b)).collect();
+        pp.push(row.iter().map(|&s| if s > threshold { 1.0 } else { 0.0 }).collect());
         if with_pp_sim {
             sims.push(row.iter().map(|&s| f64::from(s)).collect());
         }
@@ -231,20 +201,12 @@ pub fn results_json(mapper: &Mapper, video_id: &str, with_pp_sim: bool) -> Resul
             .iter()
             .zip(per_place)
             .map(|(&p, dets)| {
-                let frame = dets
-                    .into_iter()
-                    .map(|(id, d)| (id.to_string(), d))
-                    .collect();
+                let frame = dets.into_iter().map(|(id, d)| (id.to_string(), d)).collect();
                 (mapper.places()[p].frame_id.clone(), OrderedMap(frame))
             })
             .collect(),
     );
-    ResultsJson {
-        video_id: video_id.to_string(),
-        pp,
-        detections,
-        pp_sim: with_pp_sim.then_some(sims),
-    }
+    ResultsJson { video_id: video_id.to_string(), pp, detections, pp_sim: with_pp_sim.then_some(sims) }
 }
 
 fn place_node_id(index: usize) -> String {
@@ -276,9 +238,7 @@ pub fn node_link_json(mapper: &Mapper) -> Value {
         let appearances: Vec<Value> = obj
             .appearances
             .iter()
-            .map(|a| {
-                json!({"frame_id": places[a.place].frame_id, "place_index": a.place, "bbox": a.bbox})
-            })
+            .map(|a| json!({"frame_id": places[a.place].frame_id, "place_index": a.place, "bbox": a.bbox}))
             .collect();
         nodes.push(json!({
             "id": object_node_id(obj.id), "type": "object", "object_id": obj.id,
@@ -326,10 +286,7 @@ pub fn graphml(mapper: &Mapper) -> String {
         ("d_sim", "edge", "similarity", "double"),
         ("d_bbox", "edge", "bbox", "string"),
     ] {
-        let _ = writeln!(
-            out,
-            "  <key id=\"{id}\" for=\"{domain}\" attr.name=\"{name}\" attr.type=\"{ty}\"/>"
-        );
+        let _ = writeln!(out, "  <key id=\"{id}\" for=\"{domain}\" attr.name=\"{name}\" attr.type=\"{ty}\"/>");
     }
     out.push_str("  <graph id=\"G\" edgedefault=\"undirected\">\n");
     let places = mapper.places();
@@ -385,10 +342,7 @@ pub fn pairs_txt(mapper: &Mapper, image_names: &HashMap<String, String>) -> Stri
     let places = mapper.places();
     let name = |i: usize| {
         let id = &places[i].frame_id;
-        image_names
-            .get(id)
-            .map_or(id.as_str(), String::as_str)
-            .to_string()
+        image_names.get(id).map_or(id.as_str(), String::as_str).to_string()
     };
     let mut out = String::new();
     for (i, place) in places.iter().enumerate() {
@@ -405,10 +359,7 @@ mod tests {
     use crate::graph::mapper::{DetectionInput, FrameInput, MapperConfig};
 
     fn small_graph() -> Mapper {
-        let mut m = Mapper::new(MapperConfig {
-            pp_threshold: 0.5,
-            object_threshold: 0.5,
-        });
+        let mut m = Mapper::new(MapperConfig { pp_threshold: 0.5, object_threshold: 0.5 });
         let det = |v: Vec<f32>, uniq: Option<&str>| DetectionInput {
             bbox: [10.0, 20.0, 100.0, 200.0],
             vector: v,
@@ -418,35 +369,19 @@ mod tests {
         };
         // Inserted out of order: exports must sort rows by frame id.
         for (id, place, dets) in [
-            (
-                "b<&>",
-                vec![1.0, 0.0],
-                vec![det(vec![1.0, 0.0], Some("cab\"inet:0"))],
-            ),
-            (
-                "a",
-                vec![1.0, 0.1],
-                vec![det(vec![0.0, 1.0], None), det(vec![1.0, 0.1], None)],
-            ),
+            ("b<&>", vec![1.0, 0.0], vec![det(vec![1.0, 0.0], Some("cab\"inet:0"))]),
+            ("a", vec![1.0, 0.1], vec![det(vec![0.0, 1.0], None), det(vec![1.0, 0.1], None)]),
             ("c", vec![0.0, 1.0], vec![]),
         ] {
-            m.update(FrameInput {
-                frame_id: id.into(),
-                place,
-                detections: dets,
-                image_size: (256, 192),
-            })
-            .unwrap();
+            m.update(FrameInput { frame_id: id.into(), place, detections: dets, image_size: (256, 192) }).unwrap();
         }
         m
     }
 
     #[test]
     fn labels_read_from_integral_floats() {
-        let d: ResultsDetection = serde_json::from_str(
-            r#"{"bbox": [1, 2, 3, 4], "label": 14.0, "score": 1.0, "uniq": "table:15"}"#,
-        )
-        .unwrap();
+        let d: ResultsDetection =
+            serde_json::from_str(r#"{"bbox": [1, 2, 3, 4], "label": 14.0, "score": 1.0, "uniq": "table:15"}"#).unwrap();
         assert_eq!(d.label, 14);
         assert!(serde_json::from_str::<ResultsDetection>(
             r#"{"bbox": [1, 2, 3, 4], "label": 1.5, "score": 1.0, "uniq": "x"}"#
@@ -460,13 +395,9 @@ mod tests {
 
     #[test]
     fn ordered_map_keeps_document_order() {
-        let m: OrderedMap<i32> =
-            serde_json::from_str(r#"{"b": 1, "a": 2, "10": 3, "2": 4}"#).unwrap();
+        let m: OrderedMap<i32> = serde_json::from_str(r#"{"b": 1, "a": 2, "10": 3, "2": 4}"#).unwrap();
         assert_eq!(m.keys().collect::<Vec<_>>(), vec!["b", "a", "10", "2"]);
-        assert_eq!(
-            serde_json::to_string(&m).unwrap(),
-            r#"{"b":1,"a":2,"10":3,"2":4}"#
-        );
+        assert_eq!(serde_json::to_string(&m).unwrap(), r#"{"b":1,"a":2,"10":3,"2":4}"#);
     }
 
     #[test]
@@ -474,14 +405,7 @@ mod tests {
         let r = results_json(&small_graph(), "vid", true);
         let frames: Vec<&str> = r.detections.keys().collect();
         assert_eq!(frames, vec!["a", "b<&>", "c"]);
-        assert_eq!(
-            r.pp,
-            vec![
-                vec![1.0, 1.0, 0.0],
-                vec![1.0, 1.0, 0.0],
-                vec![0.0, 0.0, 1.0]
-            ]
-        );
+        assert_eq!(r.pp, vec![vec![1.0, 1.0, 0.0], vec![1.0, 1.0, 0.0], vec![0.0, 0.0, 1.0]]);
         let a = r.detections.get("a").unwrap();
         assert_eq!(a.keys().collect::<Vec<_>>(), vec!["0", "1"]);
         assert_eq!(a.get("0").unwrap().uniq, "cabinet:1");
@@ -489,10 +413,7 @@ mod tests {
         let sim = r.pp_sim.unwrap();
         assert_eq!(sim[0][1], sim[1][0]);
         let text = serde_json::to_string(&r.detections).unwrap();
-        assert!(
-            text.starts_with(r#"{"a":{"0":{"bbox":[11,17,114,171],"label":3,"score":0.5"#),
-            "{text}"
-        );
+        assert!(text.starts_with(r#"{"a":{"0":{"bbox":[11,17,114,171],"label":3,"score":0.5"#), "{text}");
     }
 
     #[test]
@@ -505,14 +426,8 @@ mod tests {
         assert!(!g.contains("b<&>"));
         let nl = node_link_json(&m);
         let links = nl["links"].as_array().unwrap();
-        assert_eq!(
-            links.iter().filter(|l| l["type"] == "place-place").count(),
-            1
-        );
-        assert_eq!(
-            links.iter().filter(|l| l["type"] == "place-object").count(),
-            3
-        );
+        assert_eq!(links.iter().filter(|l| l["type"] == "place-place").count(), 1);
+        assert_eq!(links.iter().filter(|l| l["type"] == "place-object").count(), 3);
         assert_eq!(nl["nodes"].as_array().unwrap().len(), 3 + 2);
     }
 }

@@ -29,15 +29,11 @@ impl SubgraphSeed {
     /// ambiguous case (a frame id that is also an object number).
     pub fn parse(node: &str, mapper: &Mapper) -> Result<SubgraphSeed, SubgraphError> {
         if let Some(id) = node.strip_prefix("object:") {
-            let object_id = id
-                .parse()
-                .map_err(|_| SubgraphError::UnknownNode(node.to_string()))?;
+            let object_id = id.parse().map_err(|_| SubgraphError::UnknownNode(node.to_string()))?;
             return Ok(SubgraphSeed::Object { object_id });
         }
         if let Some(frame_id) = node.strip_prefix("frame:") {
-            return Ok(SubgraphSeed::Place {
-                frame_id: frame_id.to_string(),
-            });
+            return Ok(SubgraphSeed::Place { frame_id: frame_id.to_string() });
         }
         if mapper.place_index(node).is_none() {
             if let Ok(object_id) = node.parse::<usize>() {
@@ -46,9 +42,7 @@ impl SubgraphSeed {
                 }
             }
         }
-        Ok(SubgraphSeed::Place {
-            frame_id: node.to_string(),
-        })
+        Ok(SubgraphSeed::Place { frame_id: node.to_string() })
     }
 }
 
@@ -119,25 +113,15 @@ enum Node {
 }
 
 /// Places and objects within `hops` edges of `seed`, by breadth-first search.
-pub fn subgraph(
-    mapper: &Mapper,
-    seed: &SubgraphSeed,
-    hops: usize,
-) -> Result<Subgraph, SubgraphError> {
+pub fn subgraph(mapper: &Mapper, seed: &SubgraphSeed, hops: usize) -> Result<Subgraph, SubgraphError> {
     let places = mapper.places();
     let objects = mapper.objects();
     let start = match seed {
-        SubgraphSeed::Place { frame_id } => Node::Place(
-            mapper
-                .place_index(frame_id)
-                .ok_or_else(|| SubgraphError::UnknownFrame(frame_id.clone()))?,
-        ),
-        SubgraphSeed::Object { object_id } if *object_id < objects.len() => {
-            Node::Object(*object_id)
+        SubgraphSeed::Place { frame_id } => {
+            Node::Place(mapper.place_index(frame_id).ok_or_else(|| SubgraphError::UnknownFrame(frame_id.clone()))?)
         }
-        SubgraphSeed::Object { object_id } => {
-            return Err(SubgraphError::UnknownObject(*object_id, objects.len()))
-        }
+        SubgraphSeed::Object { object_id } if *object_id < objects.len() => Node::Object(*object_id),
+        SubgraphSeed::Object { object_id } => return Err(SubgraphError::UnknownObject(*object_id, objects.len())),
     };
 
     // Objects seen at each place: the reverse of the appearance lists, built once.
@@ -173,29 +157,17 @@ pub fn subgraph(
         };
         match node {
             Node::Place(i) => {
-                places[i]
-                    .edges
-                    .iter()
-                    .for_each(|e| visit(Node::Place(e.other)));
+                places[i].edges.iter().for_each(|e| visit(Node::Place(e.other)));
                 objects_at[i].iter().for_each(|&o| visit(Node::Object(o)));
             }
-            Node::Object(o) => objects[o]
-                .appearances
-                .iter()
-                .for_each(|a| visit(Node::Place(a.place))),
+            Node::Object(o) => objects[o].appearances.iter().for_each(|a| visit(Node::Place(a.place))),
         }
     }
 
     let in_places: Vec<SubgraphPlace> = place_hops
         .iter()
         .enumerate()
-        .filter_map(|(i, h)| {
-            h.map(|hops| SubgraphPlace {
-                place_index: i,
-                frame_id: places[i].frame_id.clone(),
-                hops,
-            })
-        })
+        .filter_map(|(i, h)| h.map(|hops| SubgraphPlace { place_index: i, frame_id: places[i].frame_id.clone(), hops }))
         .collect();
     let in_objects = object_hops
         .iter()
@@ -208,25 +180,19 @@ pub fn subgraph(
                     frame_ids.push(id.clone());
                 }
             }
-            h.map(|hops| SubgraphObject {
-                object_id: o,
-                hops,
-                frame_ids,
-            })
+            h.map(|hops| SubgraphObject { object_id: o, hops, frame_ids })
         })
         .collect();
     let place_edges = in_places
         .iter()
         .flat_map(|p| {
-            places[p.place_index]
-                .edges
-                .iter()
-                .filter(|e| e.other > p.place_index && place_hops[e.other].is_some())
-                .map(|e| SubgraphPlaceEdge {
+            places[p.place_index].edges.iter().filter(|e| e.other > p.place_index && place_hops[e.other].is_some()).map(
+                |e| SubgraphPlaceEdge {
                     source: p.frame_id.clone(),
                     target: places[e.other].frame_id.clone(),
                     similarity: e.similarity,
-                })
+                },
+            )
         })
         .collect();
     Ok(Subgraph {
@@ -245,13 +211,7 @@ mod tests {
     use crate::graph::mapper::{DetectionInput, FrameInput, MapperConfig};
 
     fn det(vector: Vec<f32>) -> DetectionInput {
-        DetectionInput {
-            bbox: [0.0, 0.0, 10.0, 10.0],
-            vector,
-            label: None,
-            score: None,
-            uniq: None,
-        }
+        DetectionInput { bbox: [0.0, 0.0, 10.0, 10.0], vector, label: None, score: None, uniq: None }
     }
 
     /// A hand-built graph. Places (unit vectors at the given angles, pp threshold cos 50°):
@@ -259,10 +219,7 @@ mod tests {
     /// Objects (orthogonal vectors, so never merged across frames unless equal):
     /// o0 in p0 and p1 ("x"), o1 in p2 ("y"), o2 in p2 and p3 ("z").
     fn graph() -> Mapper {
-        let mut m = Mapper::new(MapperConfig {
-            pp_threshold: 50f32.to_radians().cos(),
-            object_threshold: 0.9,
-        });
+        let mut m = Mapper::new(MapperConfig { pp_threshold: 50f32.to_radians().cos(), object_threshold: 0.9 });
         let x = vec![1.0, 0.0, 0.0];
         let y = vec![0.0, 1.0, 0.0];
         let z = vec![0.0, 0.0, 1.0];
@@ -290,10 +247,7 @@ mod tests {
 
     fn ids(s: &Subgraph) -> Reached<'_> {
         (
-            s.places
-                .iter()
-                .map(|p| (p.frame_id.as_str(), p.hops))
-                .collect(),
+            s.places.iter().map(|p| (p.frame_id.as_str(), p.hops)).collect(),
             s.objects.iter().map(|o| (o.object_id, o.hops)).collect(),
         )
     }
@@ -301,54 +255,29 @@ mod tests {
     #[test]
     fn the_hand_built_graph_has_the_intended_edges() {
         let m = graph();
-        let edges: Vec<Vec<usize>> = m
-            .places()
-            .iter()
-            .map(|p| p.edges.iter().map(|e| e.other).collect())
-            .collect();
+        let edges: Vec<Vec<usize>> = m.places().iter().map(|p| p.edges.iter().map(|e| e.other).collect()).collect();
         assert_eq!(edges, vec![vec![1], vec![0, 2], vec![1], vec![]]);
-        let apps: Vec<Vec<usize>> = m
-            .objects()
-            .iter()
-            .map(|o| o.appearances.iter().map(|a| a.place).collect())
-            .collect();
+        let apps: Vec<Vec<usize>> =
+            m.objects().iter().map(|o| o.appearances.iter().map(|a| a.place).collect()).collect();
         assert_eq!(apps, vec![vec![0, 1], vec![2], vec![2, 3]]);
     }
 
     #[test]
     fn bfs_counts_hops_over_both_edge_kinds() {
         let m = graph();
-        let seed = SubgraphSeed::Place {
-            frame_id: "p0".into(),
-        };
+        let seed = SubgraphSeed::Place { frame_id: "p0".into() };
         let s1 = subgraph(&m, &seed, 1).unwrap();
         assert_eq!(ids(&s1), (vec![("p0", 0), ("p1", 1)], vec![(0, 1)]));
         let s2 = subgraph(&m, &seed, 2).unwrap();
-        assert_eq!(
-            ids(&s2),
-            (vec![("p0", 0), ("p1", 1), ("p2", 2)], vec![(0, 1)])
-        );
+        assert_eq!(ids(&s2), (vec![("p0", 0), ("p1", 1), ("p2", 2)], vec![(0, 1)]));
         // p3 is reached only through object 2 (p2 -> o2 -> p3).
         let s4 = subgraph(&m, &seed, 4).unwrap();
-        assert_eq!(
-            ids(&s4),
-            (
-                vec![("p0", 0), ("p1", 1), ("p2", 2), ("p3", 4)],
-                vec![(0, 1), (1, 3), (2, 3)]
-            )
-        );
+        assert_eq!(ids(&s4), (vec![("p0", 0), ("p1", 1), ("p2", 2), ("p3", 4)], vec![(0, 1), (1, 3), (2, 3)]));
         assert_eq!(s4.image_ids, vec!["p0", "p1", "p2", "p3"]);
         assert_eq!(s4.objects[2].frame_ids, vec!["p2", "p3"]);
-        let pairs: Vec<(&str, &str)> = s4
-            .place_edges
-            .iter()
-            .map(|e| (e.source.as_str(), e.target.as_str()))
-            .collect();
+        let pairs: Vec<(&str, &str)> = s4.place_edges.iter().map(|e| (e.source.as_str(), e.target.as_str())).collect();
         assert_eq!(pairs, vec![("p0", "p1"), ("p1", "p2")]);
-        assert_eq!(
-            s4.pairs_txt(&HashMap::from([("p1".to_string(), "b.png".to_string())])),
-            "p0 b.png\nb.png p2\n"
-        );
+        assert_eq!(s4.pairs_txt(&HashMap::from([("p1".to_string(), "b.png".to_string())])), "p0 b.png\nb.png p2\n");
     }
 
     #[test]
@@ -357,28 +286,14 @@ mod tests {
         let s = subgraph(&m, &SubgraphSeed::Object { object_id: 2 }, 1).unwrap();
         assert_eq!(ids(&s), (vec![("p2", 1), ("p3", 1)], vec![(2, 0)]));
         assert!(s.place_edges.is_empty());
-        let s = subgraph(
-            &m,
-            &SubgraphSeed::Place {
-                frame_id: "p3".into(),
-            },
-            1,
-        )
-        .unwrap();
+        let s = subgraph(&m, &SubgraphSeed::Place { frame_id: "p3".into() }, 1).unwrap();
         assert_eq!(s.objects[0].frame_ids, vec!["p3"]);
     }
 
     #[test]
     fn zero_hops_is_the_seed_alone() {
         let m = graph();
-        let s = subgraph(
-            &m,
-            &SubgraphSeed::Place {
-                frame_id: "p1".into(),
-            },
-            0,
-        )
-        .unwrap();
+        let s = subgraph(&m, &SubgraphSeed::Place { frame_id: "p1".into() }, 0).unwrap();
         assert_eq!(ids(&s), (vec![("p1", 0)], vec![]));
         assert!(s.pairs_txt(&HashMap::new()).is_empty());
     }
@@ -387,48 +302,22 @@ mod tests {
     fn unknown_nodes_are_errors() {
         let m = graph();
         assert_eq!(
-            subgraph(
-                &m,
-                &SubgraphSeed::Place {
-                    frame_id: "nope".into()
-                },
-                1
-            )
-            .unwrap_err(),
+            subgraph(&m, &SubgraphSeed::Place { frame_id: "nope".into() }, 1).unwrap_err(),
             SubgraphError::UnknownFrame("nope".into())
         );
         assert_eq!(
             subgraph(&m, &SubgraphSeed::Object { object_id: 3 }, 1).unwrap_err(),
             SubgraphError::UnknownObject(3, 3)
         );
-        assert!(matches!(
-            SubgraphSeed::parse("object:x", &m),
-            Err(SubgraphError::UnknownNode(_))
-        ));
+        assert!(matches!(SubgraphSeed::parse("object:x", &m), Err(SubgraphError::UnknownNode(_))));
     }
 
     #[test]
     fn node_names_resolve_frames_first() {
         let m = graph();
-        assert_eq!(
-            SubgraphSeed::parse("p2", &m).unwrap(),
-            SubgraphSeed::Place {
-                frame_id: "p2".into()
-            }
-        );
-        assert_eq!(
-            SubgraphSeed::parse("1", &m).unwrap(),
-            SubgraphSeed::Object { object_id: 1 }
-        );
-        assert_eq!(
-            SubgraphSeed::parse("object:7", &m).unwrap(),
-            SubgraphSeed::Object { object_id: 7 }
-        );
-        assert_eq!(
-            SubgraphSeed::parse("frame:1", &m).unwrap(),
-            SubgraphSeed::Place {
-                frame_id: "1".into()
-            }
-        );
+        assert_eq!(SubgraphSeed::parse("p2", &m).unwrap(), SubgraphSeed::Place { frame_id: "p2".into() });
+        assert_eq!(SubgraphSeed::parse("1", &m).unwrap(), SubgraphSeed::Object { object_id: 1 });
+        assert_eq!(SubgraphSeed::parse("object:7", &m).unwrap(), SubgraphSeed::Object { object_id: 7 });
+        assert_eq!(SubgraphSeed::parse("frame:1", &m).unwrap(), SubgraphSeed::Place { frame_id: "1".into() });
     }
 }

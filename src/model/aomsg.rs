@@ -178,15 +178,16 @@ pub struct Aomsg {
 
 impl Aomsg {
     pub fn new(vb: VarBuilder, cfg: &AomsgConfig) -> Result<Self> {
-        if cfg.num_heads == 0 || cfg.hidden_dim % cfg.num_heads != 0 {
+        if cfg.num_heads == 0 || !cfg.hidden_dim.is_multiple_of(cfg.num_heads) {
             candle_core::bail!("AoMSG hidden_dim {} is not divisible by num_heads {}", cfg.hidden_dim, cfg.num_heads);
         }
         let h = cfg.hidden_dim;
         let dec = vb.pp("decoder");
-        let layers = (0..cfg.num_layers)
-            .map(|i| DecoderLayer::new(dec.pp("layers").pp(i), cfg))
-            .collect::<Result<Vec<_>>>()?;
-        let no_bias = |name: &str, out: usize, inp: usize| -> Result<Linear> { Ok(Linear::new(vb.get((out, inp), &format!("{name}.weight"))?, None)) };
+        let layers =
+            (0..cfg.num_layers).map(|i| DecoderLayer::new(dec.pp("layers").pp(i), cfg)).collect::<Result<Vec<_>>>()?;
+        let no_bias = |name: &str, out: usize, inp: usize| -> Result<Linear> {
+            Ok(Linear::new(vb.get((out, inp), &format!("{name}.weight"))?, None))
+        };
         Ok(Self {
             cfg: cfg.clone(),
             whole_box: vb.get(4, "whole_box")?,

@@ -39,7 +39,11 @@ impl Dense {
         if mkl_capable(weight) {
             let w: Vec<f32> = weight.flatten_all()?.to_vec1()?;
             let bias = bias.map(|b| b.to_dtype(DType::F32)?.to_vec1::<f32>()).transpose()?;
-            return Ok(Self { n, k, kernel: Kernel::Mkl { weight: super::gemm::PackedWeight::new(&w, n, k, precision), bias } });
+            return Ok(Self {
+                n,
+                k,
+                kernel: Kernel::Mkl { weight: super::gemm::PackedWeight::new(&w, n, k, precision), bias },
+            });
         }
         if precision != GemmPrecision::F32 {
             candle_core::bail!("dense: {precision:?} GEMM needs f32 CPU tensors in an mkl build");
@@ -142,7 +146,9 @@ impl CustomOp1 for Mlp {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = contiguous_f32(s, l, "mlp")?;
         let m = x.len() / self.fc1.k;
-        let (Kernel::Mkl { weight: w1, bias: b1 }, Kernel::Mkl { weight: w2, bias: b2 }) = (&self.fc1.kernel, &self.fc2.kernel) else {
+        let (Kernel::Mkl { weight: w1, bias: b1 }, Kernel::Mkl { weight: w2, bias: b2 }) =
+            (&self.fc1.kernel, &self.fc2.kernel)
+        else {
             candle_core::bail!("mlp: not MKL projections")
         };
         let y = super::gemm::mlp(x, m, w1, b1.as_deref(), w2, b2.as_deref());
@@ -231,7 +237,15 @@ mod tests {
         let x = Tensor::randn(0f32, 1.0, (b, n, d), &Device::Cpu).unwrap();
         let w = Tensor::randn(0f32, 0.2, (3 * d, d), &Device::Cpu).unwrap();
         let bias = Tensor::randn(0f32, 0.1, 3 * d, &Device::Cpu).unwrap();
-        let reference = x.reshape((b * n, d)).unwrap().matmul(&w.t().unwrap()).unwrap().broadcast_add(&bias).unwrap().reshape((b, n, 3 * d)).unwrap();
+        let reference = x
+            .reshape((b * n, d))
+            .unwrap()
+            .matmul(&w.t().unwrap())
+            .unwrap()
+            .broadcast_add(&bias)
+            .unwrap()
+            .reshape((b, n, 3 * d))
+            .unwrap();
         let f = Dense::new(&w, Some(&bias), GemmPrecision::F32).unwrap().forward(&x).unwrap();
         let h = Dense::new(&w, Some(&bias), GemmPrecision::Bf16).unwrap().forward(&x).unwrap();
         assert!(rel_err(&f, &reference) < 1e-6, "f32 linear {}", rel_err(&f, &reference));
@@ -239,8 +253,15 @@ mod tests {
         let core = |p| SelfAttention { heads, head_dim: hd, precision: p };
         // candle's path: permute heads, matmul, softmax, matmul.
         let qkv = reference.reshape((b, n, 3, heads, hd)).unwrap().permute((2, 0, 3, 1, 4)).unwrap();
-        let (q, k, v) = (qkv.get(0).unwrap().contiguous().unwrap(), qkv.get(1).unwrap().contiguous().unwrap(), qkv.get(2).unwrap().contiguous().unwrap());
-        let probs = candle_nn::ops::softmax_last_dim(&(q.matmul(&k.t().unwrap()).unwrap() * (1.0 / (hd as f64).sqrt())).unwrap()).unwrap();
+        let (q, k, v) = (
+            qkv.get(0).unwrap().contiguous().unwrap(),
+            qkv.get(1).unwrap().contiguous().unwrap(),
+            qkv.get(2).unwrap().contiguous().unwrap(),
+        );
+        let probs = candle_nn::ops::softmax_last_dim(
+            &(q.matmul(&k.t().unwrap()).unwrap() * (1.0 / (hd as f64).sqrt())).unwrap(),
+        )
+        .unwrap();
         let want = probs.matmul(&v).unwrap().transpose(1, 2).unwrap().reshape((b, n, d)).unwrap();
         let af = core(GemmPrecision::F32).forward(&reference).unwrap();
         let ab = core(GemmPrecision::Bf16).forward(&reference).unwrap();
@@ -249,8 +270,25 @@ mod tests {
         // The fused MLP equals its two projections with GELU between.
         let w1 = Tensor::randn(0f32, 0.2, (4 * d, d), &Device::Cpu).unwrap();
         let w2 = Tensor::randn(0f32, 0.2, (d, 4 * d), &Device::Cpu).unwrap();
-        let (b1, b2) = (Tensor::randn(0f32, 0.1, 4 * d, &Device::Cpu).unwrap(), Tensor::randn(0f32, 0.1, d, &Device::Cpu).unwrap());
-        let plain = x.reshape((b * n, d)).unwrap().matmul(&w1.t().unwrap()).unwrap().broadcast_add(&b1).unwrap().gelu_erf().unwrap().matmul(&w2.t().unwrap()).unwrap().broadcast_add(&b2).unwrap().reshape((b, n, d)).unwrap();
+        let (b1, b2) = (
+            Tensor::randn(0f32, 0.1, 4 * d, &Device::Cpu).unwrap(),
+            Tensor::randn(0f32, 0.1, d, &Device::Cpu).unwrap(),
+        );
+        let plain = x
+            .reshape((b * n, d))
+            .unwrap()
+            .matmul(&w1.t().unwrap())
+            .unwrap()
+            .broadcast_add(&b1)
+            .unwrap()
+            .gelu_erf()
+            .unwrap()
+            .matmul(&w2.t().unwrap())
+            .unwrap()
+            .broadcast_add(&b2)
+            .unwrap()
+            .reshape((b, n, d))
+            .unwrap();
         for (p, tol) in [(GemmPrecision::F32, 1e-5), (GemmPrecision::Bf16, 1e-2)] {
             let mlp = Mlp { fc1: Dense::new(&w1, Some(&b1), p).unwrap(), fc2: Dense::new(&w2, Some(&b2), p).unwrap() };
             let got = mlp.forward(&x).unwrap();

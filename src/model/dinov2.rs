@@ -63,7 +63,12 @@ fn default_act() -> String {
 impl Dinov2Config {
     /// A DINOv2 ViT as published (patch 14, RGB, GELU MLP of ratio 4, q/k/v bias, eps 1e-6)
     /// of the given size; `image_size` fixes the learned position grid (518 for the hub's).
-    pub fn standard(hidden_size: usize, num_hidden_layers: usize, num_attention_heads: usize, image_size: usize) -> Self {
+    pub fn standard(
+        hidden_size: usize,
+        num_hidden_layers: usize,
+        num_attention_heads: usize,
+        image_size: usize,
+    ) -> Self {
         Self {
             hidden_size,
             num_hidden_layers,
@@ -93,7 +98,7 @@ impl Dinov2Config {
         if self.hidden_size == 0 || self.num_attention_heads == 0 || self.num_hidden_layers == 0 {
             return Err("hidden_size, num_attention_heads and num_hidden_layers must be > 0".into());
         }
-        if self.hidden_size % self.num_attention_heads != 0 {
+        if !self.hidden_size.is_multiple_of(self.num_attention_heads) {
             return Err(format!(
                 "hidden_size {} is not divisible by num_attention_heads {}",
                 self.hidden_size, self.num_attention_heads
@@ -288,7 +293,11 @@ impl Layer {
         let scale1 = vb.get(d, "layer_scale1.lambda1")?;
         let scale2 = vb.get(d, "layer_scale2.lambda1")?;
         #[cfg(feature = "mkl")]
-        let scales_f32 = if scale1.dtype() == DType::F32 && scale1.device().is_cpu() { Some((scale1.to_vec1()?, scale2.to_vec1()?)) } else { None };
+        let scales_f32 = if scale1.dtype() == DType::F32 && scale1.device().is_cpu() {
+            Some((scale1.to_vec1()?, scale2.to_vec1()?))
+        } else {
+            None
+        };
         Ok(Self {
             norm1: layer_norm(d, cfg.layer_norm_eps, vb.pp("norm1"))?,
             attention: Attention::new(vb.pp("attention"), cfg, gemm)?,
@@ -359,9 +368,18 @@ impl Dinov2 {
         let cls_token = emb.get((1, 1, d), "cls_token")?;
         let position_embeddings = emb.get((1, 1 + g * g, d), "position_embeddings")?;
         let enc = vb.pp("encoder").pp("layer");
-        let layers = (0..cfg.num_hidden_layers).map(|i| Layer::new(enc.pp(i), cfg, gemm)).collect::<Result<Vec<_>>>()?;
+        let layers =
+            (0..cfg.num_hidden_layers).map(|i| Layer::new(enc.pp(i), cfg, gemm)).collect::<Result<Vec<_>>>()?;
         let layernorm = layer_norm(d, cfg.layer_norm_eps, vb.pp("layernorm"))?;
-        Ok(Self { cfg: cfg.clone(), patch, cls_token, position_embeddings, layers, layernorm, pos_cache: Mutex::new(HashMap::new()) })
+        Ok(Self {
+            cfg: cfg.clone(),
+            patch,
+            cls_token,
+            position_embeddings,
+            layers,
+            layernorm,
+            pos_cache: Mutex::new(HashMap::new()),
+        })
     }
 
     pub fn config(&self) -> &Dinov2Config {
@@ -400,10 +418,7 @@ impl Dinov2 {
             candle_core::bail!("position embedding interpolation gave {rows}x{cols}, expected {hp}x{wp}");
         }
         let patch = Tensor::from_vec(data, (rows * cols, d), &Device::Cpu)?;
-        let full = Tensor::cat(&[cls, patch], 0)?
-            .unsqueeze(0)?
-            .to_dtype(self.dtype())?
-            .to_device(self.device())?;
+        let full = Tensor::cat(&[cls, patch], 0)?.unsqueeze(0)?.to_dtype(self.dtype())?.to_device(self.device())?;
         cache.insert((hp, wp), full.clone());
         Ok(full)
     }
@@ -471,12 +486,19 @@ mod tests {
                 continue;
             }
             let model = random_model(gemm);
-            assert!(model.layers.iter().all(|l| l.fused().is_some()), "{gemm:?}: every layer should take the fused path");
+            assert!(
+                model.layers.iter().all(|l| l.fused().is_some()),
+                "{gemm:?}: every layer should take the fused path"
+            );
             let fused: Vec<f32> = model.encode(hidden.clone(), true).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-            let plain: Vec<f32> = model.encode(hidden.clone(), false).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+            let plain: Vec<f32> =
+                model.encode(hidden.clone(), false).unwrap().flatten_all().unwrap().to_vec1().unwrap();
             let worst = fused.iter().zip(&plain).map(|(a, b)| (a - b).abs() / (1.0 + b.abs())).fold(0f32, f32::max);
             assert!(worst <= tol, "{gemm:?}: fused differs from op-by-op by {worst}");
-            let moved = fused.iter().zip(hidden.flatten_all().unwrap().to_vec1::<f32>().unwrap()).any(|(a, b)| (a - b).abs() > 1e-3);
+            let moved = fused
+                .iter()
+                .zip(hidden.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+                .any(|(a, b)| (a - b).abs() > 1e-3);
             assert!(moved, "{gemm:?}: the layers changed nothing");
         }
     }

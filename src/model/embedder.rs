@@ -49,17 +49,23 @@ pub struct PreparedFrame {
     pub boxes_224: Vec<[f32; 4]>,
 }
 
+// One per loaded model, never in a collection: boxing the decoder would buy nothing.
+#[allow(clippy::large_enum_variant)]
 pub enum Head {
     Aomsg(Aomsg),
     Direct,
 }
 
+/// The backbone and the head of one mode. Built only by [`Embedder::assemble`] (which
+/// [`Embedder::load`] calls), so every caller gets the same width check and crop batch.
 pub struct Embedder {
-    pub backbone: Dinov2,
-    pub head: Head,
-    /// Crops per backbone call in direct mode.
-    pub crop_batch: usize,
+    backbone: Dinov2,
+    head: Head,
 }
+
+/// Box crops per backbone call in direct mode: bounds the activation memory of a frame
+/// with many boxes.
+pub const CROP_BATCH: usize = 16;
 
 fn pixel_batch(frames: &[&[f32]], device: &Device) -> Result<Tensor> {
     let n = frames.len();
@@ -74,6 +80,29 @@ fn pixel_batch(frames: &[&[f32]], device: &Device) -> Result<Tensor> {
 }
 
 impl Embedder {
+    /// Joins a backbone and a head; refuses a decoder whose input width is not the
+    /// backbone's.
+    pub fn assemble(backbone: Dinov2, head: Head) -> std::result::Result<Self, String> {
+        if let Head::Aomsg(decoder) = &head {
+            let width = backbone.config().hidden_size;
+            if decoder.config().feature_dim != width {
+                return Err(format!(
+                    "the decoder takes {}-wide features but the DINOv2 backbone gives {width}",
+                    decoder.config().feature_dim
+                ));
+            }
+        }
+        Ok(Self { backbone, head })
+    }
+
+    pub fn backbone(&self) -> &Dinov2 {
+        &self.backbone
+    }
+
+    pub fn head(&self) -> &Head {
+        &self.head
+    }
+
     pub fn mode(&self) -> Mode {
         match self.head {
             Head::Aomsg(_) => Mode::Aomsg,
@@ -116,7 +145,13 @@ impl Embedder {
 
     fn direct(&self, tokens: &Tensor, frames: &[PreparedFrame]) -> Result<Vec<FrameVectors>> {
         let cls: Vec<Vec<f32>> = tokens.narrow(1, 0, 1)?.squeeze(1)?.to_dtype(DType::F32)?.to_vec2()?;
-        let params = RoiAlignParams { out_h: MODEL_SIZE, out_w: MODEL_SIZE, spatial_scale: 1.0, sampling_ratio: -1, aligned: false };
+        let params = RoiAlignParams {
+            out_h: MODEL_SIZE,
+            out_w: MODEL_SIZE,
+            spatial_scale: 1.0,
+            sampling_ratio: -1,
+            aligned: false,
+        };
         let mut crops: Vec<Vec<f32>> = Vec::new();
         for f in frames {
             let map = FeatureMap::chw(&f.pixels, 3, MODEL_SIZE, MODEL_SIZE);
@@ -125,7 +160,7 @@ impl Embedder {
             }
         }
         let mut object_vecs: Vec<Vec<f32>> = Vec::with_capacity(crops.len());
-        for chunk in crops.chunks(self.crop_batch.max(1)) {
+        for chunk in crops.chunks(CROP_BATCH) {
             let refs: Vec<&[f32]> = chunk.iter().map(|c| c.as_slice()).collect();
             let t = self.backbone.forward(&pixel_batch(&refs, self.backbone.device())?)?;
             let n = t.dim(1)?;
@@ -171,7 +206,7 @@ pub fn roi_features(tokens: &Tensor, frames: &[PreparedFrame]) -> Result<Vec<Vec
 
 impl Embedder {
     /// Loads the models a mode needs: DINOv2 from `dinov2_dir`, and for AoMSG the decoder
-    /// checkpoint (either form).
+    /// checkpoint (either form). The only way weights become an [`Embedder`].
     pub fn load(
         mode: Mode,
         dinov2_dir: &std::path::Path,
@@ -181,38 +216,31 @@ impl Embedder {
     ) -> std::result::Result<Self, super::weights::WeightsError> {
         use super::weights::{load_aomsg, load_dinov2, WeightsError};
         let numerics = numerics.into();
-        let dtype = numerics.dtype;
         let backbone = load_dinov2(dinov2_dir, device, numerics)?;
-        let head = match mode {
-            Mode::Direct => Head::Direct,
+        let (head, head_path) = match mode {
+            Mode::Direct => (Head::Direct, dinov2_dir),
             Mode::Aomsg => {
                 let file = aomsg_file.ok_or_else(|| WeightsError::Config {
                     path: dinov2_dir.to_path_buf(),
                     msg: "mode aomsg needs an AoMSG checkpoint (--aomsg)".into(),
                 })?;
-                let decoder = load_aomsg(file, device, dtype)?;
-                let width = backbone.config().hidden_size;
-                if decoder.config().feature_dim != width {
-                    return Err(WeightsError::Config {
-                        path: file.to_path_buf(),
-                        msg: format!(
-                            "decoder takes {}-wide features but the DINOv2 in {} gives {width}",
-                            decoder.config().feature_dim,
-                            dinov2_dir.display()
-                        ),
-                    });
-                }
-                Head::Aomsg(decoder)
+                (Head::Aomsg(load_aomsg(file, device, numerics.dtype)?), file)
             }
         };
-        Ok(Self { backbone, head, crop_batch: 16 })
+        Self::assemble(backbone, head).map_err(|msg| WeightsError::Config {
+            path: head_path.to_path_buf(),
+            msg: format!("{msg} (DINOv2 from {})", dinov2_dir.display()),
+        })
     }
 }
 
-/// The published similarity thresholds of a mode, `(place, object)`.
-pub fn published_thresholds(mode: Mode) -> (f32, f32) {
-    match mode {
-        Mode::Aomsg => (0.3, 0.2),
-        Mode::Direct => (0.5, 0.3),
+impl Mode {
+    /// The published similarity thresholds of the mode, `(place, object)`: the one place
+    /// they are defined.
+    pub fn published_thresholds(self) -> (f32, f32) {
+        match self {
+            Mode::Aomsg => (0.3, 0.2),
+            Mode::Direct => (0.5, 0.3),
+        }
     }
 }

@@ -14,7 +14,8 @@
 use rayon::prelude::*;
 
 use super::gemm::{self, block_rows, GemmPrecision, PackedWeight};
-use super::ops::{add_scaled_rows, as_uninit_mut, LayerNorm};
+use super::kernels::{add_scaled_rows, as_uninit_mut};
+use super::ops::LayerNorm;
 
 /// A projection `x W' + bias` with MKL-packed weights.
 #[derive(Clone, Copy)]
@@ -75,13 +76,15 @@ fn project_qkv(h: &[f32], m: usize, d: usize, p: &LayerParts) -> gemm::Qkv {
     match p.precision {
         GemmPrecision::F32 => {
             let mut qkv: Vec<f32> = Vec::with_capacity(m * width);
-            qkv.spare_capacity_mut()[..m * width].par_chunks_mut(rows * width).zip(h.par_chunks(rows * d)).for_each(|(block, h)| {
-                SCRATCH.with_borrow_mut(|s| {
-                    let normed = grown(&mut s.normed, h.len());
-                    p.norm1.rows(h, as_uninit_mut(normed));
-                    gemm::project_rows(normed, p.qkv.weight, p.qkv.bias, block);
-                });
-            });
+            qkv.spare_capacity_mut()[..m * width].par_chunks_mut(rows * width).zip(h.par_chunks(rows * d)).for_each(
+                |(block, h)| {
+                    SCRATCH.with_borrow_mut(|s| {
+                        let normed = grown(&mut s.normed, h.len());
+                        p.norm1.rows(h, as_uninit_mut(normed));
+                        gemm::project_rows(normed, p.qkv.weight, p.qkv.bias, block);
+                    });
+                },
+            );
             // SAFETY: the blocks cover all m * width elements, each written by project_rows.
             unsafe { qkv.set_len(m * width) };
             gemm::Qkv::F32(qkv)
@@ -106,19 +109,22 @@ fn project_qkv(h: &[f32], m: usize, d: usize, p: &LayerParts) -> gemm::Qkv {
 fn finish(h: &[f32], ctx: &[f32], m: usize, d: usize, p: &LayerParts) -> Vec<f32> {
     let rows = block_rows(m);
     let mut y: Vec<f32> = Vec::with_capacity(m * d);
-    y.spare_capacity_mut()[..m * d].par_chunks_mut(rows * d).zip(h.par_chunks(rows * d).zip(ctx.par_chunks(rows * d))).for_each(|(block, (h, ctx))| {
-        SCRATCH.with_borrow_mut(|s| {
-            let n = h.len();
-            let projected = grown(&mut s.projected, n);
-            gemm::project_rows(ctx, p.out.weight, p.out.bias, as_uninit_mut(projected));
-            let residual = grown(&mut s.residual, n);
-            add_scaled_rows(h, projected, p.scale1, as_uninit_mut(residual));
-            let normed = grown(&mut s.normed, n);
-            p.norm2.rows(residual, as_uninit_mut(normed));
-            gemm::mlp_rows(normed, p.fc1.weight, p.fc1.bias, p.fc2.weight, p.fc2.bias, as_uninit_mut(projected));
-            add_scaled_rows(residual, projected, p.scale2, block);
+    y.spare_capacity_mut()[..m * d]
+        .par_chunks_mut(rows * d)
+        .zip(h.par_chunks(rows * d).zip(ctx.par_chunks(rows * d)))
+        .for_each(|(block, (h, ctx))| {
+            SCRATCH.with_borrow_mut(|s| {
+                let n = h.len();
+                let projected = grown(&mut s.projected, n);
+                gemm::project_rows(ctx, p.out.weight, p.out.bias, as_uninit_mut(projected));
+                let residual = grown(&mut s.residual, n);
+                add_scaled_rows(h, projected, p.scale1, as_uninit_mut(residual));
+                let normed = grown(&mut s.normed, n);
+                p.norm2.rows(residual, as_uninit_mut(normed));
+                gemm::mlp_rows(normed, p.fc1.weight, p.fc1.bias, p.fc2.weight, p.fc2.bias, as_uninit_mut(projected));
+                add_scaled_rows(residual, projected, p.scale2, block);
+            });
         });
-    });
     // SAFETY: the blocks cover all m * d elements, each written by add_scaled_rows.
     unsafe { y.set_len(m * d) };
     y

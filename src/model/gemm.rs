@@ -38,10 +38,12 @@ impl From<candle_core::DType> for Numerics {
 pub fn unavailable_reason(p: GemmPrecision) -> Option<String> {
     match p {
         GemmPrecision::F32 => None,
-        GemmPrecision::Bf16 if !cfg!(feature = "mkl") => Some(
-            "bf16 on the CPU needs a build with --features mkl (MKL's bf16 GEMM; see README, Performance)".into(),
-        ),
-        GemmPrecision::Bf16 if !cpu_has_bf16() => Some("bf16 on the CPU needs AVX512-BF16 or AMX-BF16 (this CPU has neither)".into()),
+        GemmPrecision::Bf16 if !cfg!(feature = "mkl") => {
+            Some("bf16 on the CPU needs a build with --features mkl (MKL's bf16 GEMM; see README, Performance)".into())
+        }
+        GemmPrecision::Bf16 if !cpu_has_bf16() => {
+            Some("bf16 on the CPU needs AVX512-BF16 or AMX-BF16 (this CPU has neither)".into())
+        }
         GemmPrecision::Bf16 => None,
     }
 }
@@ -50,7 +52,9 @@ fn cpu_has_bf16() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
         // std has no stable detection for amx-bf16; avx512bf16 ships on every AMX CPU.
-        std::fs::read_to_string("/proc/cpuinfo").map(|s| s.contains(" avx512_bf16") || s.contains(" amx_bf16")).unwrap_or(false)
+        std::fs::read_to_string("/proc/cpuinfo")
+            .map(|s| s.contains(" avx512_bf16") || s.contains(" amx_bf16"))
+            .unwrap_or(false)
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -61,23 +65,7 @@ fn cpu_has_bf16() -> bool {
 /// True when this build carries the MKL kernels.
 pub const HAS_MKL: bool = cfg!(feature = "mkl");
 
-/// f32 -> bf16 bits, round to nearest even; NaN stays NaN.
-#[inline(always)]
-pub fn bf16_bits(x: f32) -> u16 {
-    let b = x.to_bits();
-    let round = 0x7fff + ((b >> 16) & 1);
-    let rounded = (b.wrapping_add(round) >> 16) as u16;
-    // A select, not a branch, so the conversion loops vectorise.
-    if x.is_nan() { ((b >> 16) | 0x40) as u16 } else { rounded }
-}
-
-super::ops::multiversion! {
-    pub fn to_bf16(src: &[f32], dst: &mut [u16]) {
-        for (d, &s) in dst.iter_mut().zip(src) {
-            *d = bf16_bits(s);
-        }
-    }
-}
+pub use super::kernels::{bf16_bits, to_bf16};
 
 /// A matrix operand: row-major rows of `cols` values, `ld` apart.
 #[derive(Clone, Copy)]
@@ -97,14 +85,94 @@ pub mod mkl {
 
     extern "C" {
         fn syscall(number: i64, ...) -> i64;
-        fn cblas_sgemm(layout: i32, ta: i32, tb: i32, m: i32, n: i32, k: i32, alpha: f32, a: *const f32, lda: i32, b: *const f32, ldb: i32, beta: f32, c: *mut f32, ldc: i32);
+        fn cblas_sgemm(
+            layout: i32,
+            ta: i32,
+            tb: i32,
+            m: i32,
+            n: i32,
+            k: i32,
+            alpha: f32,
+            a: *const f32,
+            lda: i32,
+            b: *const f32,
+            ldb: i32,
+            beta: f32,
+            c: *mut f32,
+            ldc: i32,
+        );
         fn cblas_sgemm_pack_get_size(identifier: i32, m: i32, n: i32, k: i32) -> usize;
-        fn cblas_sgemm_pack(layout: i32, identifier: i32, trans: i32, m: i32, n: i32, k: i32, alpha: f32, src: *const f32, ld: i32, dest: *mut f32);
-        fn cblas_sgemm_compute(layout: i32, ta: i32, tb: i32, m: i32, n: i32, k: i32, a: *const f32, lda: i32, b: *const f32, ldb: i32, beta: f32, c: *mut f32, ldc: i32);
+        fn cblas_sgemm_pack(
+            layout: i32,
+            identifier: i32,
+            trans: i32,
+            m: i32,
+            n: i32,
+            k: i32,
+            alpha: f32,
+            src: *const f32,
+            ld: i32,
+            dest: *mut f32,
+        );
+        fn cblas_sgemm_compute(
+            layout: i32,
+            ta: i32,
+            tb: i32,
+            m: i32,
+            n: i32,
+            k: i32,
+            a: *const f32,
+            lda: i32,
+            b: *const f32,
+            ldb: i32,
+            beta: f32,
+            c: *mut f32,
+            ldc: i32,
+        );
         fn cblas_gemm_bf16bf16f32_pack_get_size(identifier: i32, m: i32, n: i32, k: i32) -> usize;
-        fn cblas_gemm_bf16bf16f32_pack(layout: i32, identifier: i32, trans: i32, m: i32, n: i32, k: i32, src: *const u16, ld: i32, dest: *mut u16);
-        fn cblas_gemm_bf16bf16f32_compute(layout: i32, ta: i32, tb: i32, m: i32, n: i32, k: i32, alpha: f32, a: *const u16, lda: i32, b: *const u16, ldb: i32, beta: f32, c: *mut f32, ldc: i32);
-        fn cblas_gemm_bf16bf16f32(layout: i32, ta: i32, tb: i32, m: i32, n: i32, k: i32, alpha: f32, a: *const u16, lda: i32, b: *const u16, ldb: i32, beta: f32, c: *mut f32, ldc: i32);
+        fn cblas_gemm_bf16bf16f32_pack(
+            layout: i32,
+            identifier: i32,
+            trans: i32,
+            m: i32,
+            n: i32,
+            k: i32,
+            src: *const u16,
+            ld: i32,
+            dest: *mut u16,
+        );
+        fn cblas_gemm_bf16bf16f32_compute(
+            layout: i32,
+            ta: i32,
+            tb: i32,
+            m: i32,
+            n: i32,
+            k: i32,
+            alpha: f32,
+            a: *const u16,
+            lda: i32,
+            b: *const u16,
+            ldb: i32,
+            beta: f32,
+            c: *mut f32,
+            ldc: i32,
+        );
+        fn cblas_gemm_bf16bf16f32(
+            layout: i32,
+            ta: i32,
+            tb: i32,
+            m: i32,
+            n: i32,
+            k: i32,
+            alpha: f32,
+            a: *const u16,
+            lda: i32,
+            b: *const u16,
+            ldb: i32,
+            beta: f32,
+            c: *mut f32,
+            ldc: i32,
+        );
     }
 
     /// Linux hands out AMX tile state only to processes that ask (arch_prctl
@@ -136,14 +204,32 @@ pub mod mkl {
     /// Checks that `op` holds `rows` rows of `cols` values at stride `op.ld`.
     fn check<T>(op: &Operand<T>, rows: usize, cols: usize, what: &str) {
         assert!(op.ld >= cols, "{what}: ld {} < cols {cols}", op.ld);
-        assert!(rows == 0 || op.data.len() >= (rows - 1) * op.ld + cols, "{what}: {} values for {rows}x{cols} at ld {}", op.data.len(), op.ld);
+        assert!(
+            rows == 0 || op.data.len() >= (rows - 1) * op.ld + cols,
+            "{what}: {} values for {rows}x{cols} at ld {}",
+            op.data.len(),
+            op.ld
+        );
     }
 
     /// Bounds of an unpacked product's operands; false when there is nothing to compute.
     #[allow(clippy::too_many_arguments)]
-    fn check_unpacked<T>(m: usize, n: usize, k: usize, a: &Operand<T>, b: &Operand<T>, b_transposed: bool, c: &[f32], ldc: usize) -> bool {
+    fn check_unpacked<T>(
+        m: usize,
+        n: usize,
+        k: usize,
+        a: &Operand<T>,
+        b: &Operand<T>,
+        b_transposed: bool,
+        c: &[f32],
+        ldc: usize,
+    ) -> bool {
         check(a, m, k, "A");
-        if b_transposed { check(b, n, k, "B") } else { check(b, k, n, "B") }
+        if b_transposed {
+            check(b, n, k, "B")
+        } else {
+            check(b, k, n, "B")
+        }
         assert!(ldc >= n && (m == 0 || c.len() >= (m - 1) * ldc + n), "C too small");
         m > 0 && n > 0
     }
@@ -151,13 +237,40 @@ pub mod mkl {
     /// C (m x n) = A (m x k) . B' + beta C, where B' is B (k x n) or, with `b_transposed`,
     /// B is (n x k) and B' its transpose.
     #[allow(clippy::too_many_arguments)]
-    pub fn sgemm(m: usize, n: usize, k: usize, a: Operand<f32>, b: Operand<f32>, b_transposed: bool, beta: f32, c: &mut [f32], ldc: usize) {
+    pub fn sgemm(
+        m: usize,
+        n: usize,
+        k: usize,
+        a: Operand<f32>,
+        b: Operand<f32>,
+        b_transposed: bool,
+        beta: f32,
+        c: &mut [f32],
+        ldc: usize,
+    ) {
         if !check_unpacked(m, n, k, &a, &b, b_transposed, c, ldc) {
             return;
         }
         let tb = if b_transposed { TRANS } else { NO_TRANS };
         // SAFETY: every operand was bounds-checked above for its row-major extent.
-        unsafe { cblas_sgemm(ROW_MAJOR, NO_TRANS, tb, i(m), i(n), i(k), 1.0, a.data.as_ptr(), i(a.ld), b.data.as_ptr(), i(b.ld), beta, c.as_mut_ptr(), i(ldc)) }
+        unsafe {
+            cblas_sgemm(
+                ROW_MAJOR,
+                NO_TRANS,
+                tb,
+                i(m),
+                i(n),
+                i(k),
+                1.0,
+                a.data.as_ptr(),
+                i(a.ld),
+                b.data.as_ptr(),
+                i(b.ld),
+                beta,
+                c.as_mut_ptr(),
+                i(ldc),
+            )
+        }
     }
 
     const B_MATRIX: i32 = 162;
@@ -177,7 +290,20 @@ pub mod mkl {
             let bytes = unsafe { cblas_sgemm_pack_get_size(B_MATRIX, i(m), i(n), i(k)) };
             let mut data = vec![0f32; bytes.div_ceil(4)];
             // SAFETY: src holds n x k values at ld k; dest has the size MKL asked for.
-            unsafe { cblas_sgemm_pack(ROW_MAJOR, B_MATRIX, TRANS, i(m), i(n), i(k), 1.0, b_nk.as_ptr(), i(k), data.as_mut_ptr()) };
+            unsafe {
+                cblas_sgemm_pack(
+                    ROW_MAJOR,
+                    B_MATRIX,
+                    TRANS,
+                    i(m),
+                    i(n),
+                    i(k),
+                    1.0,
+                    b_nk.as_ptr(),
+                    i(k),
+                    data.as_mut_ptr(),
+                )
+            };
             Packed::F32 { data, m, n, k }
         }
 
@@ -188,7 +314,19 @@ pub mod mkl {
             let bytes = unsafe { cblas_gemm_bf16bf16f32_pack_get_size(B_MATRIX, i(m), i(n), i(k)) };
             let mut data = vec![0u16; bytes.div_ceil(2)];
             // SAFETY: as in `f32`.
-            unsafe { cblas_gemm_bf16bf16f32_pack(ROW_MAJOR, B_MATRIX, TRANS, i(m), i(n), i(k), b_nk.as_ptr(), i(k), data.as_mut_ptr()) };
+            unsafe {
+                cblas_gemm_bf16bf16f32_pack(
+                    ROW_MAJOR,
+                    B_MATRIX,
+                    TRANS,
+                    i(m),
+                    i(n),
+                    i(k),
+                    b_nk.as_ptr(),
+                    i(k),
+                    data.as_mut_ptr(),
+                )
+            };
             Packed::Bf16 { data, m, n, k }
         }
 
@@ -210,7 +348,24 @@ pub mod mkl {
                 return;
             }
             // SAFETY: operands bounds-checked; B is MKL's own packed buffer for n, k.
-            unsafe { cblas_gemm_bf16bf16f32_compute(ROW_MAJOR, NO_TRANS, PACKED, i(rows), i(n), i(k), 1.0, a.data.as_ptr(), i(a.ld), data.as_ptr(), i(k), beta, c.as_mut_ptr(), i(ldc)) }
+            unsafe {
+                cblas_gemm_bf16bf16f32_compute(
+                    ROW_MAJOR,
+                    NO_TRANS,
+                    PACKED,
+                    i(rows),
+                    i(n),
+                    i(k),
+                    1.0,
+                    a.data.as_ptr(),
+                    i(a.ld),
+                    data.as_ptr(),
+                    i(k),
+                    beta,
+                    c.as_mut_ptr(),
+                    i(ldc),
+                )
+            }
         }
 
         /// C (rows x n) = A (rows x k) . B^T + beta C. `a` is f32; the bf16 form rounds it
@@ -226,7 +381,21 @@ pub mod mkl {
             match self {
                 // SAFETY: operands bounds-checked; B is MKL's own packed buffer for n, k.
                 Packed::F32 { data, .. } => unsafe {
-                    cblas_sgemm_compute(ROW_MAJOR, NO_TRANS, PACKED, i(rows), i(n), i(k), a.data.as_ptr(), i(a.ld), data.as_ptr(), i(k), beta, c.as_mut_ptr(), i(ldc))
+                    cblas_sgemm_compute(
+                        ROW_MAJOR,
+                        NO_TRANS,
+                        PACKED,
+                        i(rows),
+                        i(n),
+                        i(k),
+                        a.data.as_ptr(),
+                        i(a.ld),
+                        data.as_ptr(),
+                        i(k),
+                        beta,
+                        c.as_mut_ptr(),
+                        i(ldc),
+                    )
                 },
                 Packed::Bf16 { data, .. } => {
                     // Every element is overwritten below: grow without re-zeroing each call.
@@ -239,7 +408,22 @@ pub mod mkl {
                     }
                     // SAFETY: as above; scratch holds rows x k at ld k.
                     unsafe {
-                        cblas_gemm_bf16bf16f32_compute(ROW_MAJOR, NO_TRANS, PACKED, i(rows), i(n), i(k), 1.0, scratch.as_ptr(), i(k), data.as_ptr(), i(k), beta, c.as_mut_ptr(), i(ldc))
+                        cblas_gemm_bf16bf16f32_compute(
+                            ROW_MAJOR,
+                            NO_TRANS,
+                            PACKED,
+                            i(rows),
+                            i(n),
+                            i(k),
+                            1.0,
+                            scratch.as_ptr(),
+                            i(k),
+                            data.as_ptr(),
+                            i(k),
+                            beta,
+                            c.as_mut_ptr(),
+                            i(ldc),
+                        )
                     }
                 }
             }
@@ -248,14 +432,41 @@ pub mod mkl {
 
     /// As [`sgemm`] with bf16 operands and f32 accumulation and output.
     #[allow(clippy::too_many_arguments)]
-    pub fn gemm_bf16(m: usize, n: usize, k: usize, a: Operand<u16>, b: Operand<u16>, b_transposed: bool, beta: f32, c: &mut [f32], ldc: usize) {
+    pub fn gemm_bf16(
+        m: usize,
+        n: usize,
+        k: usize,
+        a: Operand<u16>,
+        b: Operand<u16>,
+        b_transposed: bool,
+        beta: f32,
+        c: &mut [f32],
+        ldc: usize,
+    ) {
         if !check_unpacked(m, n, k, &a, &b, b_transposed, c, ldc) {
             return;
         }
         request_amx();
         let tb = if b_transposed { TRANS } else { NO_TRANS };
         // SAFETY: as in sgemm.
-        unsafe { cblas_gemm_bf16bf16f32(ROW_MAJOR, NO_TRANS, tb, i(m), i(n), i(k), 1.0, a.data.as_ptr(), i(a.ld), b.data.as_ptr(), i(b.ld), beta, c.as_mut_ptr(), i(ldc)) }
+        unsafe {
+            cblas_gemm_bf16bf16f32(
+                ROW_MAJOR,
+                NO_TRANS,
+                tb,
+                i(m),
+                i(n),
+                i(k),
+                1.0,
+                a.data.as_ptr(),
+                i(a.ld),
+                b.data.as_ptr(),
+                i(b.ld),
+                beta,
+                c.as_mut_ptr(),
+                i(ldc),
+            )
+        }
     }
 }
 
@@ -325,9 +536,19 @@ pub fn linear(x: &[f32], m: usize, w: &PackedWeight, bias: Option<&[f32]>) -> Ve
 
 /// `out = x W' + bias` for one block of at most [`MAX_BLOCK_ROWS`] rows, on this thread.
 #[cfg(feature = "mkl")]
-pub fn project_rows<'a>(x: &[f32], w: &PackedWeight, bias: Option<&[f32]>, out: &'a mut [std::mem::MaybeUninit<f32>]) -> &'a mut [f32] {
+pub fn project_rows<'a>(
+    x: &[f32],
+    w: &PackedWeight,
+    bias: Option<&[f32]>,
+    out: &'a mut [std::mem::MaybeUninit<f32>],
+) -> &'a mut [f32] {
     let (_, n, k) = w.0.dims();
-    assert!(x.len() % k == 0 && out.len() == x.len() / k * n, "project_rows: {} inputs and {} outputs for {k} -> {n}", x.len(), out.len());
+    assert!(
+        x.len() % k == 0 && out.len() == x.len() / k * n,
+        "project_rows: {} inputs and {} outputs for {k} -> {n}",
+        x.len(),
+        out.len()
+    );
     if let Some(b) = bias {
         assert_eq!(b.len(), n, "project_rows: bias length");
     }
@@ -349,7 +570,7 @@ fn fill_rows<'a>(block: &'a mut [std::mem::MaybeUninit<f32>], n: usize, bias: Op
         }
     }
     // SAFETY: every element was written just above.
-    unsafe { super::ops::assume_init_mut(block) }
+    unsafe { super::kernels::assume_init_mut(block) }
 }
 
 #[cfg(feature = "mkl")]
@@ -361,7 +582,14 @@ thread_local! {
 /// `fc2(gelu(fc1(x)))` one row block at a time, so the 4x-wide hidden activations of a
 /// block stay in cache between the two GEMMs instead of going through memory three times.
 #[cfg(feature = "mkl")]
-pub fn mlp(x: &[f32], m: usize, fc1: &PackedWeight, b1: Option<&[f32]>, fc2: &PackedWeight, b2: Option<&[f32]>) -> Vec<f32> {
+pub fn mlp(
+    x: &[f32],
+    m: usize,
+    fc1: &PackedWeight,
+    b1: Option<&[f32]>,
+    fc2: &PackedWeight,
+    b2: Option<&[f32]>,
+) -> Vec<f32> {
     let (_, _, k) = fc1.0.dims();
     let (_, n, _) = fc2.0.dims();
     assert_eq!(x.len(), m * k, "mlp: input is not m x k");
@@ -377,7 +605,14 @@ pub fn mlp(x: &[f32], m: usize, fc1: &PackedWeight, b1: Option<&[f32]>, fc2: &Pa
 
 /// `out = fc2(gelu(fc1(x)))` for one block of at most [`MAX_BLOCK_ROWS`] rows, on this thread.
 #[cfg(feature = "mkl")]
-pub fn mlp_rows<'a>(x: &[f32], fc1: &PackedWeight, b1: Option<&[f32]>, fc2: &PackedWeight, b2: Option<&[f32]>, out: &'a mut [std::mem::MaybeUninit<f32>]) -> &'a mut [f32] {
+pub fn mlp_rows<'a>(
+    x: &[f32],
+    fc1: &PackedWeight,
+    b1: Option<&[f32]>,
+    fc2: &PackedWeight,
+    b2: Option<&[f32]>,
+    out: &'a mut [std::mem::MaybeUninit<f32>],
+) -> &'a mut [f32] {
     let (_, hidden, k) = fc1.0.dims();
     let (_, n, k2) = fc2.0.dims();
     assert_eq!(k2, hidden, "mlp: fc2 takes {k2}, fc1 gives {hidden}");
@@ -386,10 +621,10 @@ pub fn mlp_rows<'a>(x: &[f32], fc1: &PackedWeight, b1: Option<&[f32]>, fc2: &Pac
         if h.len() < r * hidden {
             h.resize(r * hidden, 0.0);
         }
-        let h = project_rows(x, fc1, b1, super::ops::as_uninit_mut(&mut h[..r * hidden]));
+        let h = project_rows(x, fc1, b1, super::kernels::as_uninit_mut(&mut h[..r * hidden]));
         match &fc2.0 {
             mkl::Packed::F32 { .. } => {
-                super::ops::gelu_erf_in_place(h);
+                super::kernels::gelu_erf_in_place(h);
                 project_rows(h, fc2, b2, out)
             }
             mkl::Packed::Bf16 { .. } => {
@@ -397,7 +632,7 @@ pub fn mlp_rows<'a>(x: &[f32], fc1: &PackedWeight, b1: Option<&[f32]>, fc2: &Pac
                     hb.resize(r * hidden, 0);
                 }
                 let hb = &mut hb[..r * hidden];
-                super::ops::gelu_erf_to_bf16(h, hb);
+                super::kernels::gelu_erf_to_bf16(h, hb);
                 let out = fill_rows(out, n, b2);
                 fc2.0.gemm_bf16_input(r, Operand { data: hb, ld: hidden }, 1.0, out, n);
                 out
@@ -436,7 +671,14 @@ pub enum QkvRows<'a> {
 /// head) `softmax(q k^T / sqrt(head_dim)) v`, read straight out of the packed rows (no
 /// head permutes) and returned as (b, n, d) with heads concatenated.
 #[cfg(feature = "mkl")]
-pub fn self_attention(qkv: &[f32], b: usize, n: usize, heads: usize, head_dim: usize, precision: GemmPrecision) -> Vec<f32> {
+pub fn self_attention(
+    qkv: &[f32],
+    b: usize,
+    n: usize,
+    heads: usize,
+    head_dim: usize,
+    precision: GemmPrecision,
+) -> Vec<f32> {
     match precision {
         GemmPrecision::F32 => attention(QkvRows::F32(qkv), b, n, heads, head_dim),
         GemmPrecision::Bf16 => {
@@ -495,19 +737,39 @@ pub fn attention(qkv: QkvRows, b: usize, n: usize, heads: usize, head_dim: usize
                     let at = |off: usize| Operand { data: &qkv[base + off..], ld: row };
                     mkl::sgemm(n, n, head_dim, at(0), at(d), true, 0.0, &mut s.scores, n);
                     for r in s.scores.chunks_mut(n) {
-                        super::ops::scaled_softmax_row_in_place(r, scale);
+                        super::kernels::scaled_softmax_row_in_place(r, scale);
                     }
-                    mkl::sgemm(n, head_dim, n, Operand { data: &s.scores, ld: n }, at(2 * d), false, 0.0, &mut s.ctx, head_dim);
+                    mkl::sgemm(
+                        n,
+                        head_dim,
+                        n,
+                        Operand { data: &s.scores, ld: n },
+                        at(2 * d),
+                        false,
+                        0.0,
+                        &mut s.ctx,
+                        head_dim,
+                    );
                 }
                 QkvRows::Bf16(qkv) => {
                     let at = |off: usize| Operand { data: &qkv[base + off..], ld: row };
                     mkl::gemm_bf16(n, n, head_dim, at(0), at(d), true, 0.0, &mut s.scores, n);
                     s.probs_bf16.resize(n * n, 0);
                     for (pb, r) in s.probs_bf16.chunks_mut(n).zip(s.scores.chunks_mut(n)) {
-                        super::ops::scaled_softmax_row_in_place(r, scale);
+                        super::kernels::scaled_softmax_row_in_place(r, scale);
                         to_bf16(r, pb);
                     }
-                    mkl::gemm_bf16(n, head_dim, n, Operand { data: &s.probs_bf16, ld: n }, at(2 * d), false, 0.0, &mut s.ctx, head_dim);
+                    mkl::gemm_bf16(
+                        n,
+                        head_dim,
+                        n,
+                        Operand { data: &s.probs_bf16, ld: n },
+                        at(2 * d),
+                        false,
+                        0.0,
+                        &mut s.ctx,
+                        head_dim,
+                    );
                 }
             }
             for (t, src) in s.ctx.chunks(head_dim).enumerate() {
@@ -529,7 +791,18 @@ mod tests {
 
     #[test]
     fn bf16_rounding_is_nearest_even() {
-        for x in [1.0f32, -2.5, 3.0e-3, 65504.0, f32::INFINITY, f32::MIN_POSITIVE, 0.0, -0.0, 1.0 + 1.0 / 256.0, 1.0 + 3.0 / 256.0] {
+        for x in [
+            1.0f32,
+            -2.5,
+            3.0e-3,
+            65504.0,
+            f32::INFINITY,
+            f32::MIN_POSITIVE,
+            0.0,
+            -0.0,
+            1.0 + 1.0 / 256.0,
+            1.0 + 3.0 / 256.0,
+        ] {
             assert_eq!(bf16_bits(x), half::bf16::from_f32(x).to_bits(), "{x}");
         }
         assert!(half::bf16::from_bits(bf16_bits(f32::NAN)).is_nan());

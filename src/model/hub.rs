@@ -88,7 +88,12 @@ pub fn fetch(file: &HubFile, hint: &str) -> Result<PathBuf, HubError> {
     }
     tracing::info!(repo = %file.repo, file = %file.path, "downloading from the Hugging Face hub (once; cached afterwards)");
     let started = std::time::Instant::now();
-    let download_err = |msg: String| HubError::Download { repo: file.repo.clone(), file: file.path.clone(), msg, hint: hint.to_string() };
+    let download_err = |msg: String| HubError::Download {
+        repo: file.repo.clone(),
+        file: file.path.clone(),
+        msg,
+        hint: hint.to_string(),
+    };
     let api = ApiBuilder::from_env().with_progress(false).build().map_err(|e| download_err(e.to_string()))?;
     let path = api.repo(repo).get(&file.path).map_err(|e| download_err(e.to_string()))?;
     tracing::info!(repo = %file.repo, file = %file.path, elapsed_s = started.elapsed().as_secs_f64(), "downloaded");
@@ -101,9 +106,9 @@ pub fn resolve_aomsg(spec: &str) -> Result<PathBuf, HubError> {
     if local.is_file() {
         return Ok(local.to_path_buf());
     }
-    let file = parse_hub_file(spec)
-        .filter(|_| !spec.starts_with('.') && !spec.starts_with('/'))
-        .ok_or_else(|| HubError::BadSpec { spec: spec.into(), expected: "e.g. hf://datasets/ai4ce/MSG/chkpt/aomsg-s-4.pth" })?;
+    let file = parse_hub_file(spec).filter(|_| !spec.starts_with('.') && !spec.starts_with('/')).ok_or_else(|| {
+        HubError::BadSpec { spec: spec.into(), expected: "e.g. hf://datasets/ai4ce/MSG/chkpt/aomsg-s-4.pth" }
+    })?;
     fetch(&file, "--aomsg path/to/aomsg-s-4.pth")
 }
 
@@ -114,7 +119,10 @@ pub fn resolve_dinov2(spec: &str) -> Result<PathBuf, HubError> {
     if local.is_dir() {
         return Ok(local.to_path_buf());
     }
-    let bad = || HubError::BadSpec { spec: spec.into(), expected: "a folder with config.json + model.safetensors, or e.g. facebook/dinov2-base" };
+    let bad = || HubError::BadSpec {
+        spec: spec.into(),
+        expected: "a folder with config.json + model.safetensors, or e.g. facebook/dinov2-base",
+    };
     if spec.starts_with('.') || spec.starts_with('/') {
         return Err(bad());
     }
@@ -137,9 +145,15 @@ mod tests {
     #[test]
     fn parses_hub_specs() {
         let f = parse_hub_file(DEFAULT_AOMSG).unwrap();
-        assert_eq!((f.repo.as_str(), f.repo_type, f.path.as_str(), f.revision.as_str()), ("ai4ce/MSG", RepoKind::Dataset, "chkpt/aomsg-s-4.pth", "main"));
+        assert_eq!(
+            (f.repo.as_str(), f.repo_type, f.path.as_str(), f.revision.as_str()),
+            ("ai4ce/MSG", RepoKind::Dataset, "chkpt/aomsg-s-4.pth", "main")
+        );
         let m = parse_hub_file("facebook/dinov2-base@abc/config.json").unwrap();
-        assert_eq!((m.repo.as_str(), m.repo_type, m.revision.as_str()), ("facebook/dinov2-base", RepoKind::Model, "abc"));
+        assert_eq!(
+            (m.repo.as_str(), m.repo_type, m.revision.as_str()),
+            ("facebook/dinov2-base", RepoKind::Model, "abc")
+        );
         assert!(parse_hub_file("justonepart").is_none());
     }
 

@@ -6,13 +6,15 @@ pub mod aomsg;
 pub mod bicubic;
 pub mod dense;
 pub mod dinov2;
-pub mod hub;
-pub mod ops;
 pub mod embedder;
 #[cfg(feature = "mkl")]
 pub mod fused_layer;
 pub mod gemm;
+pub mod hub;
+pub mod kernels;
+pub mod ops;
 pub mod preprocess;
 pub mod pth;
 pub mod roi_align;
+pub mod spec;
 pub mod weights;

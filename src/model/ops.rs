@@ -6,7 +6,6 @@
 //! baseline, so one binary runs everywhere. Other dtypes and devices fall back to candle.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
-use rayon::prelude::*;
 
 /// Elements per parallel task: large enough to amortise scheduling, small enough to split
 /// a 257 x 3072 activation across cores.
@@ -14,84 +13,9 @@ const CHUNK: usize = 1 << 14;
 
 use std::mem::MaybeUninit;
 
-/// SAFETY: every element of `s` must have been written.
-pub(crate) unsafe fn assume_init_mut(s: &mut [MaybeUninit<f32>]) -> &mut [f32] {
-    &mut *(s as *mut [MaybeUninit<f32>] as *mut [f32])
-}
-
-/// An initialised slice seen as writable-uninitialised: sound, since only f32 values are
-/// ever written through it.
-#[cfg(feature = "mkl")]
-pub(crate) fn as_uninit_mut(s: &mut [f32]) -> &mut [MaybeUninit<f32>] {
-    // SAFETY: same layout; MaybeUninit<f32> places no requirement on the contents.
-    unsafe { &mut *(s as *mut [f32] as *mut [MaybeUninit<f32>]) }
-}
-
-/// A `len`-long Vec whose chunks of `chunk` values are written in parallel by `fill(start,
-/// chunk)`, which must write every element of its chunk: the output is never zeroed first.
-pub(crate) fn par_fill(len: usize, chunk: usize, fill: impl Fn(usize, &mut [MaybeUninit<f32>]) + Sync + Send) -> Vec<f32> {
-    let mut out: Vec<f32> = Vec::with_capacity(len);
-    out.spare_capacity_mut()[..len].par_chunks_mut(chunk.max(1)).enumerate().for_each(|(i, c)| fill(i * chunk.max(1), c));
-    // SAFETY: the chunks cover 0..len and `fill` writes all of each.
-    unsafe { out.set_len(len) };
-    out
-}
-
-/// Defines `fn $name` twice over: an AVX-512 build of the body, called where the CPU has
-/// it, and the baseline x86-64 (or other arch) build. The bodies are plain loops that
-/// LLVM vectorises for whichever target it compiles them for.
-macro_rules! multiversion {
-    ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
-        $(#[$meta])*
-        $vis fn $name($($arg: $ty),*) {
-            #[cfg(target_arch = "x86_64")]
-            {
-                #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
-                unsafe fn wide($($arg: $ty),*) $body
-                if std::is_x86_feature_detected!("avx512f")
-                    && std::is_x86_feature_detected!("avx512bw")
-                    && std::is_x86_feature_detected!("avx512dq")
-                    && std::is_x86_feature_detected!("avx512vl")
-                    && std::is_x86_feature_detected!("fma")
-                {
-                    // SAFETY: the features `wide` was compiled for were detected just above.
-                    return unsafe { wide($($arg),*) };
-                }
-            }
-            $body
-        }
-    };
-}
-pub(crate) use multiversion;
-
-/// erf(x) as a rational function of x (odd degree-13 over even degree-8 polynomials on
-/// [-4, 4], saturating beyond); max error ~2e-7 against f64 erf, and branch-free so it
-/// vectorises. Coefficients are Eigen's `generic_fast_erf_float`.
-#[inline(always)]
-pub(crate) fn erf_f32(x: f32) -> f32 {
-    let x = x.clamp(-4.0, 4.0);
-    let x2 = x * x;
-    let mut p = x2 * -2.726_142_3e-10 + 2.770_681_4e-8;
-    p = p * x2 + -2.101_024_1e-6;
-    p = p * x2 + -5.692_506_4e-5;
-    p = p * x2 + -7.349_906_3e-4;
-    p = p * x2 + -2.954_600_0e-3;
-    p = p * x2 + -1.609_603_3e-2;
-    let p = x * p;
-    let mut q = x2 * -1.456_607_2e-5 + -2.133_740_6e-4;
-    q = q * x2 + -1.682_827e-3;
-    q = q * x2 + -7.373_329_2e-3;
-    q = q * x2 + -1.426_473_9e-2;
-    p / q
-}
-
-multiversion! {
-    fn gelu_erf_slice(x: &[f32], out: &mut [MaybeUninit<f32>]) {
-        for (o, &v) in out.iter_mut().zip(x) {
-            o.write(0.5 * v * (1.0 + erf_f32(v * std::f32::consts::FRAC_1_SQRT_2)));
-        }
-    }
-}
+use super::kernels::{
+    add_scaled_rows, assume_init_mut, gelu_erf_slice, layer_norm_row, par_fill, scaled_softmax_row_in_place,
+};
 
 fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout) -> Option<&'a [f32]> {
     match (s, l.contiguous_offsets()) {
@@ -108,7 +32,8 @@ impl CustomOp1 for GeluErf {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s, l).ok_or_else(|| candle_core::Error::Msg("fused gelu: needs contiguous f32".into()))?;
+        let x =
+            contiguous_f32(s, l).ok_or_else(|| candle_core::Error::Msg("fused gelu: needs contiguous f32".into()))?;
         let out = par_fill(x.len(), CHUNK, |start, o| gelu_erf_slice(&x[start..start + o.len()], o));
         Ok((CpuStorage::F32(out), l.shape().clone()))
     }
@@ -123,112 +48,6 @@ pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
     }
 }
 
-/// Cephes `expf`: range reduction by ln 2, degree-5 polynomial, ~1 ulp on [-87, 88]; written
-/// branch-free so the row loop vectorises.
-#[inline(always)]
-fn exp_f32(x: f32) -> f32 {
-    const LOG2E: f32 = std::f32::consts::LOG2_E;
-    let x = x.clamp(-87.3, 88.3);
-    let n = (x * LOG2E + 0.5).floor();
-    let r = x - n * EXP_LN2_HI - n * EXP_LN2_LO;
-    let z = r * r;
-    let p = ((((EXP_POLY[0] * r + EXP_POLY[1]) * r + EXP_POLY[2]) * r + EXP_POLY[3]) * r + EXP_POLY[4]) * r + EXP_POLY[5];
-    let y = p * z + r + 1.0;
-    // 2^n from n's bits: adding 1.5 * 2^23 leaves the integer n in the low mantissa bits.
-    // (`n as i32` would be a saturating cast, which LLVM does not vectorise.)
-    let n_bits = (n + 12_582_912.0).to_bits().wrapping_sub(0x4B40_0000);
-    y * f32::from_bits(n_bits.wrapping_add(127) << 23)
-}
-
-/// ln 2 split so that `n * EXP_LN2_HI` is exact for the n of f32's range (Cephes).
-const EXP_LN2_HI: f32 = 0.693_359_4;
-const EXP_LN2_LO: f32 = -2.121_944_4e-4;
-/// Cephes' minimax polynomial for (e^r - 1 - r) / r^2 on |r| <= ln2 / 2, highest degree first.
-const EXP_POLY: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_579_6e-2, 1.666_666_5e-1, 5.000_000_1e-1];
-
-/// `row = softmax(row * scale)` in place, for a positive `scale`: explicit AVX-512 (FMA,
-/// masked tail) where the CPU has it, else a portable loop with the same polynomial.
-pub(crate) fn scaled_softmax_row_in_place(row: &mut [f32], scale: f32) {
-    #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx512f") {
-        // SAFETY: avx512f was detected just above.
-        return unsafe { avx512::scaled_softmax_in_place(row, scale) };
-    }
-    scaled_softmax_portable(row, scale)
-}
-
-fn scaled_softmax_portable(row: &mut [f32], scale: f32) {
-    let max = row.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b)) * scale;
-    let mut sum = 0f32;
-    for v in row.iter_mut() {
-        *v = exp_f32(*v * scale - max);
-        sum += *v;
-    }
-    let inv = 1.0 / sum;
-    row.iter_mut().for_each(|v| *v *= inv);
-}
-
-#[cfg(target_arch = "x86_64")]
-mod avx512 {
-    //! The softmax row in AVX-512 intrinsics: LLVM's auto-vectorised loop could not use FMA
-    //! (Rust never contracts a * b + c) and ran the 257-long rows' tail scalar.
-    use super::{EXP_LN2_HI, EXP_LN2_LO, EXP_POLY};
-    use std::arch::x86_64::*;
-
-    /// Cephes expf on 16 lanes, 2^n applied by `scalef` (exact, no bit tricks).
-    #[inline(always)]
-    unsafe fn exp(x: __m512) -> __m512 {
-        let x = _mm512_min_ps(_mm512_max_ps(x, _mm512_set1_ps(-87.3)), _mm512_set1_ps(88.3));
-        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)));
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(EXP_LN2_HI), x);
-        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(EXP_LN2_LO), r);
-        let mut p = _mm512_set1_ps(EXP_POLY[0]);
-        for c in &EXP_POLY[1..] {
-            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(*c));
-        }
-        let y = _mm512_add_ps(_mm512_fmadd_ps(p, _mm512_mul_ps(r, r), r), _mm512_set1_ps(1.0));
-        _mm512_scalef_ps(y, n)
-    }
-
-    /// SAFETY: the CPU must have avx512f.
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn scaled_softmax_in_place(row: &mut [f32], scale: f32) {
-        const L: usize = 16;
-        let (full, tail) = (row.len() / L, row.len() % L);
-        let mask: __mmask16 = ((1u32 << tail) - 1) as __mmask16;
-        let p = row.as_mut_ptr();
-        // SAFETY (all loads and stores): lanes i * 16 .. i * 16 + 16 for i < full are in
-        // the row, and the masked tail touches only the `tail` lanes after them.
-        let mut vmax = _mm512_set1_ps(f32::NEG_INFINITY);
-        for i in 0..full {
-            vmax = _mm512_max_ps(vmax, _mm512_loadu_ps(p.add(i * L)));
-        }
-        if tail > 0 {
-            vmax = _mm512_mask_max_ps(vmax, mask, vmax, _mm512_maskz_loadu_ps(mask, p.add(full * L)));
-        }
-        let neg_max = _mm512_set1_ps(-_mm512_reduce_max_ps(vmax) * scale);
-        let vscale = _mm512_set1_ps(scale);
-        let mut vsum = _mm512_setzero_ps();
-        for i in 0..full {
-            let e = exp(_mm512_fmadd_ps(_mm512_loadu_ps(p.add(i * L)), vscale, neg_max));
-            _mm512_storeu_ps(p.add(i * L), e);
-            vsum = _mm512_add_ps(vsum, e);
-        }
-        if tail > 0 {
-            let e = exp(_mm512_fmadd_ps(_mm512_maskz_loadu_ps(mask, p.add(full * L)), vscale, neg_max));
-            _mm512_mask_storeu_ps(p.add(full * L), mask, e);
-            vsum = _mm512_mask_add_ps(vsum, mask, vsum, e);
-        }
-        let inv = _mm512_set1_ps(1.0 / _mm512_reduce_add_ps(vsum));
-        for i in 0..full {
-            _mm512_storeu_ps(p.add(i * L), _mm512_mul_ps(_mm512_loadu_ps(p.add(i * L)), inv));
-        }
-        if tail > 0 {
-            _mm512_mask_storeu_ps(p.add(full * L), mask, _mm512_mul_ps(_mm512_maskz_loadu_ps(mask, p.add(full * L)), inv));
-        }
-    }
-}
-
 struct ScaledSoftmax {
     scale: f32,
 }
@@ -239,7 +58,8 @@ impl CustomOp1 for ScaledSoftmax {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s, l).ok_or_else(|| candle_core::Error::Msg("fused softmax: needs contiguous f32".into()))?;
+        let x = contiguous_f32(s, l)
+            .ok_or_else(|| candle_core::Error::Msg("fused softmax: needs contiguous f32".into()))?;
         let n = l.shape().dims().last().copied().unwrap_or(1).max(1);
         let scale = self.scale;
         let out = par_fill(x.len(), n, |start, o| {
@@ -260,61 +80,6 @@ pub fn scaled_softmax_last_dim(x: &Tensor, scale: f64) -> Result<Tensor> {
         x.apply_op1_no_bwd(&ScaledSoftmax { scale: scale as f32 })
     } else {
         candle_nn::ops::softmax_last_dim(&(x * scale)?)
-    }
-}
-
-multiversion! {
-    /// `out = (row - mean) / sqrt(var + eps) * weight + bias`, mean and variance in two
-    /// passes with lane-wise partial sums (as PyTorch: biased variance).
-    fn layer_norm_row(row: &[f32], weight: &[f32], bias: &[f32], eps: f32, out: &mut [MaybeUninit<f32>]) {
-        const L: usize = 16;
-        let n = row.len() as f32;
-        let lane_sum = |f: &dyn Fn(f32) -> f32| -> f32 {
-            let mut acc = [0f32; L];
-            let mut chunks = row.chunks_exact(L);
-            for c in &mut chunks {
-                for (a, &v) in acc.iter_mut().zip(c) {
-                    *a += f(v);
-                }
-            }
-            acc.iter().sum::<f32>() + chunks.remainder().iter().map(|&v| f(v)).sum::<f32>()
-        };
-        let mean = lane_sum(&|v| v) / n;
-        let var = lane_sum(&|v| (v - mean) * (v - mean)) / n;
-        let inv = 1.0 / (var + eps).sqrt();
-        for (((o, &v), &w), &b) in out.iter_mut().zip(row).zip(weight).zip(bias) {
-            o.write((v - mean) * inv * w + b);
-        }
-    }
-}
-
-multiversion! {
-    /// `out = h + a * scale` row by row (`scale` is one row long).
-    pub(crate) fn add_scaled_rows(h: &[f32], a: &[f32], scale: &[f32], out: &mut [MaybeUninit<f32>]) {
-        for ((o, hr), ar) in out.chunks_mut(scale.len()).zip(h.chunks(scale.len())).zip(a.chunks(scale.len())) {
-            for (((o, &h), &a), &s) in o.iter_mut().zip(hr).zip(ar).zip(scale) {
-                o.write(h + a * s);
-            }
-        }
-    }
-}
-
-multiversion! {
-    #[cfg(feature = "mkl")]
-    pub(crate) fn gelu_erf_in_place(x: &mut [f32]) {
-        for v in x.iter_mut() {
-            *v = 0.5 * *v * (1.0 + erf_f32(*v * std::f32::consts::FRAC_1_SQRT_2));
-        }
-    }
-}
-
-multiversion! {
-    /// GELU, rounded to bf16 on the way out (the fused MLP's fc2 input).
-    #[cfg(feature = "mkl")]
-    pub(crate) fn gelu_erf_to_bf16(x: &[f32], out: &mut [u16]) {
-        for (o, &v) in out.iter_mut().zip(x) {
-            *o = super::gemm::bf16_bits(0.5 * v * (1.0 + erf_f32(v * std::f32::consts::FRAC_1_SQRT_2)));
-        }
     }
 }
 
@@ -340,7 +105,12 @@ impl LayerNorm {
     /// Normalises each row of `x` (rows of the normalised width) into `out`, on this thread.
     pub(crate) fn rows(&self, x: &[f32], out: &mut [MaybeUninit<f32>]) {
         let d = self.weight.len();
-        assert!(x.len() % d == 0 && out.len() == x.len(), "layer norm rows: {} values into {} for width {d}", x.len(), out.len());
+        assert!(
+            x.len().is_multiple_of(d) && out.len() == x.len(),
+            "layer norm rows: {} values into {} for width {d}",
+            x.len(),
+            out.len()
+        );
         for (o, x) in out.chunks_mut(d).zip(x.chunks(d)) {
             layer_norm_row(x, &self.weight, &self.bias, self.eps, o);
         }
@@ -361,7 +131,8 @@ impl CustomOp1 for LayerNorm {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = contiguous_f32(s, l).ok_or_else(|| candle_core::Error::Msg("layer norm: needs contiguous f32".into()))?;
+        let x =
+            contiguous_f32(s, l).ok_or_else(|| candle_core::Error::Msg("layer norm: needs contiguous f32".into()))?;
         let d = self.weight.len();
         let rows = (CHUNK / d).max(1) * d;
         let out = par_fill(x.len(), rows, |start, o| self.rows(&x[start..start + o.len()], o));
@@ -373,7 +144,10 @@ impl CustomOp1 for LayerNorm {
 /// residual), one pass instead of two broadcast ops.
 pub fn add_scaled(h: &Tensor, a: &Tensor, scale: &Tensor) -> Result<Tensor> {
     let d = scale.dims1()?;
-    let fast = h.device().is_cpu() && [h.dtype(), a.dtype(), scale.dtype()].iter().all(|t| *t == DType::F32) && h.dims() == a.dims() && h.dim(candle_core::D::Minus1)? == d;
+    let fast = h.device().is_cpu()
+        && [h.dtype(), a.dtype(), scale.dtype()].iter().all(|t| *t == DType::F32)
+        && h.dims() == a.dims()
+        && h.dim(candle_core::D::Minus1)? == d;
     if !fast {
         return h + a.broadcast_mul(scale)?;
     }
@@ -407,6 +181,7 @@ impl candle_core::CustomOp2 for AddScaled {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::model::kernels::{erf_f32, exp_f32, scaled_softmax_portable};
     use candle_core::Device;
 
     #[test]
@@ -461,7 +236,8 @@ mod tests {
         let b: Vec<f32> = x.gelu_erf().unwrap().flatten_all().unwrap().to_vec1().unwrap();
         assert!(a.iter().zip(&b).all(|(p, q)| (p - q).abs() <= 1e-6 * (1.0 + q.abs())));
         let s: Vec<f32> = scaled_softmax_last_dim(&x, 0.125).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-        let r: Vec<f32> = candle_nn::ops::softmax_last_dim(&(&x * 0.125).unwrap()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let r: Vec<f32> =
+            candle_nn::ops::softmax_last_dim(&(&x * 0.125).unwrap()).unwrap().flatten_all().unwrap().to_vec1().unwrap();
         assert!(s.iter().zip(&r).all(|(p, q)| (p - q).abs() <= 1e-6), "softmax differs");
         // Rows sum to one even with large logits.
         let big = (Tensor::randn(0f32, 1.0, (3, 50), &Device::Cpu).unwrap() * 500.0).unwrap();
@@ -477,12 +253,14 @@ mod tests {
         let b = Tensor::randn(0f32, 0.1, d, &Device::Cpu).unwrap();
         let ours = LayerNorm::new(w.clone(), b.clone(), 1e-6).unwrap().forward(&x).unwrap();
         let theirs = candle_core::Module::forward(&candle_nn::LayerNorm::new(w.clone(), b, 1e-6), &x).unwrap();
-        let diff: f32 = (ours - theirs).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
+        let diff: f32 =
+            (ours - theirs).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
         assert!(diff < 1e-5, "layer norm differs by {diff}");
         let a = Tensor::randn(0f32, 1.0, (5, 9, d), &Device::Cpu).unwrap();
         let fused = add_scaled(&x, &a, &w).unwrap();
         let plain = (&x + a.broadcast_mul(&w).unwrap()).unwrap();
-        let diff: f32 = (fused - plain).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
+        let diff: f32 =
+            (fused - plain).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar().unwrap();
         assert!(diff < 1e-6, "scaled residual differs by {diff}");
     }
 }

@@ -66,8 +66,7 @@ pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<RgbFrame, Preproces
     if pixels > max_pixels {
         return Err(PreprocessError::TooManyPixels { width, height, pixels, limit: max_pixels });
     }
-    let img = image::DynamicImage::from_decoder(decoder)
-        .map_err(|e| PreprocessError::Decode(e.to_string()))?;
+    let img = image::DynamicImage::from_decoder(decoder).map_err(|e| PreprocessError::Decode(e.to_string()))?;
     let rgb = img.into_rgb8();
     Ok(RgbFrame::new(width as usize, height as usize, rgb.into_raw()))
 }
@@ -135,8 +134,7 @@ pub fn resize_antialias(frame: &RgbFrame, out_w: usize, out_h: usize) -> RgbFram
         for x in 0..out_w {
             let start = wx.starts[x];
             for c in 0..3 {
-                horizontal[(y * out_w + x) * 3 + c] =
-                    accumulate(&wx.taps[x], |j| row[(start + j) * 3 + c] as f32);
+                horizontal[(y * out_w + x) * 3 + c] = accumulate(&wx.taps[x], |j| row[(start + j) * 3 + c] as f32);
             }
         }
     }
@@ -200,12 +198,7 @@ pub fn enlarge_box(bbox: [f32; 4], scale: f32) -> [f32; 4] {
     let cy = (bbox[1] + bbox[3]) / 2.0;
     let w = (bbox[2] - bbox[0]) * scale;
     let h = (bbox[3] - bbox[1]) * scale;
-    [
-        (cx - w / 2.0).max(0.0),
-        (cy - h / 2.0).max(0.0),
-        (cx + w / 2.0).min(limit),
-        (cy + h / 2.0).min(limit),
-    ]
+    [(cx - w / 2.0).max(0.0), (cy - h / 2.0).max(0.0), (cx + w / 2.0).min(limit), (cy + h / 2.0).min(limit)]
 }
 
 #[cfg(test)]
@@ -258,9 +251,7 @@ mod tests {
         assert!(matches!(decode_image(&[], 100), Err(PreprocessError::Empty)));
         assert!(decode_image(b"not an image at all", 100).is_err());
         let mut png = Vec::new();
-        image::RgbImage::new(64, 64)
-            .write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png)
-            .unwrap();
+        image::RgbImage::new(64, 64).write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
         assert!(matches!(decode_image(&png, 100), Err(PreprocessError::TooManyPixels { .. })));
         assert_eq!(decode_image(&png, 64 * 64).unwrap().width, 64);
     }

@@ -110,12 +110,10 @@ pub enum PickleError {
     UnknownOpcode { opcode: u8, offset: usize },
     #[error("unsupported opcode {name} at offset {offset}")]
     UnsupportedOpcode { name: &'static str, offset: usize },
-    #[error("unexpected end of data: length {declared} declared at offset {offset} exceeds the {remaining} bytes left")]
-    LengthTooLarge {
-        declared: u64,
-        remaining: usize,
-        offset: usize,
-    },
+    #[error(
+        "unexpected end of data: length {declared} declared at offset {offset} exceeds the {remaining} bytes left"
+    )]
+    LengthTooLarge { declared: u64, remaining: usize, offset: usize },
     #[error("stack underflow in {op} at offset {offset}")]
     StackUnderflow { op: &'static str, offset: usize },
     #[error("{op} at offset {offset} has no matching MARK")]
@@ -123,11 +121,7 @@ pub enum PickleError {
     #[error("memo key {key} not found (opcode at offset {offset})")]
     MemoMissing { key: u64, offset: usize },
     #[error("invalid {op} at offset {offset}: {reason}")]
-    Invalid {
-        op: &'static str,
-        offset: usize,
-        reason: String,
-    },
+    Invalid { op: &'static str, offset: usize, reason: String },
 }
 
 /// Errors of [`read_pth_tensors`] / [`list_keys`]; each names the file and, where it applies,
@@ -145,11 +139,7 @@ pub enum PthError {
     #[error("{file}: the zip archive has no `<name>/data.pkl` entry (entries: {entries:?})")]
     MissingDataPkl { file: String, entries: Vec<String> },
     #[error("{file}: cannot read zip entry `{entry}`: {reason}")]
-    ZipEntry {
-        file: String,
-        entry: String,
-        reason: String,
-    },
+    ZipEntry { file: String, entry: String, reason: String },
     #[error("{file}: corrupt pickle `{entry}`: {source}")]
     Pickle {
         file: String,
@@ -157,58 +147,23 @@ pub enum PthError {
         #[source]
         source: PickleError,
     },
-    #[error(
-        "{file}: unsupported byte order {found:?} in `{entry}` (expected \"little\" or \"big\")"
-    )]
-    ByteOrder {
-        file: String,
-        entry: String,
-        found: String,
-    },
+    #[error("{file}: unsupported byte order {found:?} in `{entry}` (expected \"little\" or \"big\")")]
+    ByteOrder { file: String, entry: String, found: String },
     #[error("{file}: key {key:?} not found in {at}; keys there: {}", preview_keys(.available))]
-    KeyNotFound {
-        file: String,
-        at: String,
-        key: String,
-        available: Vec<String>,
-    },
+    KeyNotFound { file: String, at: String, key: String, available: Vec<String> },
     #[error("{file}: {at} is not a dict but {found}")]
-    NotADict {
-        file: String,
-        at: String,
-        found: String,
-    },
+    NotADict { file: String, at: String, found: String },
     #[error("{file}: entry {name:?} of {at} is not a tensor but {found}")]
-    NotATensor {
-        file: String,
-        at: String,
-        name: String,
-        found: String,
-    },
+    NotATensor { file: String, at: String, name: String, found: String },
     #[error("{file}: tensor {name:?} of {at} is invalid: {reason}")]
-    BadTensor {
-        file: String,
-        at: String,
-        name: String,
-        reason: String,
-    },
+    BadTensor { file: String, at: String, name: String, reason: String },
     #[error("{file}: tensor {name:?} of {at} has unsupported storage type {storage_type}")]
-    UnsupportedDtype {
-        file: String,
-        at: String,
-        name: String,
-        storage_type: String,
-    },
+    UnsupportedDtype { file: String, at: String, name: String, storage_type: String },
+    #[error("{file}: tensor {name:?} of {at}: storage entry `{entry}` is missing from the archive")]
+    MissingStorage { file: String, at: String, name: String, entry: String },
     #[error(
-        "{file}: tensor {name:?} of {at}: storage entry `{entry}` is missing from the archive"
+        "{file}: tensor {name:?} of {at} ({view}) needs {needed} bytes of storage `{entry}`, which has {available}"
     )]
-    MissingStorage {
-        file: String,
-        at: String,
-        name: String,
-        entry: String,
-    },
-    #[error("{file}: tensor {name:?} of {at} ({view}) needs {needed} bytes of storage `{entry}`, which has {available}")]
     StorageTooSmall {
         file: String,
         at: String,
@@ -232,52 +187,26 @@ pub struct TensorView {
 
 impl std::fmt::Display for TensorView {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        write!(
-            f,
-            "{}, size {:?}, stride {:?}, offset {}",
-            self.dtype, self.shape, self.stride, self.offset
-        )
+        write!(f, "{}, size {:?}, stride {:?}, offset {}", self.dtype, self.shape, self.stride, self.offset)
     }
 }
 
 /// Reads every tensor of the dict found by walking `key_path` from the unpickled root object,
 /// in dict order. An empty `key_path` means the root itself is the tensor dict (a plain
 /// `state_dict` file). Only the storages referenced by that dict are read from the archive.
-pub fn read_pth_tensors(
-    path: &Path,
-    key_path: &[&str],
-) -> Result<Vec<(String, RawTensor)>, PthError> {
+pub fn read_pth_tensors(path: &Path, key_path: &[&str]) -> Result<Vec<(String, RawTensor)>, PthError> {
     let mut ckpt = Checkpoint::open(path)?;
     let dict = ckpt.walk(key_path)?;
     let at = describe_path(key_path);
-    let plans = dict
-        .entries
-        .iter()
-        .map(|(k, v)| ckpt.plan_tensor(&at, k, v))
-        .collect::<Result<Vec<_>, _>>()?;
+    let plans = dict.entries.iter().map(|(k, v)| ckpt.plan_tensor(&at, k, v)).collect::<Result<Vec<_>, _>>()?;
     let storages = ckpt.read_storages(&at, &plans)?;
     plans
         .into_iter()
         .map(|plan| {
-            let bytes = storages
-                .get(&plan.storage_key)
-                .map(Vec::as_slice)
-                .unwrap_or(&[]);
-            let data = gather(bytes, &plan)
-                .ok_or_else(|| ckpt.bad_tensor(&at, &plan.name, "storage range"))?;
-            let data = if ckpt.big_endian {
-                swap_to_little(data, plan.dtype)
-            } else {
-                data
-            };
-            Ok((
-                plan.name,
-                RawTensor {
-                    dtype: plan.dtype,
-                    shape: plan.shape,
-                    data,
-                },
-            ))
+            let bytes = storages.get(&plan.storage_key).map(Vec::as_slice).unwrap_or(&[]);
+            let data = gather(bytes, &plan).ok_or_else(|| ckpt.bad_tensor(&at, &plan.name, "storage range"))?;
+            let data = if ckpt.big_endian { swap_to_little(data, plan.dtype) } else { data };
+            Ok((plan.name, RawTensor { dtype: plan.dtype, shape: plan.shape, data }))
         })
         .collect()
 }
@@ -313,42 +242,23 @@ struct Checkpoint {
 impl Checkpoint {
     fn open(path: &Path) -> Result<Self, PthError> {
         let file = path.display().to_string();
-        let handle = File::open(path).map_err(|source| PthError::Io {
-            file: file.clone(),
-            source,
-        })?;
-        let mut zip =
-            zip::ZipArchive::new(BufReader::new(handle)).map_err(|e| PthError::NotAZip {
-                file: file.clone(),
-                reason: e.to_string(),
-            })?;
+        let handle = File::open(path).map_err(|source| PthError::Io { file: file.clone(), source })?;
+        let mut zip = zip::ZipArchive::new(BufReader::new(handle))
+            .map_err(|e| PthError::NotAZip { file: file.clone(), reason: e.to_string() })?;
         let pkl_name = find_data_pkl(&zip).ok_or_else(|| PthError::MissingDataPkl {
             file: file.clone(),
             entries: zip.file_names().take(20).map(str::to_owned).collect(),
         })?;
         let prefix = pkl_name[..pkl_name.len() - "data.pkl".len()].to_owned();
-        let pickle =
-            read_entry(&mut zip, &file, &pkl_name, MAX_PICKLE_BYTES)?.ok_or_else(|| {
-                PthError::MissingDataPkl {
-                    file: file.clone(),
-                    entries: vec![],
-                }
-            })?;
+        let pickle = read_entry(&mut zip, &file, &pkl_name, MAX_PICKLE_BYTES)?
+            .ok_or_else(|| PthError::MissingDataPkl { file: file.clone(), entries: vec![] })?;
         let big_endian = read_byteorder(&mut zip, &file, &prefix)?;
-        let graph = Unpickler::new(&pickle)
-            .run()
-            .map_err(|source| PthError::Pickle {
-                file: file.clone(),
-                entry: pkl_name.clone(),
-                source,
-            })?;
-        Ok(Checkpoint {
-            file,
-            zip,
-            prefix,
-            big_endian,
-            graph,
-        })
+        let graph = Unpickler::new(&pickle).run().map_err(|source| PthError::Pickle {
+            file: file.clone(),
+            entry: pkl_name.clone(),
+            source,
+        })?;
+        Ok(Checkpoint { file, zip, prefix, big_endian, graph })
     }
 
     /// Follows `key_path` from the root; every level, the last included, must be a dict.
@@ -398,22 +308,14 @@ impl Checkpoint {
                 })
             }
         };
-        let dtype = tensor
-            .storage
-            .dtype()
-            .ok_or_else(|| PthError::UnsupportedDtype {
-                file: self.file.clone(),
-                at: at.to_owned(),
-                name: name.clone(),
-                storage_type: tensor.storage.type_name.clone(),
-            })?;
-        let layout = Layout::new(
-            &tensor.size,
-            &tensor.stride,
-            tensor.offset,
-            dtype.size_in_bytes(),
-        )
-        .ok_or_else(|| self.bad_tensor(at, &name, "size/stride/offset overflow"))?;
+        let dtype = tensor.storage.dtype().ok_or_else(|| PthError::UnsupportedDtype {
+            file: self.file.clone(),
+            at: at.to_owned(),
+            name: name.clone(),
+            storage_type: tensor.storage.type_name.clone(),
+        })?;
+        let layout = Layout::new(&tensor.size, &tensor.stride, tensor.offset, dtype.size_in_bytes())
+            .ok_or_else(|| self.bad_tensor(at, &name, "size/stride/offset overflow"))?;
         let plan = TensorPlan {
             name,
             dtype,
@@ -445,11 +347,7 @@ impl Checkpoint {
     }
 
     /// Reads each referenced storage once (tied weights share one), only as far as needed.
-    fn read_storages(
-        &mut self,
-        at: &str,
-        plans: &[TensorPlan],
-    ) -> Result<HashMap<String, Vec<u8>>, PthError> {
+    fn read_storages(&mut self, at: &str, plans: &[TensorPlan]) -> Result<HashMap<String, Vec<u8>>, PthError> {
         let mut needed: Vec<(&str, u64, &TensorPlan)> = Vec::new();
         for plan in plans {
             match needed.iter_mut().find(|(k, _, _)| *k == plan.storage_key) {
@@ -463,14 +361,13 @@ impl Checkpoint {
         let mut out = HashMap::new();
         for (key, bytes, plan) in needed {
             let entry = format!("{}data/{}", self.prefix, key);
-            let data = read_entry(&mut self.zip, &self.file, &entry, bytes)?.ok_or_else(|| {
-                PthError::MissingStorage {
+            let data =
+                read_entry(&mut self.zip, &self.file, &entry, bytes)?.ok_or_else(|| PthError::MissingStorage {
                     file: self.file.clone(),
                     at: at.to_owned(),
                     name: plan.name.clone(),
                     entry: entry.clone(),
-                }
-            })?;
+                })?;
             if (data.len() as u64) < bytes {
                 return Err(self.too_small(at, plan, data.len() as u64));
             }
@@ -521,11 +418,7 @@ fn read_entry<R: Read + std::io::Seek>(
     name: &str,
     limit: u64,
 ) -> Result<Option<Vec<u8>>, PthError> {
-    let entry_err = |reason: String| PthError::ZipEntry {
-        file: file.to_owned(),
-        entry: name.to_owned(),
-        reason,
-    };
+    let entry_err = |reason: String| PthError::ZipEntry { file: file.to_owned(), entry: name.to_owned(), reason };
     let entry = match zip.by_name(name) {
         Ok(entry) => entry,
         Err(zip::result::ZipError::FileNotFound) => return Ok(None),
@@ -533,10 +426,7 @@ fn read_entry<R: Read + std::io::Seek>(
     };
     // Capacity from the declared size, never more than requested: the header may lie.
     let mut buf = Vec::with_capacity(entry.size().min(limit).min(1 << 24) as usize);
-    entry
-        .take(limit)
-        .read_to_end(&mut buf)
-        .map_err(|e| entry_err(e.to_string()))?;
+    entry.take(limit).read_to_end(&mut buf).map_err(|e| entry_err(e.to_string()))?;
     Ok(Some(buf))
 }
 
@@ -554,11 +444,7 @@ fn read_byteorder<R: Read + std::io::Seek>(
     match String::from_utf8_lossy(&bytes).trim() {
         "little" => Ok(false),
         "big" => Ok(true),
-        other => Err(PthError::ByteOrder {
-            file: file.to_owned(),
-            entry: name,
-            found: other.to_owned(),
-        }),
+        other => Err(PthError::ByteOrder { file: file.to_owned(), entry: name, found: other.to_owned() }),
     }
 }
 
@@ -606,9 +492,7 @@ struct Layout {
 
 impl Layout {
     fn new(shape: &[usize], stride: &[usize], offset: usize, elem: usize) -> Option<Layout> {
-        let numel = shape
-            .iter()
-            .try_fold(1u64, |acc, &d| acc.checked_mul(d as u64))?;
+        let numel = shape.iter().try_fold(1u64, |acc, &d| acc.checked_mul(d as u64))?;
         let out_bytes = numel.checked_mul(elem as u64)?;
         let needed_bytes = if numel == 0 {
             0
@@ -616,18 +500,12 @@ impl Layout {
             let last = shape
                 .iter()
                 .zip(stride)
-                .try_fold(offset as u64, |acc, (&d, &s)| {
-                    acc.checked_add((d as u64 - 1).checked_mul(s as u64)?)
-                })?;
+                .try_fold(offset as u64, |acc, (&d, &s)| acc.checked_add((d as u64 - 1).checked_mul(s as u64)?))?;
             last.checked_add(1)?.checked_mul(elem as u64)?
         };
         // Bytes must also be addressable on this machine.
         usize::try_from(needed_bytes.max(out_bytes)).ok()?;
-        Some(Layout {
-            needed_bytes,
-            out_bytes,
-            contiguous: is_contiguous(shape, stride),
-        })
+        Some(Layout { needed_bytes, out_bytes, contiguous: is_contiguous(shape, stride) })
     }
 }
 
@@ -653,9 +531,7 @@ fn gather(storage: &[u8], plan: &TensorPlan) -> Option<Vec<u8>> {
     }
     let start = plan.offset.checked_mul(es)?;
     if plan.layout.contiguous {
-        return storage
-            .get(start..start.checked_add(out_len)?)
-            .map(<[u8]>::to_vec);
+        return storage.get(start..start.checked_add(out_len)?).map(<[u8]>::to_vec);
     }
     let mut out = Vec::with_capacity(out_len);
     let mut index = vec![0usize; plan.shape.len()];
@@ -901,10 +777,7 @@ impl<'a> Unpickler<'a> {
             let op = self.read_u8()?;
             if op == b'.' {
                 let root = self.pop("STOP")?;
-                return Ok(Graph {
-                    root,
-                    objs: self.objs,
-                });
+                return Ok(Graph { root, objs: self.objs });
             }
             self.step(op)?;
         }
@@ -919,10 +792,7 @@ impl<'a> Unpickler<'a> {
     fn read_bytes(&mut self, n: usize) -> PResult<&'a [u8]> {
         let data: &'a [u8] = self.data;
         let end = self.pos.checked_add(n).filter(|&e| e <= data.len());
-        let end = end.ok_or(PickleError::UnexpectedEof {
-            offset: data.len(),
-            op_offset: self.op_pos,
-        })?;
+        let end = end.ok_or(PickleError::UnexpectedEof { offset: data.len(), op_offset: self.op_pos })?;
         let out = &data[self.pos..end];
         self.pos = end;
         Ok(out)
@@ -958,11 +828,7 @@ impl<'a> Unpickler<'a> {
     fn read_len(&mut self, declared: u64) -> PResult<&'a [u8]> {
         let remaining = self.remaining();
         if declared > remaining as u64 {
-            return Err(PickleError::LengthTooLarge {
-                declared,
-                remaining,
-                offset: self.op_pos,
-            });
+            return Err(PickleError::LengthTooLarge { declared, remaining, offset: self.op_pos });
         }
         self.read_bytes(declared as usize)
     }
@@ -974,10 +840,7 @@ impl<'a> Unpickler<'a> {
         let n = rest
             .iter()
             .position(|&b| b == b'\n')
-            .ok_or(PickleError::UnexpectedEof {
-                offset: data.len(),
-                op_offset: self.op_pos,
-            })?;
+            .ok_or(PickleError::UnexpectedEof { offset: data.len(), op_offset: self.op_pos })?;
         self.pos += n + 1;
         Ok(&rest[..n])
     }
@@ -1008,56 +871,30 @@ impl<'a> Unpickler<'a> {
 
     fn pop(&mut self, op: &'static str) -> PResult<Value> {
         if self.stack.len() <= self.floor() {
-            return Err(PickleError::StackUnderflow {
-                op,
-                offset: self.op_pos,
-            });
+            return Err(PickleError::StackUnderflow { op, offset: self.op_pos });
         }
-        self.stack.pop().ok_or(PickleError::StackUnderflow {
-            op,
-            offset: self.op_pos,
-        })
+        self.stack.pop().ok_or(PickleError::StackUnderflow { op, offset: self.op_pos })
     }
 
     fn top(&self, op: &'static str) -> PResult<&Value> {
         if self.stack.len() <= self.floor() {
-            return Err(PickleError::StackUnderflow {
-                op,
-                offset: self.op_pos,
-            });
+            return Err(PickleError::StackUnderflow { op, offset: self.op_pos });
         }
-        self.stack.last().ok_or(PickleError::StackUnderflow {
-            op,
-            offset: self.op_pos,
-        })
+        self.stack.last().ok_or(PickleError::StackUnderflow { op, offset: self.op_pos })
     }
 
     /// Everything pushed since the last MARK, which is removed.
     fn pop_mark(&mut self, op: &'static str) -> PResult<Vec<Value>> {
-        let mark = self.marks.pop().ok_or(PickleError::MissingMark {
-            op,
-            offset: self.op_pos,
-        })?;
+        let mark = self.marks.pop().ok_or(PickleError::MissingMark { op, offset: self.op_pos })?;
         Ok(self.stack.split_off(mark.min(self.stack.len())))
     }
 
     fn invalid(&self, op: &'static str, reason: impl Into<String>) -> PickleError {
-        PickleError::Invalid {
-            op,
-            offset: self.op_pos,
-            reason: reason.into(),
-        }
+        PickleError::Invalid { op, offset: self.op_pos, reason: reason.into() }
     }
 
     fn memo_get(&mut self, key: u64) -> PResult<()> {
-        let v = self
-            .memo
-            .get(&key)
-            .cloned()
-            .ok_or(PickleError::MemoMissing {
-                key,
-                offset: self.op_pos,
-            })?;
+        let v = self.memo.get(&key).cloned().ok_or(PickleError::MemoMissing { key, offset: self.op_pos })?;
         self.push(v);
         Ok(())
     }
@@ -1150,10 +987,7 @@ impl<'a> Unpickler<'a> {
             }
             b'F' => {
                 let line = self.read_line_str()?;
-                let v = line
-                    .trim()
-                    .parse()
-                    .map_err(|_| self.invalid("FLOAT", format!("{line:?}")))?;
+                let v = line.trim().parse().map_err(|_| self.invalid("FLOAT", format!("{line:?}")))?;
                 self.push(Value::Float(v))
             }
             _ => return self.step_string(op),
@@ -1178,8 +1012,7 @@ impl<'a> Unpickler<'a> {
             // Python 2 `str`: torch.load decodes these as utf-8 too.
             b'T' => {
                 let n = self.read_i32()?;
-                let n =
-                    u64::try_from(n).map_err(|_| self.invalid("BINSTRING", "negative length"))?;
+                let n = u64::try_from(n).map_err(|_| self.invalid("BINSTRING", "negative length"))?;
                 self.push_str(n)?
             }
             b'U' => {
@@ -1200,8 +1033,7 @@ impl<'a> Unpickler<'a> {
             }
             b'S' => {
                 let line = self.read_line()?;
-                let s =
-                    unquote_py_string(line).ok_or_else(|| self.invalid("STRING", "bad quoting"))?;
+                let s = unquote_py_string(line).ok_or_else(|| self.invalid("STRING", "bad quoting"))?;
                 self.push(Value::Str(Rc::from(s)))
             }
             b'V' => {
@@ -1225,9 +1057,7 @@ impl<'a> Unpickler<'a> {
             }
             0x85..=0x87 => {
                 let n = (op - 0x84) as usize;
-                let mut items = (0..n)
-                    .map(|_| self.pop("TUPLEn"))
-                    .collect::<PResult<Vec<_>>>()?;
+                let mut items = (0..n).map(|_| self.pop("TUPLEn")).collect::<PResult<Vec<_>>>()?;
                 items.reverse();
                 self.push_obj(Obj::Tuple(items))
             }
@@ -1282,13 +1112,10 @@ impl<'a> Unpickler<'a> {
                 let name = self.pop("STACK_GLOBAL")?;
                 let module = self.pop("STACK_GLOBAL")?;
                 match (module, name) {
-                    (Value::Str(m), Value::Str(n)) => self.push(Value::Global(Rc::new(Global {
-                        module: m.to_string(),
-                        name: n.to_string(),
-                    }))),
-                    _ => {
-                        return Err(self.invalid("STACK_GLOBAL", "module and name must be strings"))
+                    (Value::Str(m), Value::Str(n)) => {
+                        self.push(Value::Global(Rc::new(Global { module: m.to_string(), name: n.to_string() })))
                     }
+                    _ => return Err(self.invalid("STACK_GLOBAL", "module and name must be strings")),
                 }
             }
             b'R' => {
@@ -1321,10 +1148,7 @@ impl<'a> Unpickler<'a> {
             b'o' => {
                 let mut items = self.pop_mark("OBJ")?;
                 if items.is_empty() {
-                    return Err(PickleError::StackUnderflow {
-                        op: "OBJ",
-                        offset: self.op_pos,
-                    });
+                    return Err(PickleError::StackUnderflow { op: "OBJ", offset: self.op_pos });
                 }
                 let cls = items.remove(0);
                 let args = Value::Obj(self.alloc(Obj::Tuple(items)));
@@ -1344,44 +1168,16 @@ impl<'a> Unpickler<'a> {
             }
             b'P' => {
                 let pid = self.read_line_str()?;
-                self.push_obj(Obj::Opaque(format!(
-                    "persistent object {:?}",
-                    truncate(&pid, 40)
-                )))
+                self.push_obj(Obj::Opaque(format!("persistent object {:?}", truncate(&pid, 40))))
             }
             0x98 => {
                 self.top("READONLY_BUFFER")?;
             }
-            0x82 => {
-                return Err(PickleError::UnsupportedOpcode {
-                    name: "EXT1",
-                    offset: self.op_pos,
-                })
-            }
-            0x83 => {
-                return Err(PickleError::UnsupportedOpcode {
-                    name: "EXT2",
-                    offset: self.op_pos,
-                })
-            }
-            0x84 => {
-                return Err(PickleError::UnsupportedOpcode {
-                    name: "EXT4",
-                    offset: self.op_pos,
-                })
-            }
-            0x97 => {
-                return Err(PickleError::UnsupportedOpcode {
-                    name: "NEXT_BUFFER",
-                    offset: self.op_pos,
-                })
-            }
-            opcode => {
-                return Err(PickleError::UnknownOpcode {
-                    opcode,
-                    offset: self.op_pos,
-                })
-            }
+            0x82 => return Err(PickleError::UnsupportedOpcode { name: "EXT1", offset: self.op_pos }),
+            0x83 => return Err(PickleError::UnsupportedOpcode { name: "EXT2", offset: self.op_pos }),
+            0x84 => return Err(PickleError::UnsupportedOpcode { name: "EXT4", offset: self.op_pos }),
+            0x97 => return Err(PickleError::UnsupportedOpcode { name: "NEXT_BUFFER", offset: self.op_pos }),
+            opcode => return Err(PickleError::UnknownOpcode { opcode, offset: self.op_pos }),
         }
         Ok(())
     }
@@ -1437,9 +1233,7 @@ impl<'a> Unpickler<'a> {
 
     fn read_text_int(&mut self, op: &'static str) -> PResult<u64> {
         let line = self.read_line_str()?;
-        line.trim()
-            .parse()
-            .map_err(|_| self.invalid(op, format!("memo key {line:?}")))
+        line.trim().parse().map_err(|_| self.invalid(op, format!("memo key {line:?}")))
     }
 
     fn push_str(&mut self, n: u64) -> PResult<()> {
@@ -1513,26 +1307,18 @@ impl<'a> Unpickler<'a> {
     /// Models `func(*args)` for the few callables a checkpoint needs; others become opaque.
     fn call(&mut self, func: &Value, args: &Value, depth: usize) -> Value {
         let Value::Global(g) = func else {
-            return Value::Obj(self.alloc(Obj::Opaque(
-                "an object built by a non-global callable".to_owned(),
-            )));
+            return Value::Obj(self.alloc(Obj::Opaque("an object built by a non-global callable".to_owned())));
         };
         let obj = match (g.module.as_str(), g.name.as_str()) {
             ("collections", "OrderedDict") | ("builtins", "dict") | ("__builtin__", "dict") => {
                 Obj::Dict(self.dict_from_args(args))
             }
-            ("torch._utils", "_rebuild_tensor_v2") | ("torch._utils", "_rebuild_tensor") => {
-                self.rebuild_tensor(args)
-            }
+            ("torch._utils", "_rebuild_tensor_v2") | ("torch._utils", "_rebuild_tensor") => self.rebuild_tensor(args),
             // A Parameter wraps its data tensor: the tensor itself is what we want.
-            ("torch._utils", "_rebuild_parameter")
-            | ("torch._utils", "_rebuild_parameter_with_state") => {
+            ("torch._utils", "_rebuild_parameter") | ("torch._utils", "_rebuild_parameter_with_state") => {
                 match self.tuple_items(args).and_then(|a| a.first()).cloned() {
                     Some(data @ Value::Obj(id))
-                        if matches!(
-                            self.objs.get(id),
-                            Some(Obj::Tensor(_) | Obj::BadTensor(_))
-                        ) =>
+                        if matches!(self.objs.get(id), Some(Obj::Tensor(_) | Obj::BadTensor(_))) =>
                     {
                         return data
                     }
@@ -1540,15 +1326,13 @@ impl<'a> Unpickler<'a> {
                 }
             }
             // Tensor subclasses: `_rebuild_from_type_v2(func, new_type, args, state)`.
-            ("torch._tensor", "_rebuild_from_type_v2") if depth < MAX_CALL_DEPTH => {
-                match self.tuple_items(args) {
-                    Some([inner, _, inner_args, ..]) => {
-                        let (inner, inner_args) = (inner.clone(), inner_args.clone());
-                        return self.call(&inner, &inner_args, depth + 1);
-                    }
-                    _ => Obj::BadTensor("malformed _rebuild_from_type_v2 call".to_owned()),
+            ("torch._tensor", "_rebuild_from_type_v2") if depth < MAX_CALL_DEPTH => match self.tuple_items(args) {
+                Some([inner, _, inner_args, ..]) => {
+                    let (inner, inner_args) = (inner.clone(), inner_args.clone());
+                    return self.call(&inner, &inner_args, depth + 1);
                 }
-            }
+                _ => Obj::BadTensor("malformed _rebuild_from_type_v2 call".to_owned()),
+            },
             (m, n) => Obj::Opaque(format!("an object built by {m}.{n}")),
         };
         Value::Obj(self.alloc(obj))
@@ -1593,23 +1377,12 @@ impl<'a> Unpickler<'a> {
             _ => return Err("first argument is not a storage".to_owned()),
         };
         let offset = as_usize(offset).ok_or("storage offset is not a non-negative int")?;
-        let size = self
-            .usize_tuple(size)
-            .ok_or("size is not a tuple of non-negative ints")?;
-        let stride = self
-            .usize_tuple(stride)
-            .ok_or("stride is not a tuple of non-negative ints")?;
+        let size = self.usize_tuple(size).ok_or("size is not a tuple of non-negative ints")?;
+        let stride = self.usize_tuple(stride).ok_or("stride is not a tuple of non-negative ints")?;
         if size.len() != stride.len() {
-            return Err(format!(
-                "size {size:?} and stride {stride:?} differ in length"
-            ));
+            return Err(format!("size {size:?} and stride {stride:?} differ in length"));
         }
-        Ok(TensorRef {
-            storage,
-            offset,
-            size,
-            stride,
-        })
+        Ok(TensorRef { storage, offset, size, stride })
     }
 
     fn usize_tuple(&self, v: &Value) -> Option<Vec<usize>> {
@@ -1666,11 +1439,7 @@ fn decode_le_signed(bytes: &[u8]) -> Option<i64> {
     if bytes.len() > 8 {
         return None;
     }
-    let fill = if bytes[bytes.len() - 1] & 0x80 != 0 {
-        0xff
-    } else {
-        0
-    };
+    let fill = if bytes[bytes.len() - 1] & 0x80 != 0 { 0xff } else { 0 };
     let mut buf = [fill; 8];
     buf[..bytes.len()].copy_from_slice(bytes);
     Some(i64::from_le_bytes(buf))
@@ -1762,37 +1531,19 @@ mod tests {
     fn gathers_transposed_and_offset_views() {
         let storage: Vec<u8> = (0..12).collect();
         // [[0,1,2],[3,4,5]] transposed.
-        assert_eq!(
-            gather(&storage, &plan(&[3, 2], &[1, 3], 0)).unwrap(),
-            vec![0, 3, 1, 4, 2, 5]
-        );
-        assert_eq!(
-            gather(&storage, &plan(&[4], &[2], 1)).unwrap(),
-            vec![1, 3, 5, 7]
-        );
-        assert_eq!(
-            gather(&storage, &plan(&[2, 2], &[2, 1], 5)).unwrap(),
-            vec![5, 6, 7, 8]
-        );
+        assert_eq!(gather(&storage, &plan(&[3, 2], &[1, 3], 0)).unwrap(), vec![0, 3, 1, 4, 2, 5]);
+        assert_eq!(gather(&storage, &plan(&[4], &[2], 1)).unwrap(), vec![1, 3, 5, 7]);
+        assert_eq!(gather(&storage, &plan(&[2, 2], &[2, 1], 5)).unwrap(), vec![5, 6, 7, 8]);
         assert_eq!(gather(&storage, &plan(&[], &[], 4)).unwrap(), vec![4]);
-        assert_eq!(
-            gather(&storage, &plan(&[0, 3], &[3, 1], 0)).unwrap(),
-            Vec::<u8>::new()
-        );
-        assert_eq!(
-            gather(&storage, &plan(&[3], &[0], 2)).unwrap(),
-            vec![2, 2, 2]
-        );
+        assert_eq!(gather(&storage, &plan(&[0, 3], &[3, 1], 0)).unwrap(), Vec::<u8>::new());
+        assert_eq!(gather(&storage, &plan(&[3], &[0], 2)).unwrap(), vec![2, 2, 2]);
     }
 
     #[test]
     fn layout_overflow_is_detected() {
         assert!(Layout::new(&[usize::MAX, 2], &[1, 1], 0, 4).is_none());
         assert!(Layout::new(&[2], &[usize::MAX], 0, 1).is_none());
-        assert_eq!(
-            Layout::new(&[2, 3], &[3, 1], 1, 4).unwrap().needed_bytes,
-            28
-        );
+        assert_eq!(Layout::new(&[2, 3], &[3, 1], 1, 4).unwrap().needed_bytes, 28);
     }
 
     #[test]
@@ -1805,25 +1556,10 @@ mod tests {
 
     #[test]
     fn stack_underflow_and_bad_memo_are_errors() {
-        assert!(matches!(
-            Unpickler::new(b"\x80\x02.").run(),
-            Err(PickleError::StackUnderflow { .. })
-        ));
-        assert!(matches!(
-            Unpickler::new(b"\x80\x02h\x05.").run(),
-            Err(PickleError::MemoMissing { .. })
-        ));
-        assert!(matches!(
-            Unpickler::new(b"(N1.").run(),
-            Err(PickleError::StackUnderflow { .. })
-        ));
-        assert!(matches!(
-            Unpickler::new(b"X\xff\xff\xff\x7f").run(),
-            Err(PickleError::LengthTooLarge { .. })
-        ));
-        assert!(matches!(
-            Unpickler::new(b"\xfe").run(),
-            Err(PickleError::UnknownOpcode { opcode: 0xfe, .. })
-        ));
+        assert!(matches!(Unpickler::new(b"\x80\x02.").run(), Err(PickleError::StackUnderflow { .. })));
+        assert!(matches!(Unpickler::new(b"\x80\x02h\x05.").run(), Err(PickleError::MemoMissing { .. })));
+        assert!(matches!(Unpickler::new(b"(N1.").run(), Err(PickleError::StackUnderflow { .. })));
+        assert!(matches!(Unpickler::new(b"X\xff\xff\xff\x7f").run(), Err(PickleError::LengthTooLarge { .. })));
+        assert!(matches!(Unpickler::new(b"\xfe").run(), Err(PickleError::UnknownOpcode { opcode: 0xfe, .. })));
     }
 }

@@ -28,7 +28,6 @@ impl<'a> FeatureMap<'a> {
         assert_eq!(data.len(), channels * height * width);
         Self { data, channels, height, width, channel_stride: 1, row_stride: width * channels, col_stride: channels }
     }
-
 }
 
 #[derive(Clone, Copy, Debug)]
@@ -104,8 +103,10 @@ pub fn roi_align(map: &FeatureMap, bbox: [f32; 4], p: &RoiAlignParams) -> Vec<f3
     }
     let bin_h = roi_h / p.out_h as f32;
     let bin_w = roi_w / p.out_w as f32;
-    let grid_h = if p.sampling_ratio > 0 { p.sampling_ratio as usize } else { (roi_h / p.out_h as f32).ceil() as usize };
-    let grid_w = if p.sampling_ratio > 0 { p.sampling_ratio as usize } else { (roi_w / p.out_w as f32).ceil() as usize };
+    let grid_h =
+        if p.sampling_ratio > 0 { p.sampling_ratio as usize } else { (roi_h / p.out_h as f32).ceil() as usize };
+    let grid_w =
+        if p.sampling_ratio > 0 { p.sampling_ratio as usize } else { (roi_w / p.out_w as f32).ceil() as usize };
     let count = (grid_h * grid_w).max(1) as f32;
 
     let plane = p.out_h * p.out_w;

@@ -23,7 +23,9 @@ pub enum WeightsError {
     #[error("{path}: not a valid safetensors file: {msg}")]
     Safetensors { path: PathBuf, msg: String },
     #[error("{path}: {source}")]
-    Pth { path: PathBuf, source: pth::PthError },
+    /// Boxed: a `PthError` names file, entry and key path, which would make every
+    /// `Result` of this module that large.
+    Pth { path: PathBuf, source: Box<pth::PthError> },
     #[error("{path}: unsupported weights format (expected .safetensors or a PyTorch .pth/.pt/.bin)")]
     UnknownFormat { path: PathBuf },
     #[error("{path}: bad config: {msg}")]
@@ -51,8 +53,10 @@ fn describe_mismatch(missing: &[String], misshaped: &[Misshaped]) -> String {
         parts.push(format!("missing tensors: {}", missing.join(", ")));
     }
     if !misshaped.is_empty() {
-        let m: Vec<String> =
-            misshaped.iter().map(|m| format!("{} has shape {:?}, expected {:?}", m.name, m.found, m.expected)).collect();
+        let m: Vec<String> = misshaped
+            .iter()
+            .map(|m| format!("{} has shape {:?}, expected {:?}", m.name, m.found, m.expected))
+            .collect();
         parts.push(format!("wrong shapes: {}", m.join("; ")));
     }
     parts.join("; ")
@@ -82,7 +86,9 @@ impl Manifest {
     /// The manifest compiled into the binary.
     pub fn published() -> &'static Manifest {
         static M: std::sync::OnceLock<Manifest> = std::sync::OnceLock::new();
-        M.get_or_init(|| serde_json::from_str(include_str!("../../weights/manifest.json")).expect("weights/manifest.json is valid"))
+        M.get_or_init(|| {
+            serde_json::from_str(include_str!("../../weights/manifest.json")).expect("weights/manifest.json is valid")
+        })
     }
 
     pub fn by_name(&self, name: &str) -> Option<&ManifestEntry> {
@@ -123,14 +129,24 @@ pub fn verify_if_published(path: &Path) -> Result<(), WeightsError> {
     let actual_size = std::fs::metadata(path).map_err(io_err(path))?.len();
     if let Some(expected) = entry.size {
         if expected != actual_size {
-            return Err(WeightsError::Size { path: path.into(), name: entry.name.clone(), expected, actual: actual_size });
+            return Err(WeightsError::Size {
+                path: path.into(),
+                name: entry.name.clone(),
+                expected,
+                actual: actual_size,
+            });
         }
     }
     let started = std::time::Instant::now();
     let actual = sha256_file(path)?;
     tracing::info!(file = %path.display(), name = %entry.name, elapsed_ms = started.elapsed().as_millis() as u64, "verified sha256");
     if actual != entry.sha256 {
-        return Err(WeightsError::Checksum { path: path.into(), name: entry.name.clone(), expected: entry.sha256.clone(), actual });
+        return Err(WeightsError::Checksum {
+            path: path.into(),
+            name: entry.name.clone(),
+            expected: entry.sha256.clone(),
+            actual,
+        });
     }
     Ok(())
 }
@@ -209,7 +225,8 @@ fn raw_to_tensor(path: &Path, name: &str, raw: pth::RawTensor, device: &Device) 
 
 /// Loads the tensors of a PyTorch checkpoint found at `key_path` inside the pickled dict.
 pub fn load_pth(path: &Path, key_path: &[&str], device: &Device) -> Result<TensorMap, WeightsError> {
-    let tensors = pth::read_pth_tensors(path, key_path).map_err(|source| WeightsError::Pth { path: path.into(), source })?;
+    let tensors = pth::read_pth_tensors(path, key_path)
+        .map_err(|source| WeightsError::Pth { path: path.into(), source: Box::new(source) })?;
     tensors.into_iter().map(|(name, raw)| Ok((name.clone(), raw_to_tensor(path, &name, raw, device)?))).collect()
 }
 
@@ -231,7 +248,7 @@ pub fn load_aomsg_tensors(path: &Path, device: &Device) -> Result<TensorMap, Wei
         return Err(WeightsError::UnknownFormat { path: path.into() });
     }
     let has_state_dict = pth::list_keys(path, &[])
-        .map_err(|source| WeightsError::Pth { path: path.into(), source })?
+        .map_err(|source| WeightsError::Pth { path: path.into(), source: Box::new(source) })?
         .iter()
         .any(|k| k == "state_dict");
     if has_state_dict {
@@ -270,7 +287,11 @@ fn dim_of(tensors: &TensorMap, name: &str, axis: usize) -> Option<usize> {
 /// the published checkpoint: it comes from `num_heads` when given (a `config.json` beside
 /// the file, or the caller), else hidden/64 as in every published variant (S: 384/6,
 /// B: 768/12).
-pub fn aomsg_config_from_tensors(path: &Path, tensors: &TensorMap, num_heads: Option<usize>) -> Result<AomsgConfig, WeightsError> {
+pub fn aomsg_config_from_tensors(
+    path: &Path,
+    tensors: &TensorMap,
+    num_heads: Option<usize>,
+) -> Result<AomsgConfig, WeightsError> {
     let need = |name: &str, axis: usize| {
         dim_of(tensors, name, axis).ok_or_else(|| WeightsError::Mismatch {
             path: path.into(),
@@ -298,7 +319,10 @@ pub fn aomsg_config_from_tensors(path: &Path, tensors: &TensorMap, num_heads: Op
         }
     };
     if num_heads == 0 || hidden_dim % num_heads != 0 {
-        return Err(WeightsError::Config { path: path.into(), msg: format!("num_heads {num_heads} does not divide hidden size {hidden_dim}") });
+        return Err(WeightsError::Config {
+            path: path.into(),
+            msg: format!("num_heads {num_heads} does not divide hidden size {hidden_dim}"),
+        });
     }
     Ok(AomsgConfig { hidden_dim, num_heads, num_layers, output_dim, feature_dim, num_positions })
 }
@@ -332,7 +356,8 @@ pub fn load_aomsg(path: &Path, device: &Device, dtype: DType) -> Result<Aomsg, W
 pub fn read_dinov2_config(dir: &Path) -> Result<Dinov2Config, WeightsError> {
     let path = dir.join("config.json");
     let text = std::fs::read_to_string(&path).map_err(io_err(&path))?;
-    let cfg: Dinov2Config = serde_json::from_str(&text).map_err(|e| WeightsError::Config { path: path.clone(), msg: e.to_string() })?;
+    let cfg: Dinov2Config =
+        serde_json::from_str(&text).map_err(|e| WeightsError::Config { path: path.clone(), msg: e.to_string() })?;
     cfg.validate().map_err(|msg| WeightsError::Config { path, msg })?;
     Ok(cfg)
 }
@@ -347,7 +372,10 @@ pub fn dinov2_weights_file(dir: &Path) -> Result<PathBuf, WeightsError> {
     }
     Err(WeightsError::Io {
         path: dir.join("model.safetensors"),
-        source: std::io::Error::new(std::io::ErrorKind::NotFound, "no model.safetensors or pytorch_model.bin in the folder"),
+        source: std::io::Error::new(
+            std::io::ErrorKind::NotFound,
+            "no model.safetensors or pytorch_model.bin in the folder",
+        ),
     })
 }
 
@@ -369,7 +397,8 @@ pub fn load_dinov2(dir: &Path, device: &Device, numerics: impl Into<Numerics>) -
         .collect();
     check_tensors(&file, &tensors, &dinov2::expected_tensors(&cfg))?;
     let vb = VarBuilder::from_tensors(tensors, dtype, device);
-    let model = Dinov2::with_gemm(vb, &cfg, gemm).map_err(|e| WeightsError::Model { path: file.clone(), msg: e.to_string() })?;
+    let model = Dinov2::with_gemm(vb, &cfg, gemm)
+        .map_err(|e| WeightsError::Model { path: file.clone(), msg: e.to_string() })?;
     tracing::info!(dir = %dir.display(), hidden = cfg.hidden_size, layers = cfg.num_hidden_layers, ?gemm, elapsed_ms = started.elapsed().as_millis() as u64, "loaded DINOv2");
     Ok(model)
 }
@@ -377,5 +406,6 @@ pub fn load_dinov2(dir: &Path, device: &Device, numerics: impl Into<Numerics>) -
 /// Writes tensors as a flat `.safetensors` file (the fixture layout for embeddings, and
 /// generated test weights).
 pub fn save_safetensors(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<(), WeightsError> {
-    candle_core::safetensors::save(tensors, path).map_err(|e| WeightsError::Model { path: path.into(), msg: e.to_string() })
+    candle_core::safetensors::save(tensors, path)
+        .map_err(|e| WeightsError::Model { path: path.into(), msg: e.to_string() })
 }

@@ -9,7 +9,6 @@ use axum::response::{IntoResponse, Response};
 use sha2::{Digest, Sha256};
 
 use crate::server::error::ApiError;
-use crate::server::state::SharedState;
 
 /// The configured key, kept as its SHA-256: comparing fixed-length digests in constant
 /// time reveals neither the key's bytes nor its length through timing.
@@ -45,9 +44,10 @@ pub fn presented_key(headers: &HeaderMap) -> Option<&str> {
     bearer.or_else(|| headers.get("x-api-key").and_then(|v| v.to_str().ok()).map(str::trim))
 }
 
-/// Middleware: 401 with the JSON error body unless the key matches.
-pub async fn require_key(State(state): State<SharedState>, req: Request, next: Next) -> Response {
-    let Some(key) = &state.api_key else { return next.run(req).await };
+/// Middleware (state: the configured key, if any): 401 with the JSON error body unless
+/// the request presents it.
+pub async fn require_key(State(key): State<Option<ApiKey>>, req: Request, next: Next) -> Response {
+    let Some(key) = &key else { return next.run(req).await };
     if req.uri().path() == "/health" || presented_key(req.headers()).is_some_and(|k| key.matches(k)) {
         return next.run(req).await;
     }

@@ -5,19 +5,15 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use crate::model::embedder::Mode;
-use crate::model::hub::{DEFAULT_AOMSG, DEFAULT_DINOV2};
-use crate::model::embedder::published_thresholds;
+use crate::model::spec::ModelArgs;
+use crate::server::state::DEFAULT_MAX_BODY_BYTES;
+use crate::service::limits::{DEFAULT_EVENT_BUFFER, DEFAULT_MAX_BOXES, DEFAULT_MAX_PIXELS, DEFAULT_MAX_SESSIONS};
+use crate::service::Limits;
 use crate::store::duration::parse_ttl;
 use crate::store::SnapshotPolicy;
 
 pub const DEFAULT_MAX_BATCH: usize = 8;
 pub const DEFAULT_QUEUE_CAPACITY: usize = 128;
-pub const DEFAULT_MAX_BODY_BYTES: usize = 64 * 1024 * 1024;
-pub const DEFAULT_MAX_PIXELS: u64 = 4096 * 4096;
-pub const DEFAULT_MAX_BOXES: usize = 256;
-pub const DEFAULT_MAX_SESSIONS: usize = 1024;
-pub const DEFAULT_EVENT_BUFFER: usize = 1024;
 
 #[derive(clap::Args, Clone, Debug)]
 pub struct ServeArgs {
@@ -26,15 +22,8 @@ pub struct ServeArgs {
     pub host: String,
     #[arg(long, env = "MSG_PORT", default_value_t = 8080)]
     pub port: u16,
-    /// DINOv2 backbone: a local folder (config.json + model.safetensors) or a Hugging Face model id.
-    #[arg(long, env = "MSG_DINOV2", default_value = DEFAULT_DINOV2)]
-    pub dinov2: String,
-    /// AoMSG checkpoint: a local file (.pth or .safetensors) or a hub file spec.
-    #[arg(long, env = "MSG_AOMSG", default_value = DEFAULT_AOMSG)]
-    pub aomsg: String,
-    /// The one model this server runs: `aomsg` (published) or `direct` (SepMSG-Direct baseline).
-    #[arg(long, env = "MSG_MODE", default_value = "aomsg")]
-    pub mode: Mode,
+    #[command(flatten)]
+    pub model: ModelArgs,
     /// Default place-place threshold for new sessions (published default for the mode if unset).
     #[arg(long, env = "MSG_PP_THRESHOLD")]
     pub pp_threshold: Option<f32>,
@@ -62,12 +51,6 @@ pub struct ServeArgs {
     /// Graph deltas kept per session for `/events` resumption (Last-Event-ID).
     #[arg(long, env = "MSG_EVENT_BUFFER", default_value_t = DEFAULT_EVENT_BUFFER)]
     pub event_buffer: usize,
-    /// `f32` (published numerics) or `bf16` (bf16 GEMMs: on the CPU needs an mkl build).
-    #[arg(long, env = "MSG_PRECISION", value_enum, default_value = "f32")]
-    pub precision: crate::cli::Precision,
-    /// `cpu`, `cuda` or `cuda:N` (CUDA needs the `cuda` build feature).
-    #[arg(long, env = "MSG_DEVICE", default_value = "cpu")]
-    pub device: String,
     /// Folder of the session database (`sessions.redb`); sessions survive restarts and crashes.
     #[arg(long, env = "MSG_DATA_DIR", default_value = "./data")]
     pub data_dir: PathBuf,
@@ -93,44 +76,15 @@ fn parse_session_ttl(text: &str) -> Result<SessionTtl, String> {
     parse_ttl(text).map(SessionTtl)
 }
 
-/// What the request handlers need to know about configuration.
-#[derive(Clone, Debug)]
-pub struct Limits {
-    pub mode: Mode,
-    pub pp_threshold: f32,
-    pub object_threshold: f32,
-    pub max_body_bytes: usize,
-    pub max_pixels: u64,
-    pub max_boxes: usize,
-    pub max_sessions: usize,
-    pub event_buffer: usize,
-}
-
-impl Limits {
-    /// Limits for `mode` with the published thresholds and the flags' defaults.
-    pub fn for_mode(mode: Mode) -> Limits {
-        let (pp, obj) = published_thresholds(mode);
+impl ServeArgs {
+    /// What the service enforces, from the flags.
+    pub fn limits(&self) -> Limits {
+        let mode = self.model.mode;
+        let (pp, obj) = mode.published_thresholds();
         Limits {
             mode,
-            pp_threshold: pp,
-            object_threshold: obj,
-            max_body_bytes: DEFAULT_MAX_BODY_BYTES,
-            max_pixels: DEFAULT_MAX_PIXELS,
-            max_boxes: DEFAULT_MAX_BOXES,
-            max_sessions: DEFAULT_MAX_SESSIONS,
-            event_buffer: DEFAULT_EVENT_BUFFER,
-        }
-    }
-}
-
-impl ServeArgs {
-    pub fn limits(&self) -> Limits {
-        let (pp, obj) = published_thresholds(self.mode);
-        Limits {
-            mode: self.mode,
             pp_threshold: self.pp_threshold.unwrap_or(pp),
             object_threshold: self.object_threshold.unwrap_or(obj),
-            max_body_bytes: self.max_body_bytes,
             max_pixels: self.max_pixels,
             max_boxes: self.max_boxes,
             max_sessions: self.max_sessions,
@@ -158,14 +112,27 @@ mod tests {
 
     #[test]
     fn store_and_auth_flags() {
-        let cli = Cli::try_parse_from(["serve", "--data-dir", "state", "--session-ttl", "1h30m", "--snapshot-every", "64", "--api-key", "k"]).unwrap();
+        let cli = Cli::try_parse_from([
+            "serve",
+            "--data-dir",
+            "state",
+            "--session-ttl",
+            "1h30m",
+            "--snapshot-every",
+            "64",
+            "--api-key",
+            "k",
+        ])
+        .unwrap();
         assert_eq!(cli.serve.data_dir, PathBuf::from("state"));
         assert_eq!(cli.serve.session_ttl, SessionTtl(Some(Duration::from_secs(5400))));
         assert_eq!(cli.serve.snapshot_every, 64);
         assert_eq!(cli.serve.api_key.as_deref(), Some("k"));
-        assert_eq!(Cli::try_parse_from(["serve", "--session-ttl", "3600"]).unwrap().serve.session_ttl, SessionTtl(Some(Duration::from_secs(3600))));
+        assert_eq!(
+            Cli::try_parse_from(["serve", "--session-ttl", "3600"]).unwrap().serve.session_ttl,
+            SessionTtl(Some(Duration::from_secs(3600)))
+        );
         let err = Cli::try_parse_from(["serve", "--session-ttl", "soon"]).err().expect("a bad TTL is refused");
         assert!(err.to_string().contains("not a duration"), "{err}");
     }
 }
-

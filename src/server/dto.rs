@@ -4,19 +4,13 @@
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
-use crate::graph::mapper::GraphDelta;
 use crate::model::embedder::Mode;
 use crate::model::preprocess::BoxSource;
 use crate::pipeline::Detection;
-
-/// Every error body.
-#[derive(Debug, Serialize, Deserialize, ToSchema)]
-pub struct ErrorBody {
-    /// What went wrong, for people.
-    pub error: String,
-    /// Stable snake_case kind, for programs (e.g. `session_not_found`, `overloaded`).
-    pub error_type: String,
-}
+use crate::server::error::ApiError;
+pub use crate::server::error::ErrorBody;
+pub use crate::service::delta::{AssignmentOut, FrameDelta, PlaceEdgeOut};
+use crate::service::ingest::RawFrame;
 
 #[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize, ToSchema)]
 #[serde(rename_all = "lowercase")]
@@ -170,78 +164,27 @@ pub struct FrameIn {
     pub detections: Vec<DetectionIn>,
 }
 
+impl FrameIn {
+    /// The frame with its image decoded from base64 (not yet from PNG/JPEG).
+    pub fn into_raw(self) -> Result<RawFrame, ApiError> {
+        use base64::Engine as _;
+        let image = base64::engine::general_purpose::STANDARD.decode(self.image_base64.trim()).map_err(|e| {
+            ApiError::InvalidRequest(format!("frame {:?}: image_base64 is not valid base64: {e}", self.frame_id))
+        })?;
+        Ok(RawFrame {
+            frame_id: self.frame_id,
+            image,
+            detections: self.detections.into_iter().map(Detection::from).collect(),
+        })
+    }
+}
+
 /// Body of `POST /v1/sessions/{id}/frames` as JSON.
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FramesRequest {
     /// Applied in this order.
     pub frames: Vec<FrameIn>,
-}
-
-#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
-pub struct PlaceEdgeOut {
-    /// Place index of the earlier place the new one links to.
-    pub other_index: usize,
-    pub other_frame_id: String,
-    /// Cosine similarity of the place vectors (above the session's pp_threshold).
-    pub similarity: f32,
-}
-
-#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
-pub struct AssignmentOut {
-    /// Index of the detection in the frame's list.
-    pub detection: usize,
-    pub object_id: usize,
-    /// True when the detection started a new object.
-    pub created: bool,
-    /// Similarity to the object's bank vector, when it was matched.
-    pub similarity: Option<f32>,
-}
-
-/// What one frame changed in the graph.
-#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
-pub struct FrameDelta {
-    /// Event id of this delta in the session (`/events`, Last-Event-ID); 1, 2, ... in apply order.
-    pub seq: u64,
-    pub frame_id: String,
-    /// Index of the new place node.
-    pub place_index: usize,
-    pub place_edges: Vec<PlaceEdgeOut>,
-    /// One entry per detection, in detection order.
-    pub assignments: Vec<AssignmentOut>,
-    pub objects_created: Vec<usize>,
-    pub objects_extended: Vec<usize>,
-    /// Time the frame waited for the model.
-    pub queued_ms: f64,
-    /// Duration of the model batch it ran in.
-    pub model_ms: f64,
-    /// Frames in that batch, all sessions.
-    pub batch_frames: usize,
-}
-
-impl FrameDelta {
-    pub fn new(seq: u64, d: GraphDelta, queued_ms: f64, model_ms: f64, batch_frames: usize) -> FrameDelta {
-        FrameDelta {
-            seq,
-            frame_id: d.frame_id,
-            place_index: d.place_index,
-            place_edges: d
-                .place_edges
-                .into_iter()
-                .map(|e| PlaceEdgeOut { other_index: e.other_index, other_frame_id: e.other_frame_id, similarity: e.similarity })
-                .collect(),
-            assignments: d
-                .assignments
-                .into_iter()
-                .map(|a| AssignmentOut { detection: a.detection, object_id: a.object_id, created: a.created, similarity: a.similarity })
-                .collect(),
-            objects_created: d.objects_created,
-            objects_extended: d.objects_extended,
-            queued_ms,
-            model_ms,
-            batch_frames,
-        }
-    }
 }
 
 #[derive(Debug, Serialize, Deserialize, ToSchema)]

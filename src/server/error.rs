@@ -1,21 +1,31 @@
-//! The one error type of the HTTP layer. Every failure a handler can meet becomes a status
-//! and a `{"error": message, "error_type": kind}` body; nothing reaches the client as a
-//! plain-text rejection or a panic.
+//! The one place errors become HTTP responses. Every failure a handler can meet (its own,
+//! the service's, the viewer's) becomes a status and a `{"error": message, "error_type":
+//! kind}` body; nothing reaches the client as a plain-text rejection or a panic.
 
 use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 
-use crate::engine::{EngineError, SubmitError};
-use crate::model::preprocess::PreprocessError;
-use crate::pipeline::DetectionError;
-use crate::server::dto::ErrorBody;
-use crate::store::StoreError;
+use crate::graph::localize::LocalizeError;
+use serde::{Deserialize, Serialize};
+use utoipa::ToSchema;
 
+use crate::service::ServiceError;
+use crate::store::StoreError;
+use crate::viewer::routes::ViewerError;
+
+/// Every error body.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct ErrorBody {
+    /// What went wrong, for people.
+    pub error: String,
+    /// Stable snake_case kind, for programs (e.g. `session_not_found`, `overloaded`).
+    pub error_type: String,
+}
+
+/// Failures of the HTTP layer itself, and the layers below it carried whole.
 #[derive(Debug, thiserror::Error)]
 pub enum ApiError {
-    #[error("session {0:?} not found")]
-    SessionNotFound(String),
     #[error("no route for {0}")]
     RouteNotFound(String),
     #[error("method not allowed")]
@@ -30,63 +40,106 @@ pub enum ApiError {
     UnsupportedMediaType(String),
     #[error("request body is larger than the limit of {limit} bytes")]
     PayloadTooLarge { limit: usize },
-    #[error("frame {frame_id:?}: {source}")]
-    InvalidImage { frame_id: String, source: PreprocessError },
-    #[error("frame {frame_id:?}: {source}")]
-    ImageTooLarge { frame_id: String, source: PreprocessError },
-    #[error("frame {frame_id:?}: {source}")]
-    InvalidDetections { frame_id: String, source: DetectionError },
-    #[error("frame {frame_id:?}: {source}")]
-    TooManyBoxes { frame_id: String, source: DetectionError },
-    #[error("frame {0:?} was already added to this session (a frame id may be added once per session)")]
-    DuplicateFrame(String),
-    #[error("this server runs the {server} model; a session cannot use {requested} (start the server with --mode {requested})")]
-    ModeMismatch { server: String, requested: String },
-    #[error("invalid session config: {0}")]
-    InvalidConfig(String),
-    #[error("too many frames in one request: {frames}, the queue holds {capacity}")]
-    TooManyFrames { frames: usize, capacity: usize },
-    #[error("server overloaded: {0}")]
-    Overloaded(String),
-    #[error("session limit reached ({0} sessions); delete one first")]
-    SessionLimit(usize),
-    #[error("model not ready: {0}")]
-    NotReady(String),
-    #[error("model error: {0}")]
-    Model(String),
-    #[error("the request was cancelled before the model ran")]
-    Cancelled,
     #[error("missing or wrong API key: send `Authorization: Bearer <key>` or `x-api-key: <key>`")]
     Unauthorized,
-    /// The session store failed; nothing of the request was acknowledged.
-    #[error("{0}")]
-    Store(#[from] StoreError),
     #[error("internal error: {0}")]
     Internal(String),
+    #[error(transparent)]
+    Service(#[from] ServiceError),
+    #[error(transparent)]
+    Viewer(#[from] ViewerError),
+}
+
+impl From<StoreError> for ApiError {
+    fn from(e: StoreError) -> ApiError {
+        ApiError::Service(ServiceError::Store(e))
+    }
+}
+
+fn service_status(e: &ServiceError) -> StatusCode {
+    use ServiceError::*;
+    match e {
+        SessionNotFound(_) => StatusCode::NOT_FOUND,
+        InvalidImage { .. } | InvalidRequest(_) => StatusCode::BAD_REQUEST,
+        ImageTooLarge { .. } | TooManyFrames { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+        InvalidDetections { .. } | TooManyBoxes { .. } | ModeMismatch { .. } | InvalidConfig(_) => {
+            StatusCode::UNPROCESSABLE_ENTITY
+        }
+        DuplicateFrame(_) => StatusCode::CONFLICT,
+        Overloaded(_) | SessionLimit(_) => StatusCode::TOO_MANY_REQUESTS,
+        NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
+        // 499 is nginx's "client closed request"; nobody reads it, but logs do.
+        Cancelled => StatusCode::from_u16(499).unwrap_or(StatusCode::BAD_REQUEST),
+        // The database is down or full: worth retrying later. Anything else stored is
+        // broken, which a retry will not fix.
+        Store(StoreError::Database(_)) => StatusCode::SERVICE_UNAVAILABLE,
+        Store(StoreError::SessionNotFound(_)) => StatusCode::NOT_FOUND,
+        Store(_) | Model(_) | Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+    }
+}
+
+fn service_error_type(e: &ServiceError) -> &'static str {
+    use ServiceError::*;
+    match e {
+        SessionNotFound(_) => "session_not_found",
+        InvalidRequest(_) => "invalid_request",
+        InvalidImage { .. } => "invalid_image",
+        ImageTooLarge { .. } => "image_too_large",
+        InvalidDetections { .. } => "invalid_detections",
+        TooManyBoxes { .. } => "too_many_boxes",
+        DuplicateFrame(_) => "duplicate_frame",
+        ModeMismatch { .. } => "mode_mismatch",
+        InvalidConfig(_) => "invalid_config",
+        TooManyFrames { .. } => "too_many_frames",
+        Overloaded(_) => "overloaded",
+        SessionLimit(_) => "session_limit",
+        NotReady(_) => "not_ready",
+        Model(_) => "model_error",
+        Cancelled => "cancelled",
+        Store(StoreError::Database(_)) => "store_unavailable",
+        Store(StoreError::SessionNotFound(_)) => "session_not_found",
+        Store(_) => "store_error",
+        Internal(_) => "internal",
+    }
+}
+
+fn viewer_status(e: &ViewerError) -> StatusCode {
+    match e {
+        ViewerError::SessionNotFound(_) | ViewerError::ThumbnailNotFound { .. } | ViewerError::Subgraph(_) => {
+            StatusCode::NOT_FOUND
+        }
+        ViewerError::Localize(LocalizeError::Assignment(_)) => StatusCode::INTERNAL_SERVER_ERROR,
+        ViewerError::Localize(_) => StatusCode::UNPROCESSABLE_ENTITY,
+        ViewerError::InvalidRequest(_) => StatusCode::BAD_REQUEST,
+        ViewerError::Service(s) => service_status(s),
+    }
+}
+
+fn viewer_error_type(e: &ViewerError) -> &'static str {
+    match e {
+        ViewerError::SessionNotFound(_) => "session_not_found",
+        ViewerError::ThumbnailNotFound { .. } => "thumbnail_not_found",
+        ViewerError::Subgraph(_) => "node_not_found",
+        ViewerError::Localize(LocalizeError::Assignment(_)) => "internal",
+        ViewerError::Localize(_) => "invalid_query",
+        ViewerError::InvalidRequest(_) => "invalid_request",
+        ViewerError::Service(s) => service_error_type(s),
+    }
 }
 
 impl ApiError {
     pub fn status(&self) -> StatusCode {
         use ApiError::*;
         match self {
-            SessionNotFound(_) | RouteNotFound(_) => StatusCode::NOT_FOUND,
+            RouteNotFound(_) => StatusCode::NOT_FOUND,
             MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
-            MalformedJson(_) | MalformedMultipart(_) | InvalidImage { .. } | InvalidRequest(_) => StatusCode::BAD_REQUEST,
+            MalformedJson(_) | MalformedMultipart(_) | InvalidRequest(_) => StatusCode::BAD_REQUEST,
             UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
-            PayloadTooLarge { .. } | ImageTooLarge { .. } | TooManyFrames { .. } => StatusCode::PAYLOAD_TOO_LARGE,
-            InvalidDetections { .. } | TooManyBoxes { .. } | ModeMismatch { .. } | InvalidConfig(_) => StatusCode::UNPROCESSABLE_ENTITY,
-            DuplicateFrame(_) => StatusCode::CONFLICT,
-            Overloaded(_) | SessionLimit(_) => StatusCode::TOO_MANY_REQUESTS,
-            NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
-            // 499 is nginx's "client closed request"; nobody reads it, but logs do.
-            Cancelled => StatusCode::from_u16(499).unwrap_or(StatusCode::BAD_REQUEST),
+            PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
             Unauthorized => StatusCode::UNAUTHORIZED,
-            // The database is down or full: worth retrying later. Anything else stored is
-            // broken, which a retry will not fix.
-            Store(StoreError::Database(_)) => StatusCode::SERVICE_UNAVAILABLE,
-            Store(StoreError::SessionNotFound(_)) => StatusCode::NOT_FOUND,
-            Store(_) => StatusCode::INTERNAL_SERVER_ERROR,
-            Model(_) | Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+            Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
+            Service(e) => service_status(e),
+            Viewer(e) => viewer_status(e),
         }
     }
 
@@ -94,7 +147,6 @@ impl ApiError {
     pub fn error_type(&self) -> &'static str {
         use ApiError::*;
         match self {
-            SessionNotFound(_) => "session_not_found",
             RouteNotFound(_) => "not_found",
             MethodNotAllowed => "method_not_allowed",
             MalformedJson(_) => "malformed_json",
@@ -102,24 +154,10 @@ impl ApiError {
             MalformedMultipart(_) => "malformed_multipart",
             UnsupportedMediaType(_) => "unsupported_media_type",
             PayloadTooLarge { .. } => "payload_too_large",
-            InvalidImage { .. } => "invalid_image",
-            ImageTooLarge { .. } => "image_too_large",
-            InvalidDetections { .. } => "invalid_detections",
-            TooManyBoxes { .. } => "too_many_boxes",
-            DuplicateFrame(_) => "duplicate_frame",
-            ModeMismatch { .. } => "mode_mismatch",
-            InvalidConfig(_) => "invalid_config",
-            TooManyFrames { .. } => "too_many_frames",
-            Overloaded(_) => "overloaded",
-            SessionLimit(_) => "session_limit",
-            NotReady(_) => "not_ready",
-            Model(_) => "model_error",
-            Cancelled => "cancelled",
             Unauthorized => "unauthorized",
-            Store(StoreError::Database(_)) => "store_unavailable",
-            Store(StoreError::SessionNotFound(_)) => "session_not_found",
-            Store(_) => "store_error",
             Internal(_) => "internal",
+            Service(e) => service_error_type(e),
+            Viewer(e) => viewer_error_type(e),
         }
     }
 
@@ -135,44 +173,6 @@ impl ApiError {
             _ => ApiError::MalformedJson(e.to_string()),
         }
     }
-
-    pub fn from_image(frame_id: &str, e: PreprocessError) -> ApiError {
-        let frame_id = frame_id.to_string();
-        match e {
-            PreprocessError::TooManyPixels { .. } => ApiError::ImageTooLarge { frame_id, source: e },
-            _ => ApiError::InvalidImage { frame_id, source: e },
-        }
-    }
-
-    pub fn from_detections(frame_id: &str, e: DetectionError) -> ApiError {
-        let frame_id = frame_id.to_string();
-        match e {
-            DetectionError::TooMany { .. } => ApiError::TooManyBoxes { frame_id, source: e },
-            _ => ApiError::InvalidDetections { frame_id, source: e },
-        }
-    }
-}
-
-impl From<SubmitError> for ApiError {
-    fn from(e: SubmitError) -> ApiError {
-        match e {
-            SubmitError::NotReady => ApiError::NotReady("weights are loading or warming up".into()),
-            SubmitError::Failed(msg) => ApiError::NotReady(msg),
-            SubmitError::QueueFull { .. } => ApiError::Overloaded(e.to_string()),
-            SubmitError::TooManyFrames { frames, capacity } => ApiError::TooManyFrames { frames, capacity },
-            SubmitError::Stopped => ApiError::NotReady("the server is shutting down".into()),
-        }
-    }
-}
-
-impl From<EngineError> for ApiError {
-    fn from(e: EngineError) -> ApiError {
-        match e {
-            EngineError::Abandoned => ApiError::Cancelled,
-            EngineError::Model(msg) => ApiError::Model(msg),
-            EngineError::Stopped => ApiError::NotReady("the server is shutting down".into()),
-        }
-    }
 }
 
 impl IntoResponse for ApiError {
@@ -186,8 +186,23 @@ impl IntoResponse for ApiError {
         }
         let mut response = (status, Json(self.body())).into_response();
         if unauthorized {
-            response.headers_mut().insert(axum::http::header::WWW_AUTHENTICATE, axum::http::HeaderValue::from_static("Bearer"));
+            response
+                .headers_mut()
+                .insert(axum::http::header::WWW_AUTHENTICATE, axum::http::HeaderValue::from_static("Bearer"));
         }
         response
+    }
+}
+
+/// The viewer's routes answer through the same mapping and body as every other route.
+impl IntoResponse for ViewerError {
+    fn into_response(self) -> Response {
+        ApiError::Viewer(self).into_response()
+    }
+}
+
+impl IntoResponse for ServiceError {
+    fn into_response(self) -> Response {
+        ApiError::Service(self).into_response()
     }
 }

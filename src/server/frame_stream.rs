@@ -17,8 +17,9 @@ use tokio::sync::mpsc;
 use crate::engine::{cancel_flag, CancelFlag};
 use crate::server::dto::{FrameIn, StreamError};
 use crate::server::error::ApiError;
-use crate::server::ingest::{self, RawFrame};
-use crate::server::state::{SessionEntry, SharedState};
+use crate::server::state::SharedState;
+use crate::service::ingest;
+use crate::service::SessionEntry;
 
 /// Frames of one stream in flight at once; reading pauses beyond it (backpressure).
 const MAX_IN_FLIGHT: usize = 16;
@@ -35,18 +36,24 @@ fn ready(lines: Vec<String>) -> Answer {
 }
 
 /// Validates and queues one message; the answer resolves to its output line(s).
-async fn accept(state: &SharedState, entry: &Arc<SessionEntry>, cancel: &CancelFlag, line: usize, text: &str) -> Answer {
+async fn accept(
+    state: &SharedState,
+    entry: &Arc<SessionEntry>,
+    cancel: &CancelFlag,
+    line: usize,
+    text: &str,
+) -> Answer {
     let frame: FrameIn = match serde_json::from_str(text) {
         Ok(f) => f,
         Err(e) => return ready(vec![error_line(line, None, &ApiError::from_json(e))]),
     };
     let frame_id = frame.frame_id.clone();
-    let queued = async {
-        ingest::shed_when_full(state, 1)?;
-        let raw = RawFrame::from_json(frame)?;
+    let queued: Result<_, ApiError> = async {
+        ingest::shed_when_full(&state.service, 1)?;
+        let raw = frame.into_raw()?;
         let box_source = entry.lock().session.config.box_source;
-        let checked = ingest::check_frames(&state.limits, box_source, vec![raw]).await?;
-        ingest::submit(state, entry, checked, Some(cancel.clone()))
+        let checked = ingest::check_frames(&state.service.limits, box_source, vec![raw]).await?;
+        Ok(ingest::submit(&state.service, entry, checked, Some(cancel.clone()))?)
     }
     .await;
     match queued {
@@ -54,7 +61,7 @@ async fn accept(state: &SharedState, entry: &Arc<SessionEntry>, cancel: &CancelF
         Ok(rx) => Box::pin(async move {
             match ingest::applied(rx).await {
                 Ok(deltas) => deltas.iter().map(|d| serde_json::to_string(d).unwrap_or_default()).collect(),
-                Err(e) => vec![error_line(line, Some(frame_id), &e)],
+                Err(e) => vec![error_line(line, Some(frame_id), &ApiError::from(e))],
             }
         }),
     }
@@ -68,7 +75,7 @@ where
 {
     let cancel = cancel_flag();
     // On shutdown stop reading, answer what was accepted, and end the response.
-    let closing = state.closed();
+    let closing = state.service.closed();
     tokio::pin!(closing);
     let mut input = input;
     let mut pending: VecDeque<Answer> = VecDeque::new();
@@ -111,6 +118,11 @@ where
 }
 
 /// Splits a byte stream into lines (`\n`, optional `\r`), refusing lines over `max_line`.
+///
+/// Linear in the bytes received: each byte is scanned for a newline once (`scanned` marks
+/// how far), lines are sliced out without moving the rest (`start`), and the buffer is
+/// compacted only before it grows, once per chunk. The limit holds while reading: no more
+/// than `max_line` bytes plus one chunk of an unfinished line are ever buffered.
 pub fn ndjson_lines<B, E>(body: B, max_line: usize) -> impl Stream<Item = Result<String, ApiError>> + Unpin
 where
     B: Stream<Item = Result<axum::body::Bytes, E>> + Unpin,
@@ -119,37 +131,61 @@ where
     struct State<B> {
         body: B,
         buf: Vec<u8>,
+        /// Where the current (unfinished) line begins in `buf`.
+        start: usize,
+        /// `buf[..scanned]` holds no newline after `start`.
+        scanned: usize,
         done: bool,
     }
-    let state = State { body, buf: Vec::new(), done: false };
+    fn text(mut line: &[u8]) -> Result<String, ApiError> {
+        if line.last() == Some(&b'\r') {
+            line = &line[..line.len() - 1];
+        }
+        String::from_utf8(line.to_vec()).map_err(|_| ApiError::InvalidRequest("line is not UTF-8".into()))
+    }
+    let state = State { body, buf: Vec::new(), start: 0, scanned: 0, done: false };
     Box::pin(futures_util::stream::unfold(state, move |mut s| async move {
         loop {
-            if let Some(pos) = s.buf.iter().position(|&b| b == b'\n') {
-                let mut line: Vec<u8> = s.buf.drain(..=pos).collect();
-                line.pop();
-                if line.last() == Some(&b'\r') {
-                    line.pop();
+            if let Some(rel) = s.buf[s.scanned..].iter().position(|&b| b == b'\n') {
+                let end = s.scanned + rel;
+                let line = &s.buf[s.start..end];
+                s.start = end + 1;
+                s.scanned = s.start;
+                if line.len() > max_line {
+                    s.done = true;
+                    s.buf.clear();
+                    (s.start, s.scanned) = (0, 0);
+                    return Some((Err(ApiError::PayloadTooLarge { limit: max_line }), s));
                 }
-                let item = String::from_utf8(line).map_err(|_| ApiError::InvalidRequest("line is not UTF-8".into()));
+                let item = text(line);
                 return Some((item, s));
             }
-            if s.done {
-                if s.buf.is_empty() {
-                    return None;
-                }
-                let rest = std::mem::take(&mut s.buf);
-                return Some((String::from_utf8(rest).map_err(|_| ApiError::InvalidRequest("line is not UTF-8".into())), s));
-            }
-            if s.buf.len() > max_line {
+            s.scanned = s.buf.len();
+            if s.buf.len() - s.start > max_line {
                 s.done = true;
                 s.buf.clear();
+                (s.start, s.scanned) = (0, 0);
                 return Some((Err(ApiError::PayloadTooLarge { limit: max_line }), s));
+            }
+            if s.done {
+                if s.start == s.buf.len() {
+                    return None;
+                }
+                let item = text(&s.buf[s.start..]);
+                s.start = s.buf.len();
+                return Some((item, s));
+            }
+            if s.start > 0 {
+                s.buf.drain(..s.start);
+                s.scanned -= s.start;
+                s.start = 0;
             }
             match s.body.next().await {
                 Some(Ok(chunk)) => s.buf.extend_from_slice(&chunk),
                 Some(Err(e)) => {
                     s.done = true;
                     s.buf.clear();
+                    (s.start, s.scanned) = (0, 0);
                     return Some((Err(ApiError::InvalidRequest(format!("reading the request body failed: {e}"))), s));
                 }
                 None => s.done = true,

@@ -3,8 +3,8 @@
 
 use std::collections::BTreeMap;
 use std::fmt::Write;
-use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::Mutex;
+use std::sync::atomic::Ordering;
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use axum::extract::{MatchedPath, Request, State};
@@ -12,7 +12,7 @@ use axum::middleware::Next;
 use axum::response::Response;
 
 use crate::engine::Histogram;
-use crate::server::state::SharedState;
+use crate::service::Service;
 
 const LATENCY_BOUNDS: [f64; 12] = [0.001, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0];
 
@@ -22,25 +22,30 @@ pub struct Metrics {
     latency: Mutex<BTreeMap<(String, String), Histogram>>,
     /// (method, route, status) -> count.
     responses: Mutex<BTreeMap<(String, String, u16), u64>>,
-    pub frames_applied: AtomicU64,
 }
 
 impl Metrics {
     pub fn record(&self, method: &str, route: &str, status: u16, seconds: f64) {
         let key = (method.to_string(), route.to_string());
-        self.latency.lock().unwrap_or_else(|e| e.into_inner()).entry(key.clone()).or_insert_with(|| Histogram::new(&LATENCY_BOUNDS)).observe(seconds);
+        self.latency
+            .lock()
+            .unwrap_or_else(|e| e.into_inner())
+            .entry(key.clone())
+            .or_insert_with(|| Histogram::new(&LATENCY_BOUNDS))
+            .observe(seconds);
         *self.responses.lock().unwrap_or_else(|e| e.into_inner()).entry((key.0, key.1, status)).or_insert(0) += 1;
     }
 }
 
 /// Middleware: times every request, labelled by its route template (not the raw path, so
 /// session ids do not explode the label set). Streaming routes are timed to their headers.
-pub async fn track(State(state): State<SharedState>, req: Request, next: Next) -> Response {
+pub async fn track(State(metrics): State<Arc<Metrics>>, req: Request, next: Next) -> Response {
     let started = Instant::now();
     let method = req.method().to_string();
-    let route = req.extensions().get::<MatchedPath>().map_or_else(|| "unmatched".to_string(), |p| p.as_str().to_string());
+    let route =
+        req.extensions().get::<MatchedPath>().map_or_else(|| "unmatched".to_string(), |p| p.as_str().to_string());
     let response = next.run(req).await;
-    state.metrics.record(&method, &route, response.status().as_u16(), started.elapsed().as_secs_f64());
+    metrics.record(&method, &route, response.status().as_u16(), started.elapsed().as_secs_f64());
     response
 }
 
@@ -66,18 +71,32 @@ fn header(out: &mut String, name: &str, kind: &str, help: &str) {
 }
 
 /// The whole exposition.
-pub fn render(state: &SharedState) -> String {
+pub fn render(m: &Metrics, service: &Service) -> String {
     let mut out = String::new();
-    let m = &state.metrics;
-    header(&mut out, "msg_request_duration_seconds", "histogram", "HTTP request latency by route (to response headers).");
+    header(
+        &mut out,
+        "msg_request_duration_seconds",
+        "histogram",
+        "HTTP request latency by route (to response headers).",
+    );
     for ((method, route), h) in m.latency.lock().unwrap_or_else(|e| e.into_inner()).iter() {
-        write_histogram(&mut out, "msg_request_duration_seconds", &format!("method=\"{}\",route=\"{}\"", escape_label(method), escape_label(route)), h);
+        write_histogram(
+            &mut out,
+            "msg_request_duration_seconds",
+            &format!("method=\"{}\",route=\"{}\"", escape_label(method), escape_label(route)),
+            h,
+        );
     }
     header(&mut out, "msg_requests_total", "counter", "HTTP responses by route and status.");
     for ((method, route, status), c) in m.responses.lock().unwrap_or_else(|e| e.into_inner()).iter() {
-        let _ = writeln!(out, "msg_requests_total{{method=\"{}\",route=\"{}\",status=\"{status}\"}} {c}", escape_label(method), escape_label(route));
+        let _ = writeln!(
+            out,
+            "msg_requests_total{{method=\"{}\",route=\"{}\",status=\"{status}\"}} {c}",
+            escape_label(method),
+            escape_label(route)
+        );
     }
-    let engine = &state.engine;
+    let engine = &service.engine;
     let stats = engine.stats();
     header(&mut out, "msg_queue_depth", "gauge", "Frames queued or running in the engine.");
     let _ = writeln!(out, "msg_queue_depth {}", engine.queue_depth());
@@ -90,15 +109,23 @@ pub fn render(state: &SharedState) -> String {
     for (name, help, v) in [
         ("msg_model_frames_total", "Frames run through the model.", stats.frames_total.load(Ordering::Relaxed)),
         ("msg_batches_total", "Model batches run.", stats.batches_total.load(Ordering::Relaxed)),
-        ("msg_jobs_skipped_total", "Jobs dropped unrun because their client went away.", stats.jobs_skipped_total.load(Ordering::Relaxed)),
+        (
+            "msg_jobs_skipped_total",
+            "Jobs dropped unrun because their client went away.",
+            stats.jobs_skipped_total.load(Ordering::Relaxed),
+        ),
         ("msg_model_errors_total", "Batches whose model run failed.", stats.model_errors_total.load(Ordering::Relaxed)),
-        ("msg_frames_applied_total", "Frames applied to session graphs.", m.frames_applied.load(Ordering::Relaxed)),
+        (
+            "msg_frames_applied_total",
+            "Frames applied to session graphs.",
+            service.frames_applied.load(Ordering::Relaxed),
+        ),
     ] {
         header(&mut out, name, "counter", help);
         let _ = writeln!(out, "{name} {v}");
     }
     header(&mut out, "msg_sessions", "gauge", "Live sessions.");
-    let _ = writeln!(out, "msg_sessions {}", state.session_count());
+    let _ = writeln!(out, "msg_sessions {}", service.session_count());
     header(&mut out, "msg_ready", "gauge", "1 once the model is loaded and warmed up.");
     let _ = writeln!(out, "msg_ready {}", u8::from(engine.model_info().is_some()));
     out

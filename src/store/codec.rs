@@ -33,7 +33,13 @@ mod tests {
         FrameInput {
             frame_id: "f1".into(),
             place: vec![0.5, -1.25, f32::MIN_POSITIVE, 3.0e38],
-            detections: vec![DetectionInput { bbox: [1.0, 2.0, 3.5, 4.0], vector: vec![0.1; 8], label: Some(7), score: Some(0.9), uniq: Some("chair:12".into()) }],
+            detections: vec![DetectionInput {
+                bbox: [1.0, 2.0, 3.5, 4.0],
+                vector: vec![0.1; 8],
+                label: Some(7),
+                score: Some(0.9),
+                uniq: Some("chair:12".into()),
+            }],
             image_size: (256, 192),
         }
     }

@@ -35,7 +35,10 @@ impl SessionStore for MemoryStore {
         if sessions.contains_key(&meta.id) {
             return Err(StoreError::SessionExists(meta.id.clone()));
         }
-        sessions.insert(meta.id.clone(), Entry { meta: meta.clone(), last_active_ms: meta.created_at_ms, log: Vec::new(), snapshot: None });
+        sessions.insert(
+            meta.id.clone(),
+            Entry { meta: meta.clone(), last_active_ms: meta.created_at_ms, log: Vec::new(), snapshot: None },
+        );
         Ok(())
     }
 
@@ -83,7 +86,12 @@ impl SessionStore for MemoryStore {
         let mut all: Vec<SessionSummary> = self
             .sessions()
             .values()
-            .map(|e| SessionSummary { id: e.meta.id.clone(), frames: e.log.len() as u64, created_at_ms: e.meta.created_at_ms, last_active_ms: e.last_active_ms })
+            .map(|e| SessionSummary {
+                id: e.meta.id.clone(),
+                frames: e.log.len() as u64,
+                created_at_ms: e.meta.created_at_ms,
+                last_active_ms: e.last_active_ms,
+            })
             .collect();
         all.sort_by(|a, b| (a.created_at_ms, &a.id).cmp(&(b.created_at_ms, &b.id)));
         Ok(all)

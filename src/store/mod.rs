@@ -42,7 +42,9 @@ pub enum StoreError {
     #[error("session store: session {0:?} already exists")]
     SessionExists(String),
     /// The append does not continue the stored log (a lost or repeated write upstream).
-    #[error("session store: session {session:?} has {stored} frames stored; an append at {first_seq} does not continue it")]
+    #[error(
+        "session store: session {session:?} has {stored} frames stored; an append at {first_seq} does not continue it"
+    )]
     OutOfOrder { session: String, stored: u64, first_seq: u64 },
     /// Replaying the stored frames failed, so the stored session cannot be rebuilt.
     #[error("session store: session {session:?} cannot be replayed at frame {seq}: {detail}")]
@@ -97,14 +99,22 @@ impl StoredSession {
             None => (0, Mapper::new(self.meta.mapper)),
         };
         if mapper.config() != self.meta.mapper || mapper.places().len() as u64 != start {
-            return Err(StoreError::Replay { session: id, seq: start, detail: "the snapshot does not match the session".into() });
+            return Err(StoreError::Replay {
+                session: id,
+                seq: start,
+                detail: "the snapshot does not match the session".into(),
+            });
         }
         for (seq, frame) in (start..).zip(self.tail) {
             mapper.update(frame).map_err(|e| StoreError::Replay { session: id.clone(), seq, detail: e.to_string() })?;
         }
         let rebuilt = mapper.places().len() as u64;
         if rebuilt != self.frames {
-            return Err(StoreError::Replay { session: id, seq: rebuilt, detail: format!("{} frames are recorded but {rebuilt} could be read", self.frames) });
+            return Err(StoreError::Replay {
+                session: id,
+                seq: rebuilt,
+                detail: format!("{} frames are recorded but {rebuilt} could be read", self.frames),
+            });
         }
         Ok(mapper)
     }
@@ -117,6 +127,9 @@ pub struct RestoredSession {
     pub last_active_ms: u64,
     pub mapper: Mapper,
 }
+
+/// A stored session that could not be rebuilt, and why.
+pub type FailedRestore = (String, StoreError);
 
 /// Durable session storage. Methods block (disk I/O, fsync): call them from a blocking
 /// context (the engine thread, `spawn_blocking`), never directly on the async runtime.
@@ -156,7 +169,7 @@ pub trait SessionStore: Send + Sync + 'static {
 
     /// Loads and replays every stored session. One that cannot be rebuilt is reported and
     /// left in the store (for inspection), so it does not keep the others from starting.
-    fn restore_all(&self) -> Result<(Vec<RestoredSession>, Vec<(String, StoreError)>), StoreError> {
+    fn restore_all(&self) -> Result<(Vec<RestoredSession>, Vec<FailedRestore>), StoreError> {
         let mut restored = Vec::new();
         let mut failed = Vec::new();
         for summary in self.list()? {

@@ -47,7 +47,12 @@ struct SessionRow {
 
 impl SessionRow {
     fn summary(&self) -> SessionSummary {
-        SessionSummary { id: self.meta.id.clone(), frames: self.frames, created_at_ms: self.meta.created_at_ms, last_active_ms: self.last_active_ms }
+        SessionSummary {
+            id: self.meta.id.clone(),
+            frames: self.frames,
+            created_at_ms: self.meta.created_at_ms,
+            last_active_ms: self.last_active_ms,
+        }
     }
 }
 
@@ -74,7 +79,8 @@ impl RedbStore {
     pub fn open(dir: &Path) -> Result<RedbStore, StoreError> {
         std::fs::create_dir_all(dir).map_err(|e| StoreError::Database(format!("creating {}: {e}", dir.display())))?;
         let path = dir.join(FILE_NAME);
-        let db = Database::create(&path).map_err(|e| StoreError::Database(format!("opening {}: {e}", path.display())))?;
+        let db =
+            Database::create(&path).map_err(|e| StoreError::Database(format!("opening {}: {e}", path.display())))?;
         let store = RedbStore { db, path };
         // Create the tables once, so read transactions never meet a missing table.
         store.write(|txn| {
@@ -101,14 +107,18 @@ impl RedbStore {
         Ok(out)
     }
 
-    fn row(table: &impl ReadableTable<&'static str, &'static [u8]>, id: &str) -> Result<Option<SessionRow>, StoreError> {
+    fn row(
+        table: &impl ReadableTable<&'static str, &'static [u8]>,
+        id: &str,
+    ) -> Result<Option<SessionRow>, StoreError> {
         table.get(id)?.map(|v| decode("session row", v.value())).transpose()
     }
 }
 
 impl SessionStore for RedbStore {
     fn create(&self, meta: &SessionMeta) -> Result<(), StoreError> {
-        let row = encode("session row", &SessionRow { meta: meta.clone(), frames: 0, last_active_ms: meta.created_at_ms })?;
+        let row =
+            encode("session row", &SessionRow { meta: meta.clone(), frames: 0, last_active_ms: meta.created_at_ms })?;
         self.write(|txn| {
             let mut sessions = txn.open_table(SESSIONS)?;
             if sessions.get(meta.id.as_str())?.is_some() {
@@ -174,7 +184,12 @@ impl SessionStore for RedbStore {
         let snapshot = match read_snapshot(&txn, id) {
             Ok(Some(s)) if s.frames <= row.frames => Some(s),
             Ok(Some(s)) => {
-                tracing::warn!(session = id, snapshot_frames = s.frames, frames = row.frames, "snapshot is ahead of the log; replaying the whole log");
+                tracing::warn!(
+                    session = id,
+                    snapshot_frames = s.frames,
+                    frames = row.frames,
+                    "snapshot is ahead of the log; replaying the whole log"
+                );
                 None
             }
             Ok(None) => None,
@@ -190,11 +205,20 @@ impl SessionStore for RedbStore {
             let (key, value) = entry?;
             let seq = key.value().1;
             if seq != expected {
-                return Err(StoreError::Corrupt { what: "frame log", detail: format!("session {id:?}: frame {expected} is missing (next is {seq})") });
+                return Err(StoreError::Corrupt {
+                    what: "frame log",
+                    detail: format!("session {id:?}: frame {expected} is missing (next is {seq})"),
+                });
             }
             tail.push(decode("frame", value.value())?);
         }
-        Ok(Some(StoredSession { frames: row.frames, last_active_ms: row.last_active_ms, meta: row.meta, snapshot, tail }))
+        Ok(Some(StoredSession {
+            frames: row.frames,
+            last_active_ms: row.last_active_ms,
+            meta: row.meta,
+            snapshot,
+            tail,
+        }))
     }
 
     fn list(&self) -> Result<Vec<SessionSummary>, StoreError> {
@@ -237,7 +261,12 @@ impl SessionStore for RedbStore {
 }
 
 fn read_snapshot(txn: &redb::ReadTransaction, id: &str) -> Result<Option<Snapshot>, StoreError> {
-    let Some(header) = txn.open_table(SNAPSHOTS)?.get(id)?.map(|v| decode::<SnapshotHeader>("snapshot header", v.value())).transpose()? else {
+    let Some(header) = txn
+        .open_table(SNAPSHOTS)?
+        .get(id)?
+        .map(|v| decode::<SnapshotHeader>("snapshot header", v.value()))
+        .transpose()?
+    else {
         return Ok(None);
     };
     let mut bytes = Vec::with_capacity(header.bytes as usize);
@@ -245,7 +274,10 @@ fn read_snapshot(txn: &redb::ReadTransaction, id: &str) -> Result<Option<Snapsho
         bytes.extend_from_slice(entry?.1.value());
     }
     if bytes.len() as u64 != header.bytes {
-        return Err(StoreError::Corrupt { what: "snapshot", detail: format!("{} of {} bytes present", bytes.len(), header.bytes) });
+        return Err(StoreError::Corrupt {
+            what: "snapshot",
+            detail: format!("{} of {} bytes present", bytes.len(), header.bytes),
+        });
     }
     decode("snapshot", &bytes).map(Some)
 }

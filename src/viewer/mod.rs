@@ -2,14 +2,13 @@
 //! binary (no CDN, no build step), plus the JSON, thumbnail, subgraph and localisation
 //! routes it and other clients use.
 //!
-//! - [`thumbnail`]: JPEG previews of frames and their per-session store.
 //! - [`routes`]: axum handlers over any [`routes::SessionGraphs`], and [`routes::viewer_router`].
-//! - [`backend`]: [`routes::SessionGraphs`] for the server's own state.
+//!
+//! The server implements [`routes::SessionGraphs`] over its sessions
+//! (`server/viewer_backend.rs`) and maps [`routes::ViewerError`] to responses with every
+//! other error (`server/error.rs`); this module imports nothing from the server.
 
-pub mod backend;
-pub mod openapi;
 pub mod routes;
-pub mod thumbnail;
 
 use serde_json::{json, Value};
 
@@ -19,15 +18,9 @@ use crate::graph::scene_graph::node_link_json;
 const INDEX_HTML: &str = include_str!("../../assets/viewer/index.html");
 /// The viewer script, served at [`routes::APP_JS_PATH`].
 pub const APP_JS: &str = include_str!("../../assets/viewer/app.js");
-/// Longest side of the stored frame previews, in pixels.
-pub const THUMBNAIL_MAX_SIDE: u32 = 160;
 
 fn html_escape(s: &str) -> String {
-    s.replace('&', "&amp;")
-        .replace('<', "&lt;")
-        .replace('>', "&gt;")
-        .replace('"', "&quot;")
-        .replace('\'', "&#39;")
+    s.replace('&', "&amp;").replace('<', "&lt;").replace('>', "&gt;").replace('"', "&quot;").replace('\'', "&#39;")
 }
 
 /// The viewer page for one session; the script reads the id from `<body data-session>`.
@@ -66,13 +59,8 @@ mod tests {
     #[test]
     fn graph_json_adds_image_sizes_to_places() {
         let mut m = Mapper::new(MapperConfig::default());
-        m.update(FrameInput {
-            frame_id: "1".into(),
-            place: vec![1.0],
-            detections: vec![],
-            image_size: (256, 192),
-        })
-        .unwrap();
+        m.update(FrameInput { frame_id: "1".into(), place: vec![1.0], detections: vec![], image_size: (256, 192) })
+            .unwrap();
         let g = viewer_graph_json(&m);
         assert_eq!(g["nodes"][0]["image_size"], json!([256, 192]));
         assert_eq!(g["links"], node_link_json(&m)["links"]);

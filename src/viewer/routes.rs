@@ -9,17 +9,17 @@ use std::sync::Arc;
 use axum::extract::rejection::{JsonRejection, QueryRejection};
 use axum::extract::{Path, Query, State};
 use axum::http::header::{CACHE_CONTROL, CONTENT_TYPE};
-use axum::http::StatusCode;
 use axum::response::{Html, IntoResponse, Response};
 use axum::routing::{get, post};
 use axum::{Json, Router};
-use serde::{Deserialize, Serialize};
+use serde::Deserialize;
 use thiserror::Error;
 
 use crate::graph::localize::{localize, Localization, LocalizeError};
 use crate::graph::mapper::Mapper;
 use crate::graph::subgraph::{subgraph, SubgraphError, SubgraphSeed};
 use crate::pipeline::Detection;
+use crate::service::ServiceError;
 use crate::viewer::{viewer_graph_json, viewer_html, APP_JS};
 
 pub const APP_JS_PATH: &str = "/v1/viewer/app.js";
@@ -70,69 +70,14 @@ pub enum ViewerError {
     Localize(#[from] LocalizeError),
     #[error("invalid request: {0}")]
     InvalidRequest(String),
-    /// An error of the service itself (e.g. from the model), passed through as it would
-    /// answer it.
-    #[error("{message}")]
-    Service {
-        status: StatusCode,
-        error_type: String,
-        message: String,
-    },
+    /// An error of the service itself (e.g. from the model), answered as the service
+    /// answers it everywhere.
+    #[error(transparent)]
+    Service(#[from] ServiceError),
 }
 
-/// The service's error body shape: `{"error": ..., "error_type": ...}`.
-#[derive(Debug, Serialize, Deserialize)]
-pub struct ViewerErrorBody {
-    pub error: String,
-    pub error_type: String,
-}
-
-impl ViewerError {
-    pub fn status(&self) -> StatusCode {
-        match self {
-            ViewerError::SessionNotFound(_)
-            | ViewerError::ThumbnailNotFound { .. }
-            | ViewerError::Subgraph(_) => StatusCode::NOT_FOUND,
-            ViewerError::Localize(LocalizeError::Assignment(_)) => {
-                StatusCode::INTERNAL_SERVER_ERROR
-            }
-            ViewerError::Localize(_) => StatusCode::UNPROCESSABLE_ENTITY,
-            ViewerError::InvalidRequest(_) => StatusCode::BAD_REQUEST,
-            ViewerError::Service { status, .. } => *status,
-        }
-    }
-
-    pub fn error_type(&self) -> &str {
-        match self {
-            ViewerError::SessionNotFound(_) => "session_not_found",
-            ViewerError::ThumbnailNotFound { .. } => "thumbnail_not_found",
-            ViewerError::Subgraph(_) => "node_not_found",
-            ViewerError::Localize(LocalizeError::Assignment(_)) => "internal",
-            ViewerError::Localize(_) => "invalid_query",
-            ViewerError::InvalidRequest(_) => "invalid_request",
-            ViewerError::Service { error_type, .. } => error_type,
-        }
-    }
-}
-
-impl IntoResponse for ViewerError {
-    fn into_response(self) -> Response {
-        let body = ViewerErrorBody {
-            error: self.to_string(),
-            error_type: self.error_type().to_string(),
-        };
-        (self.status(), Json(body)).into_response()
-    }
-}
-
-fn mapper_of<G: SessionGraphs, R>(
-    graphs: &G,
-    session: &str,
-    f: impl FnOnce(&Mapper) -> R,
-) -> Result<R, ViewerError> {
-    graphs
-        .with_mapper(session, f)
-        .ok_or_else(|| ViewerError::SessionNotFound(session.to_string()))
+fn mapper_of<G: SessionGraphs, R>(graphs: &G, session: &str, f: impl FnOnce(&Mapper) -> R) -> Result<R, ViewerError> {
+    graphs.with_mapper(session, f).ok_or_else(|| ViewerError::SessionNotFound(session.to_string()))
 }
 
 /// `GET /v1/sessions/{id}/view`: the viewer page.
@@ -146,14 +91,7 @@ pub async fn view_page<G: SessionGraphs>(
 
 /// `GET /v1/viewer/app.js`: the viewer script.
 pub async fn app_js() -> Response {
-    (
-        [
-            (CONTENT_TYPE, "text/javascript; charset=utf-8"),
-            (CACHE_CONTROL, "no-cache"),
-        ],
-        APP_JS,
-    )
-        .into_response()
+    ([(CONTENT_TYPE, "text/javascript; charset=utf-8"), (CACHE_CONTROL, "no-cache")], APP_JS).into_response()
 }
 
 /// `GET /v1/sessions/{id}/view/graph.json`: node-link JSON plus place image sizes.
@@ -170,18 +108,10 @@ pub async fn thumbnail<G: SessionGraphs>(
     Path((id, frame_id)): Path<(String, String)>,
 ) -> Result<Response, ViewerError> {
     mapper_of(&*graphs, &id, |_| ())?;
-    let jpeg = graphs
-        .thumbnail(&id, &frame_id)
-        .ok_or(ViewerError::ThumbnailNotFound {
-            session: id,
-            frame_id,
-        })?;
+    let jpeg = graphs.thumbnail(&id, &frame_id).ok_or(ViewerError::ThumbnailNotFound { session: id, frame_id })?;
     // A frame's image never changes once accepted.
     Ok((
-        [
-            (CONTENT_TYPE, "image/jpeg"),
-            (CACHE_CONTROL, "private, max-age=86400, immutable"),
-        ],
+        [(CONTENT_TYPE, "image/jpeg"), (CACHE_CONTROL, "private, max-age=86400, immutable")],
         axum::body::Bytes::from_owner(jpeg),
     )
         .into_response())
@@ -213,13 +143,9 @@ pub struct SubgraphQuery {
 fn seed_of(q: &SubgraphQuery, mapper: &Mapper) -> Result<SubgraphSeed, ViewerError> {
     match (&q.node, &q.frame, q.object) {
         (Some(node), None, None) => Ok(SubgraphSeed::parse(node, mapper)?),
-        (None, Some(frame_id), None) => Ok(SubgraphSeed::Place {
-            frame_id: frame_id.clone(),
-        }),
+        (None, Some(frame_id), None) => Ok(SubgraphSeed::Place { frame_id: frame_id.clone() }),
         (None, None, Some(object_id)) => Ok(SubgraphSeed::Object { object_id }),
-        _ => Err(ViewerError::InvalidRequest(
-            "give exactly one of node, frame or object".into(),
-        )),
+        _ => Err(ViewerError::InvalidRequest("give exactly one of node, frame or object".into())),
     }
 }
 
@@ -232,16 +158,12 @@ pub async fn subgraph_route<G: SessionGraphs>(
 ) -> Result<Response, ViewerError> {
     let Query(q) = query.map_err(|e| ViewerError::InvalidRequest(e.body_text()))?;
     let hops = q.hops.unwrap_or(1);
-    let sub = mapper_of(&*graphs, &id, |m| {
-        seed_of(&q, m).and_then(|seed| Ok(subgraph(m, &seed, hops)?))
-    })??;
+    let sub = mapper_of(&*graphs, &id, |m| seed_of(&q, m).and_then(|seed| Ok(subgraph(m, &seed, hops)?)))??;
     Ok(match q.format.unwrap_or_default() {
         SubgraphFormat::Json => Json(sub).into_response(),
-        SubgraphFormat::Pairs => (
-            [(CONTENT_TYPE, "text/plain; charset=utf-8")],
-            sub.pairs_txt(&HashMap::new()),
-        )
-            .into_response(),
+        SubgraphFormat::Pairs => {
+            ([(CONTENT_TYPE, "text/plain; charset=utf-8")], sub.pairs_txt(&HashMap::new())).into_response()
+        }
     })
 }
 
@@ -269,27 +191,13 @@ pub async fn localize_route<G: SessionGraphs>(
     let Json(req) = body.map_err(|e| ViewerError::InvalidRequest(e.body_text()))?;
     let k = req.k.unwrap_or(DEFAULT_LOCALIZE_K);
     if k == 0 || k > MAX_LOCALIZE_K {
-        return Err(ViewerError::InvalidRequest(format!(
-            "k must be between 1 and {MAX_LOCALIZE_K}, got {k}"
-        )));
+        return Err(ViewerError::InvalidRequest(format!("k must be between 1 and {MAX_LOCALIZE_K}, got {k}")));
     }
     let image = base64::engine::general_purpose::STANDARD
         .decode(req.image_base64.trim())
-        .map_err(|e| {
-            ViewerError::InvalidRequest(format!("image_base64 is not valid base64: {e}"))
-        })?;
-    let vectors = graphs
-        .embed_query(
-            &id,
-            QueryImage {
-                image,
-                detections: req.detections,
-            },
-        )
-        .await?;
-    let found = mapper_of(&*graphs, &id, |m| {
-        localize(m, &vectors.place, &vectors.objects, k)
-    })??;
+        .map_err(|e| ViewerError::InvalidRequest(format!("image_base64 is not valid base64: {e}")))?;
+    let vectors = graphs.embed_query(&id, QueryImage { image, detections: req.detections }).await?;
+    let found = mapper_of(&*graphs, &id, |m| localize(m, &vectors.place, &vectors.objects, k))??;
     Ok(Json(found))
 }
 

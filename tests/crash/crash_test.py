@@ -16,14 +16,14 @@ import os
 import random
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import threading
 import time
-import urllib.error
-import urllib.request
+
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "pylib"))
+from msg_http import free_port, http, wait_ready  # noqa: E402
 
 CLASSES = ["background", "bathtub", "bed", "cabinet", "chair", "dishwasher", "fireplace", "oven",
            "refrigerator", "shelf", "sink", "sofa", "stool", "stove", "table", "toilet",
@@ -32,24 +32,6 @@ CLASSES = ["background", "bathtub", "bed", "cabinet", "chair", "dishwasher", "fi
 
 def log(msg):
     print(f"[crash_test] {msg}", file=sys.stderr, flush=True)
-
-
-def http(method, url, body=None, timeout=120):
-    data = None if body is None else json.dumps(body).encode()
-    req = urllib.request.Request(url, data=data, method=method, headers={"Content-Type": "application/json"})
-    try:
-        with urllib.request.urlopen(req, timeout=timeout) as r:
-            return r.status, json.loads(r.read() or b"null")
-    except urllib.error.HTTPError as e:
-        return e.code, json.loads(e.read() or b"null")
-
-
-def free_port():
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 class Server:
@@ -61,18 +43,10 @@ class Server:
                "--snapshot-every", str(args.snapshot_every)]
         self.log = open(log_path, "a")
         self.proc = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT)
-        deadline = time.time() + 180
-        while True:
-            if self.proc.poll() is not None:
-                raise SystemExit(f"server exited with {self.proc.returncode}; see {log_path}")
-            try:
-                if http("GET", self.base + "/ready", timeout=2)[0] == 200:
-                    return
-            except OSError:
-                pass
-            if time.time() > deadline:
-                raise SystemExit("server not ready after 180 s")
-            time.sleep(0.1)
+        try:
+            wait_ready(self.base, self.proc)
+        except SystemExit as e:
+            raise SystemExit(f"{e}; see {log_path}")
 
     def kill(self):
         self.proc.send_signal(signal.SIGKILL)
@@ -199,7 +173,7 @@ def main():
 def _try_send(base, sid, frame):
     try:
         return send(base, sid, frame)
-    except (OSError, urllib.error.URLError) as e:
+    except OSError as e:  # urllib.error.URLError is an OSError
         return (None, str(e))
 
 

@@ -13,32 +13,14 @@ import base64
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
 import threading
 import time
-import urllib.error
-import urllib.request
 
-
-def http(method, url, body=None, timeout=120):
-    data = None if body is None else json.dumps(body).encode()
-    req = urllib.request.Request(url, data=data, method=method, headers={"Content-Type": "application/json"})
-    try:
-        with urllib.request.urlopen(req, timeout=timeout) as r:
-            return r.status, json.loads(r.read() or b"null")
-    except urllib.error.HTTPError as e:
-        return e.code, json.loads(e.read() or b"null")
-
-
-def rss_mb(pid):
-    with open(f"/proc/{pid}/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    return 0.0
+sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "pylib"))
+from msg_http import free_port, http, rss_mb, wait_ready  # noqa: E402
 
 
 def percentile(xs, q):
@@ -65,25 +47,14 @@ def main():
     images = [base64.b64encode(open(os.path.join(args.data, f"{args.video}_frames", "lowres_wide", f"{args.video}_{f}.png"), "rb").read()).decode() for f in names]
 
     work = tempfile.mkdtemp(prefix="msg-load-")
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
+    port = free_port()
     base = f"http://127.0.0.1:{port}"
     log = open(os.path.join(work, "server.log"), "w")
     proc = subprocess.Popen([args.bin, "serve", "--host", "127.0.0.1", "--port", str(port), "--dinov2", args.dinov2, "--aomsg", args.aomsg,
                              "--data-dir", os.path.join(work, "data"), "--queue-capacity", str(args.queue_capacity), "--max-batch", str(args.max_batch)],
                             stdout=log, stderr=subprocess.STDOUT)
     try:
-        deadline = time.time() + 180
-        while True:
-            try:
-                if http("GET", base + "/ready", timeout=2)[0] == 200:
-                    break
-            except OSError:
-                pass
-            assert proc.poll() is None and time.time() < deadline, "server did not become ready"
-            time.sleep(0.1)
+        wait_ready(base, proc)
         sids = [http("POST", base + "/v1/sessions", {})[1]["id"] for _ in range(args.sessions)]
 
         lock = threading.Lock()

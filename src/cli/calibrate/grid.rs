@@ -30,11 +30,7 @@ pub struct ThresholdGrid {
 }
 
 fn number(s: &str) -> Result<f64, GridError> {
-    s.trim()
-        .parse::<f64>()
-        .ok()
-        .filter(|v| v.is_finite())
-        .ok_or_else(|| GridError::Number(s.to_string()))
+    s.trim().parse::<f64>().ok().filter(|v| v.is_finite()).ok_or_else(|| GridError::Number(s.to_string()))
 }
 
 impl FromStr for ThresholdGrid {
@@ -45,17 +41,9 @@ impl FromStr for ThresholdGrid {
         let grid = match parts.as_slice() {
             [one] => {
                 let v = number(one)?;
-                ThresholdGrid {
-                    start: v,
-                    end: v,
-                    step: 1.0,
-                }
+                ThresholdGrid { start: v, end: v, step: 1.0 }
             }
-            [a, b, step] => ThresholdGrid {
-                start: number(a)?,
-                end: number(b)?,
-                step: number(step)?,
-            },
+            [a, b, step] => ThresholdGrid { start: number(a)?, end: number(b)?, step: number(step)? },
             _ => return Err(GridError::Format(s.to_string())),
         };
         grid.values().map(|_| grid)
@@ -71,22 +59,14 @@ impl ThresholdGrid {
             return Err(GridError::Step(self.step));
         }
         if self.end < self.start {
-            return Err(GridError::Reversed {
-                start: self.start,
-                end: self.end,
-            });
+            return Err(GridError::Reversed { start: self.start, end: self.end });
         }
         let span = (self.end - self.start) / self.step;
         if span >= MAX_POINTS as f64 {
-            return Err(GridError::TooMany {
-                points: span as usize + 1,
-            });
+            return Err(GridError::TooMany { points: span as usize + 1 });
         }
         let n = (span + 1e-9).floor() as usize + 1;
-        Ok((0..n)
-            .map(|i| ((self.start + i as f64 * self.step) * 1e9).round() / 1e9)
-            .map(|v| v as f32)
-            .collect())
+        Ok((0..n).map(|i| ((self.start + i as f64 * self.step) * 1e9).round() / 1e9).map(|v| v as f32).collect())
     }
 }
 
@@ -102,10 +82,7 @@ mod tests {
     fn steps_include_the_end_without_drift() {
         assert_eq!(values("0.1:0.3:0.1"), vec![0.1, 0.2, 0.3]);
         assert_eq!(values("0:1:0.25"), vec![0.0, 0.25, 0.5, 0.75, 1.0]);
-        assert_eq!(
-            values("0.579676:0.779676:0.1"),
-            vec![0.579676, 0.679676, 0.779676]
-        );
+        assert_eq!(values("0.579676:0.779676:0.1"), vec![0.579676, 0.679676, 0.779676]);
         assert_eq!(values("0.5"), vec![0.5]);
         assert_eq!(values("0:0.95:0.5"), vec![0.0, 0.5]);
     }

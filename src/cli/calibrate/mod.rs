@@ -19,10 +19,10 @@ use self::plot::{LineChart, Series};
 use self::replay::{frame_inputs, score, ReplayVideo, Scores};
 use super::infer::{mapper_config, prediction_file};
 use super::video::{read_detections_file, run_video, DetectionSource};
-use super::Precision;
 use crate::eval::dataset::{video_dirs, GtVideo};
 use crate::graph::mapper::MapperConfig;
-use crate::model::embedder::{Embedder, Mode};
+use crate::model::embedder::Mode;
+use crate::model::spec::ModelArgs;
 
 /// Width and height of calibration.png.
 pub const PLOT_SIZE: (u32, u32) = (800, 500);
@@ -34,14 +34,8 @@ pub struct CalibrateArgs {
     /// MSG-format dataset folder: one subfolder per video with refine_topo_gt.json.
     #[arg(long, env = "MSG_DATASET")]
     pub dataset: PathBuf,
-    /// DINOv2 folder (config.json + model.safetensors).
-    #[arg(long, env = "MSG_DINOV2")]
-    pub dinov2: PathBuf,
-    /// AoMSG checkpoint (.pth as published, or .safetensors); needed for --mode aomsg.
-    #[arg(long, env = "MSG_AOMSG")]
-    pub aomsg: Option<PathBuf>,
-    #[arg(long, default_value = "aomsg", env = "MSG_MODE")]
-    pub mode: Mode,
+    #[command(flatten)]
+    pub model: ModelArgs,
     /// Detector boxes instead of GT: a folder with `<video>/results.json` (or
     /// `eval_results.json`) in results.json format.
     #[arg(long)]
@@ -55,8 +49,6 @@ pub struct CalibrateArgs {
     /// Frames per model batch.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
-    #[arg(long, value_enum, default_value = "f32")]
-    pub precision: Precision,
     /// Output folder for calibration.json and calibration.png.
     #[arg(long)]
     pub out: PathBuf,
@@ -100,13 +92,10 @@ pub struct Calibration {
 
 /// The first point with the highest `metric` (the lowest threshold on ties); NaN never wins.
 fn argmax(points: &[CurvePoint], metric: impl Fn(&Scores) -> f64) -> Option<&CurvePoint> {
-    points.iter().filter(|p| !metric(&p.scores).is_nan()).fold(
-        None,
-        |best: Option<&CurvePoint>, p| match best {
-            Some(b) if metric(&b.scores) >= metric(&p.scores) => Some(b),
-            _ => Some(p),
-        },
-    )
+    points.iter().filter(|p| !metric(&p.scores).is_nan()).fold(None, |best: Option<&CurvePoint>, p| match best {
+        Some(b) if metric(&b.scores) >= metric(&p.scores) => Some(b),
+        _ => Some(p),
+    })
 }
 
 fn curve(
@@ -117,49 +106,20 @@ fn curve(
 ) -> Result<Curve> {
     let points = thresholds
         .iter()
-        .map(|&t| {
-            Ok(CurvePoint {
-                threshold: t,
-                scores: score(videos, config(t))?,
-            })
-        })
+        .map(|&t| Ok(CurvePoint { threshold: t, scores: score(videos, config(t))? }))
         .collect::<Result<Vec<_>>>()?;
-    Ok(Curve {
-        fixed_threshold: fixed,
-        points,
-    })
+    Ok(Curve { fixed_threshold: fixed, points })
 }
 
 /// Sweeps both grids over already embedded videos.
-pub fn calibrate(
-    videos: &[ReplayVideo],
-    mode: Mode,
-    pp_grid: &[f32],
-    object_grid: &[f32],
-) -> Result<Calibration> {
+pub fn calibrate(videos: &[ReplayVideo], mode: Mode, pp_grid: &[f32], object_grid: &[f32]) -> Result<Calibration> {
     let published = mapper_config(mode, None, None);
-    let pp_curve = curve(
-        videos,
-        pp_grid,
-        |t| MapperConfig {
-            pp_threshold: t,
-            ..published
-        },
-        published.object_threshold,
-    )?;
-    let object_curve = curve(
-        videos,
-        object_grid,
-        |t| MapperConfig {
-            object_threshold: t,
-            ..published
-        },
-        published.pp_threshold,
-    )?;
-    let best_pp = argmax(&pp_curve.points, |s| s.pp_iou)
-        .context("no place threshold gave a finite PP IoU")?;
-    let best_po = argmax(&object_curve.points, |s| s.po_iou)
-        .context("no object threshold gave a finite PO IoU")?;
+    let pp_curve =
+        curve(videos, pp_grid, |t| MapperConfig { pp_threshold: t, ..published }, published.object_threshold)?;
+    let object_curve =
+        curve(videos, object_grid, |t| MapperConfig { object_threshold: t, ..published }, published.pp_threshold)?;
+    let best_pp = argmax(&pp_curve.points, |s| s.pp_iou).context("no place threshold gave a finite PP IoU")?;
+    let best_po = argmax(&object_curve.points, |s| s.po_iou).context("no object threshold gave a finite PO IoU")?;
     Ok(Calibration {
         mode: mode.to_string(),
         videos: videos.iter().map(|v| v.gt.video_id.clone()).collect(),
@@ -182,28 +142,11 @@ pub fn calibrate(
 /// The two curves on one chart: x the threshold, y the IoU (0 to the next tenth above the
 /// highest value).
 pub fn plot(c: &Calibration) -> LineChart {
-    let pp: Vec<(f64, f64)> = c
-        .pp_curve
-        .points
-        .iter()
-        .map(|p| (f64::from(p.threshold), p.scores.pp_iou))
-        .collect();
-    let po: Vec<(f64, f64)> = c
-        .object_curve
-        .points
-        .iter()
-        .map(|p| (f64::from(p.threshold), p.scores.po_iou))
-        .collect();
+    let pp: Vec<(f64, f64)> = c.pp_curve.points.iter().map(|p| (f64::from(p.threshold), p.scores.pp_iou)).collect();
+    let po: Vec<(f64, f64)> = c.object_curve.points.iter().map(|p| (f64::from(p.threshold), p.scores.po_iou)).collect();
     let xs = pp.iter().chain(&po).map(|p| p.0);
-    let (x0, x1) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| {
-        (a.min(x), b.max(x))
-    });
-    let y_top = pp
-        .iter()
-        .chain(&po)
-        .map(|p| p.1)
-        .filter(|y| y.is_finite())
-        .fold(0.0f64, f64::max);
+    let (x0, x1) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(x), b.max(x)));
+    let y_top = pp.iter().chain(&po).map(|p| p.1).filter(|y| y.is_finite()).fold(0.0f64, f64::max);
     let y_top = ((y_top * 10.0).ceil() / 10.0).clamp(0.1, 1.0);
     LineChart {
         width: PLOT_SIZE.0,
@@ -211,31 +154,16 @@ pub fn plot(c: &Calibration) -> LineChart {
         x_range: (x0, x1),
         y_range: (0.0, y_top),
         series: vec![
-            Series {
-                color: PP_COLOR,
-                points: pp,
-                marker: Some((f64::from(c.best.pp_threshold), c.best.pp_iou)),
-            },
-            Series {
-                color: PO_COLOR,
-                points: po,
-                marker: Some((f64::from(c.best.object_threshold), c.best.po_iou)),
-            },
+            Series { color: PP_COLOR, points: pp, marker: Some((f64::from(c.best.pp_threshold), c.best.pp_iou)) },
+            Series { color: PO_COLOR, points: po, marker: Some((f64::from(c.best.object_threshold), c.best.po_iou)) },
         ],
     }
 }
 
 /// Runs the model over every video with frames and keeps what the mapper needs.
 fn embed_videos(args: &CalibrateArgs) -> Result<Vec<ReplayVideo>> {
-    let device = super::device()?;
-    let embedder = Embedder::load(
-        args.mode,
-        &args.dinov2,
-        args.aomsg.as_deref(),
-        &device,
-        args.precision.numerics_on(&device)?,
-    )?;
-    let config = mapper_config(args.mode, None, None);
+    let (embedder, _device) = args.model.load_on_device()?;
+    let config = mapper_config(args.model.mode, None, None);
     let mut videos = Vec::new();
     for dir in video_dirs(&args.dataset)? {
         let gt = GtVideo::load(&dir)?;
@@ -246,50 +174,30 @@ fn embed_videos(args: &CalibrateArgs) -> Result<Vec<ReplayVideo>> {
         }
         let source = match &args.detections {
             None => DetectionSource::GroundTruth,
-            Some(d) => {
-                DetectionSource::Detector(read_detections_file(&prediction_file(d, &gt.video_id)?)?)
-            }
+            Some(d) => DetectionSource::Detector(read_detections_file(&prediction_file(d, &gt.video_id)?)?),
         };
-        let run = run_video(
-            &embedder,
-            &gt,
-            &|f| gt.frame_path(f),
-            &source,
-            config,
-            args.batch,
-        )?;
+        let run = run_video(&embedder, &gt, &|f| gt.frame_path(f), &source, config, args.batch)?;
         tracing::info!(video = %gt.video_id, frames = run.frames, seconds = run.seconds, "embedded");
         let frames = frame_inputs(&run)?;
         videos.push(ReplayVideo { gt, frames });
     }
     if videos.is_empty() {
-        anyhow::bail!(
-            "{}: no video has a frames folder (<vid>_frames/lowres_wide)",
-            args.dataset.display()
-        );
+        anyhow::bail!("{}: no video has a frames folder (<vid>_frames/lowres_wide)", args.dataset.display());
     }
     Ok(videos)
 }
 
 pub fn run(args: CalibrateArgs) -> Result<()> {
     let pp_grid = args.pp_thresholds.values().context("--pp-thresholds")?;
-    let object_grid = args
-        .object_thresholds
-        .values()
-        .context("--object-thresholds")?;
+    let object_grid = args.object_thresholds.values().context("--object-thresholds")?;
     let videos = embed_videos(&args)?;
-    let calibration = calibrate(&videos, args.mode, &pp_grid, &object_grid)?;
-    std::fs::create_dir_all(&args.out)
-        .with_context(|| format!("{}: cannot create", args.out.display()))?;
+    let calibration = calibrate(&videos, args.model.mode, &pp_grid, &object_grid)?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("{}: cannot create", args.out.display()))?;
     let json = serde_json::to_string_pretty(&calibration)?;
     let json_path = args.out.join("calibration.json");
-    std::fs::write(&json_path, &json)
-        .with_context(|| format!("{}: cannot write", json_path.display()))?;
+    std::fs::write(&json_path, &json).with_context(|| format!("{}: cannot write", json_path.display()))?;
     let png_path = args.out.join("calibration.png");
-    plot(&calibration)
-        .render()
-        .save(&png_path)
-        .with_context(|| format!("{}: cannot write", png_path.display()))?;
+    plot(&calibration).render().save(&png_path).with_context(|| format!("{}: cannot write", png_path.display()))?;
     println!("{json}");
     Ok(())
 }
@@ -299,24 +207,12 @@ mod tests {
     use super::*;
 
     fn point(threshold: f32, pp_iou: f64) -> CurvePoint {
-        CurvePoint {
-            threshold,
-            scores: Scores {
-                pp_iou,
-                po_iou: 0.0,
-                graph_iou: 0.0,
-            },
-        }
+        CurvePoint { threshold, scores: Scores { pp_iou, po_iou: 0.0, graph_iou: 0.0 } }
     }
 
     #[test]
     fn argmax_takes_the_first_highest_and_skips_nan() {
-        let pts = vec![
-            point(0.1, 0.2),
-            point(0.2, f64::NAN),
-            point(0.3, 0.5),
-            point(0.4, 0.5),
-        ];
+        let pts = vec![point(0.1, 0.2), point(0.2, f64::NAN), point(0.3, 0.5), point(0.4, 0.5)];
         assert_eq!(argmax(&pts, |s| s.pp_iou).unwrap().threshold, 0.3);
         assert!(argmax(&[point(0.1, f64::NAN)], |s| s.pp_iou).is_none());
     }

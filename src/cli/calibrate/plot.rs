@@ -72,33 +72,21 @@ impl Canvas {
 impl LineChart {
     fn to_pixel(&self, (x, y): (f64, f64)) -> (i64, i64) {
         let span = |(a, b): (f64, f64)| if b > a { b - a } else { 1.0 };
-        let (w, h) = (
-            i64::from(self.width) - 2 * MARGIN,
-            i64::from(self.height) - 2 * MARGIN,
-        );
+        let (w, h) = (i64::from(self.width) - 2 * MARGIN, i64::from(self.height) - 2 * MARGIN);
         let px = MARGIN + ((x - self.x_range.0) / span(self.x_range) * w as f64).round() as i64;
-        let py = i64::from(self.height)
-            - MARGIN
-            - ((y - self.y_range.0) / span(self.y_range) * h as f64).round() as i64;
+        let py =
+            i64::from(self.height) - MARGIN - ((y - self.y_range.0) / span(self.y_range) * h as f64).round() as i64;
         (px, py)
     }
 
     pub fn render(&self) -> RgbImage {
-        let mut c = Canvas {
-            img: RgbImage::from_pixel(self.width, self.height, BACKGROUND),
-        };
+        let mut c = Canvas { img: RgbImage::from_pixel(self.width, self.height, BACKGROUND) };
         let (left, bottom) = (MARGIN, i64::from(self.height) - MARGIN);
         let (right, top) = (i64::from(self.width) - MARGIN, MARGIN);
         for i in 0..=TICKS {
             let f = i as f64 / TICKS as f64;
-            let (x, _) = self.to_pixel((
-                self.x_range.0 + f * (self.x_range.1 - self.x_range.0),
-                self.y_range.0,
-            ));
-            let (_, y) = self.to_pixel((
-                self.x_range.0,
-                self.y_range.0 + f * (self.y_range.1 - self.y_range.0),
-            ));
+            let (x, _) = self.to_pixel((self.x_range.0 + f * (self.x_range.1 - self.x_range.0), self.y_range.0));
+            let (_, y) = self.to_pixel((self.x_range.0, self.y_range.0 + f * (self.y_range.1 - self.y_range.0)));
             if i > 0 {
                 c.line((x, bottom - 1), (x, top), 0, GRID);
                 c.line((left + 1, y), (right, y), 0, GRID);
@@ -109,12 +97,8 @@ impl LineChart {
         c.line((left, bottom), (right, bottom), 0, AXIS);
         c.line((left, bottom), (left, top), 0, AXIS);
         for s in &self.series {
-            let pts: Vec<(i64, i64)> = s
-                .points
-                .iter()
-                .filter(|p| p.0.is_finite() && p.1.is_finite())
-                .map(|&p| self.to_pixel(p))
-                .collect();
+            let pts: Vec<(i64, i64)> =
+                s.points.iter().filter(|p| p.0.is_finite() && p.1.is_finite()).map(|&p| self.to_pixel(p)).collect();
             for pair in pts.windows(2) {
                 c.line(pair[0], pair[1], 1, s.color);
             }
@@ -142,11 +126,7 @@ mod tests {
             height: 100,
             x_range: (0.0, 1.0),
             y_range: (0.0, 1.0),
-            series: vec![Series {
-                color: red,
-                points: vec![(0.0, 0.0), (1.0, 1.0)],
-                marker: Some((0.5, 0.5)),
-            }],
+            series: vec![Series { color: red, points: vec![(0.0, 0.0), (1.0, 1.0)], marker: Some((0.5, 0.5)) }],
         };
         let img = chart.render();
         assert_eq!(img.dimensions(), (200, 100));

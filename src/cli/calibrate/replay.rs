@@ -37,13 +37,9 @@ pub fn frame_inputs(run: &VideoRun) -> Result<Vec<FrameInput>> {
             let (lo, hi) = (emb.offsets[i] as usize, emb.offsets[i + 1] as usize);
             let detections = (lo..hi)
                 .map(|k| {
-                    let a = meta.get(&(i, k - lo)).with_context(|| {
-                        format!(
-                            "frame {}: detection {} has no appearance",
-                            place.frame_id,
-                            k - lo
-                        )
-                    })?;
+                    let a = meta
+                        .get(&(i, k - lo))
+                        .with_context(|| format!("frame {}: detection {} has no appearance", place.frame_id, k - lo))?;
                     Ok(DetectionInput {
                         bbox: emb.boxes_224[k],
                         vector: emb.objects[k].clone(),
@@ -66,9 +62,7 @@ pub fn frame_inputs(run: &VideoRun) -> Result<Vec<FrameInput>> {
 pub fn replay(frames: &[FrameInput], config: MapperConfig) -> Result<Mapper> {
     let mut mapper = Mapper::new(config);
     for f in frames {
-        mapper
-            .update(f.clone())
-            .with_context(|| format!("replaying frame {}", f.frame_id))?;
+        mapper.update(f.clone()).with_context(|| format!("replaying frame {}", f.frame_id))?;
     }
     Ok(mapper)
 }
@@ -82,25 +76,15 @@ pub struct Scores {
 }
 
 pub fn score(videos: &[ReplayVideo], config: MapperConfig) -> Result<Scores> {
-    let mut sum = Scores {
-        pp_iou: 0.0,
-        po_iou: 0.0,
-        graph_iou: 0.0,
-    };
+    let mut sum = Scores { pp_iou: 0.0, po_iou: 0.0, graph_iou: 0.0 };
     for v in videos {
         let mapper = replay(&v.frames, config)?;
-        let prediction =
-            Prediction::from_results(&results_json(&mapper, &v.gt.video_id, false), "calibrate");
-        let m = evaluate_video(&v.gt, &prediction)
-            .with_context(|| format!("evaluating video {}", v.gt.video_id))?;
+        let prediction = Prediction::from_results(&results_json(&mapper, &v.gt.video_id, false), "calibrate");
+        let m = evaluate_video(&v.gt, &prediction).with_context(|| format!("evaluating video {}", v.gt.video_id))?;
         sum.pp_iou += m.pp_iou;
         sum.po_iou += m.po_iou;
         sum.graph_iou += m.graph_iou;
     }
     let n = videos.len().max(1) as f64;
-    Ok(Scores {
-        pp_iou: sum.pp_iou / n,
-        po_iou: sum.po_iou / n,
-        graph_iou: sum.graph_iou / n,
-    })
+    Ok(Scores { pp_iou: sum.pp_iou / n, po_iou: sum.po_iou / n, graph_iou: sum.graph_iou / n })
 }

@@ -16,10 +16,12 @@ use tokio::sync::broadcast::error::RecvError;
 
 use crate::server::dto::{ErrorBody, FrameDelta};
 use crate::server::error::ApiError;
-use crate::server::events::Event;
-use crate::server::state::{SessionEntry, SharedState};
+use crate::server::state::SharedState;
+use crate::service::events::Event;
+use crate::service::SessionEntry;
 
 #[derive(Debug, serde::Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct EventsQuery {
     /// Same as the `Last-Event-ID` header (the header wins).
     pub last_event_id: Option<u64>,
@@ -84,7 +86,7 @@ pub async fn events(
     headers: HeaderMap,
     query: Result<Query<EventsQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Response, ApiError> {
-    let entry = state.session(&id)?;
+    let entry = state.service.session(&id)?;
     let query = query.map_err(|e| ApiError::InvalidRequest(e.body_text()))?;
     let header = match headers.get("last-event-id") {
         Some(v) => Some(
@@ -96,6 +98,6 @@ pub async fn events(
         None => None,
     };
     let after = header.or(query.last_event_id);
-    let events = futures_util::StreamExt::take_until(follow(entry, after), state.closed());
+    let events = futures_util::StreamExt::take_until(follow(entry, after), state.service.closed());
     Ok(Sse::new(events).keep_alive(KeepAlive::new().interval(Duration::from_secs(15))).into_response())
 }

@@ -10,11 +10,12 @@ use axum::Json;
 use utoipa::ToSchema;
 
 use crate::pipeline::Detection;
-use crate::server::dto::{DetectionIn, ErrorBody, FramesRequest, FramesResponse};
+use crate::server::dto::{DetectionIn, ErrorBody, FrameIn, FramesRequest, FramesResponse};
 use crate::server::error::ApiError;
-use crate::server::ingest::{self, RawFrame};
 use crate::server::routes::body_bytes;
 use crate::server::state::SharedState;
+use crate::service::ingest::{self, RawFrame};
+use crate::service::ServiceError;
 
 /// The multipart form: one binary part per frame, named by its frame id (part order is
 /// apply order), and an optional `detections` part.
@@ -44,7 +45,10 @@ async fn read_multipart(mut mp: Multipart, limit: usize) -> Result<Vec<RawFrame>
     let mut images: Vec<(String, Vec<u8>)> = Vec::new();
     let mut detections: Option<HashMap<String, Vec<DetectionIn>>> = None;
     while let Some(field) = mp.next_field().await.map_err(&err)? {
-        let name = field.name().map(str::to_string).ok_or_else(|| ApiError::MalformedMultipart("a part has no name".into()))?;
+        let name = field
+            .name()
+            .map(str::to_string)
+            .ok_or_else(|| ApiError::MalformedMultipart("a part has no name".into()))?;
         let data = field.bytes().await.map_err(&err)?;
         if name == "detections" {
             if detections.is_some() {
@@ -64,7 +68,9 @@ async fn read_multipart(mut mp: Multipart, limit: usize) -> Result<Vec<RawFrame>
         })
         .collect();
     if let Some(orphan) = detections.keys().next() {
-        return Err(ApiError::InvalidRequest(format!("detections given for frame {orphan:?}, which has no image part")));
+        return Err(ApiError::InvalidRequest(format!(
+            "detections given for frame {orphan:?}, which has no image part"
+        )));
     }
     Ok(frames)
 }
@@ -96,31 +102,35 @@ fn is_json(content_type: &str) -> bool {
         (status = 429, description = "Queue full", body = ErrorBody),
         (status = 503, description = "Model not ready", body = ErrorBody),
     ))]
-pub async fn post_frames(State(state): State<SharedState>, Path(id): Path<String>, req: Request) -> Result<Json<FramesResponse>, ApiError> {
-    let entry = state.session(&id)?;
-    if state.engine.model_info().is_none() {
-        return Err(ApiError::from(crate::engine::SubmitError::NotReady));
+pub async fn post_frames(
+    State(state): State<SharedState>,
+    Path(id): Path<String>,
+    req: Request,
+) -> Result<Json<FramesResponse>, ApiError> {
+    let entry = state.service.session(&id)?;
+    if state.service.engine.model_info().is_none() {
+        return Err(ServiceError::from(crate::engine::SubmitError::NotReady).into());
     }
-    ingest::shed_when_full(&state, 1)?;
-    let limit = state.limits.max_body_bytes;
+    ingest::shed_when_full(&state.service, 1)?;
+    let limit = state.http.max_body_bytes;
     let content_type = req.headers().get(CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
     let raw = if is_json(&content_type) {
         let bytes = body_bytes(axum::body::Bytes::from_request(req, &()).await, limit)?;
         let body: FramesRequest = serde_json::from_slice(&bytes).map_err(ApiError::from_json)?;
-        body.frames.into_iter().map(RawFrame::from_json).collect::<Result<Vec<_>, _>>()?
+        body.frames.into_iter().map(FrameIn::into_raw).collect::<Result<Vec<_>, _>>()?
     } else if content_type.to_ascii_lowercase().starts_with("multipart/form-data") {
         let mp = Multipart::from_request(req, &()).await.map_err(|e| ApiError::MalformedMultipart(e.body_text()))?;
         read_multipart(mp, limit).await?
     } else {
         return Err(ApiError::UnsupportedMediaType(content_type));
     };
-    ingest::shed_when_full(&state, raw.len())?;
+    ingest::shed_when_full(&state.service, raw.len())?;
     let box_source = entry.lock().session.config.box_source;
-    let checked = ingest::check_frames(&state.limits, box_source, raw).await?;
+    let checked = ingest::check_frames(&state.service.limits, box_source, raw).await?;
     let n = checked.len();
     // If this request is dropped (client gone) before the model runs, dropping `rx`
     // abandons the job and nothing is applied.
-    let rx = ingest::submit(&state, &entry, checked, None)?;
+    let rx = ingest::submit(&state.service, &entry, checked, None)?;
     let frames = ingest::applied(rx).await?;
     tracing::debug!(session = %id, frames = n, "frames applied");
     Ok(Json(FramesResponse { session_id: id, frames }))

@@ -27,6 +27,7 @@ pub enum GraphFormat {
 }
 
 #[derive(Debug, serde::Deserialize, utoipa::IntoParams)]
+#[into_params(parameter_in = Query)]
 pub struct GraphQuery {
     /// Default `node-link`.
     pub format: Option<GraphFormat>,
@@ -54,15 +55,21 @@ pub async fn get_graph(
     Path(id): Path<String>,
     query: Result<Query<GraphQuery>, axum::extract::rejection::QueryRejection>,
 ) -> Result<Response, ApiError> {
-    let entry = state.session(&id)?;
-    let Query(q) = query.map_err(|e| ApiError::InvalidRequest(format!("{} (format: node-link, results, graphml or pairs)", e.body_text())))?;
+    let entry = state.service.session(&id)?;
+    let Query(q) = query.map_err(|e| {
+        ApiError::InvalidRequest(format!("{} (format: node-link, results, graphml or pairs)", e.body_text()))
+    })?;
     // Exports are O(N^2) for `results`; the lock is held only while building the text.
     let live = entry.lock();
     let mapper = live.session.mapper();
     Ok(match q.format.unwrap_or_default() {
         GraphFormat::NodeLink => Json(node_link_json(mapper)).into_response(),
-        GraphFormat::Results => Json(results_json(mapper, q.video_id.as_deref().unwrap_or(&id), q.pp_sim)).into_response(),
+        GraphFormat::Results => {
+            Json(results_json(mapper, q.video_id.as_deref().unwrap_or(&id), q.pp_sim)).into_response()
+        }
         GraphFormat::Graphml => ([(CONTENT_TYPE, "application/graphml+xml")], graphml(mapper)).into_response(),
-        GraphFormat::Pairs => ([(CONTENT_TYPE, "text/plain; charset=utf-8")], pairs_txt(mapper, &HashMap::new())).into_response(),
+        GraphFormat::Pairs => {
+            ([(CONTENT_TYPE, "text/plain; charset=utf-8")], pairs_txt(mapper, &HashMap::new())).into_response()
+        }
     })
 }

@@ -7,13 +7,13 @@ pub mod sessions;
 pub mod stream;
 pub mod system;
 
-use std::sync::Arc;
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
 use axum::extract::DefaultBodyLimit;
 use axum::http::{StatusCode, Uri};
 use axum::routing::{get, post};
 use axum::{middleware, Router};
+use std::sync::Arc;
 use tower_http::trace::{DefaultOnFailure, TraceLayer};
 use tracing::Level;
 
@@ -21,6 +21,7 @@ use crate::server::auth;
 use crate::server::error::ApiError;
 use crate::server::metrics;
 use crate::server::state::SharedState;
+use crate::server::viewer_backend::ServiceGraphs;
 
 /// A buffered body, with axum's rejections (notably the body limit) turned into ApiError.
 pub fn body_bytes(body: Result<Bytes, BytesRejection>, limit: usize) -> Result<Bytes, ApiError> {
@@ -56,17 +57,14 @@ pub fn router(state: SharedState) -> Router {
         .route("/v1/sessions/{id}/ws", get(stream::websocket))
         .route("/v1/sessions/{id}/graph", get(graph::get_graph))
         // The web viewer, thumbnails, localize and subgraph (src/viewer).
-        .merge(crate::viewer::routes::viewer_router(Arc::new(crate::viewer::backend::AppGraphs::new(
-            state.clone(),
-            state.thumbnails.clone(),
-        ))))
+        .merge(crate::viewer::routes::viewer_router(Arc::new(ServiceGraphs::new(state.service.clone()))))
         // route_layer: runs after routing, so the metric is labelled with the route template.
-        .route_layer(middleware::from_fn_with_state(state.clone(), metrics::track))
+        .route_layer(middleware::from_fn_with_state(state.metrics.clone(), metrics::track))
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
-        .layer(DefaultBodyLimit::max(state.limits.max_body_bytes))
+        .layer(DefaultBodyLimit::max(state.http.max_body_bytes))
         // Outside the routes and the fallback: without the key, an unknown path is 401 too.
-        .layer(middleware::from_fn_with_state(state.clone(), auth::require_key))
+        .layer(middleware::from_fn_with_state(state.api_key.clone(), auth::require_key))
         // Failures are logged once, with their reason, by ApiError; a 503 from /ready while
         // loading is expected and not worth an error line per probe.
         .layer(TraceLayer::new_for_http().on_failure(DefaultOnFailure::new().level(Level::DEBUG)))

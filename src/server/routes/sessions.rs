@@ -5,35 +5,23 @@ use axum::extract::{Path, State};
 use axum::http::StatusCode;
 use axum::Json;
 
-use crate::server::dto::{CreateSession, ErrorBody, SessionConfigOut, SessionCounts, SessionCreated, SessionInfo, SessionList, SessionTimings};
-use crate::server::error::ApiError;
-use crate::server::routes::body_bytes;
-use crate::server::state::{SessionEntry, SharedState};
-use crate::session::SessionConfig;
 use crate::model::embedder::Mode;
 use crate::model::preprocess::BoxSource;
+use crate::server::dto::{
+    CreateSession, ErrorBody, SessionConfigOut, SessionCounts, SessionCreated, SessionInfo, SessionList, SessionTimings,
+};
+use crate::server::error::ApiError;
+use crate::server::routes::body_bytes;
+use crate::server::state::SharedState;
+use crate::service::{NewSession, Service, SessionEntry};
 
-fn check_threshold(name: &str, v: f32) -> Result<f32, ApiError> {
-    if v.is_finite() && (-1.0..=1.0).contains(&v) {
-        Ok(v)
-    } else {
-        Err(ApiError::InvalidConfig(format!("{name} {v} must be a cosine similarity in [-1, 1]")))
+fn new_session(req: CreateSession) -> NewSession {
+    NewSession {
+        mode: req.mode.map(Mode::from),
+        pp_threshold: req.pp_threshold,
+        object_threshold: req.object_threshold,
+        box_source: req.box_source.map(BoxSource::from),
     }
-}
-
-fn session_config(state: &SharedState, req: CreateSession) -> Result<SessionConfig, ApiError> {
-    let server_mode = state.limits.mode;
-    if let Some(requested) = req.mode.map(Mode::from) {
-        if requested != server_mode {
-            return Err(ApiError::ModeMismatch { server: server_mode.to_string(), requested: requested.to_string() });
-        }
-    }
-    Ok(SessionConfig {
-        mode: server_mode,
-        pp_threshold: check_threshold("pp_threshold", req.pp_threshold.unwrap_or(state.limits.pp_threshold))?,
-        object_threshold: check_threshold("object_threshold", req.object_threshold.unwrap_or(state.limits.object_threshold))?,
-        box_source: req.box_source.map_or(BoxSource::Detector, BoxSource::from),
-    })
 }
 
 pub fn session_info(entry: &SessionEntry) -> SessionInfo {
@@ -67,10 +55,15 @@ pub fn session_info(entry: &SessionEntry) -> SessionInfo {
     }
 }
 
-/// Runs a store-touching state call (it commits to disk) off the async workers.
-async fn blocking<T: Send + 'static>(state: &SharedState, f: impl FnOnce(&SharedState) -> Result<T, ApiError> + Send + 'static) -> Result<T, ApiError> {
-    let state = state.clone();
-    tokio::task::spawn_blocking(move || f(&state)).await.map_err(|e| ApiError::Internal(format!("session store task failed: {e}")))?
+/// Runs a store-touching service call (it commits to disk) off the async workers.
+async fn blocking<T: Send + 'static>(
+    state: &SharedState,
+    f: impl FnOnce(&Service) -> Result<T, crate::service::ServiceError> + Send + 'static,
+) -> Result<T, ApiError> {
+    let service = state.service.clone();
+    Ok(tokio::task::spawn_blocking(move || f(&service))
+        .await
+        .map_err(|e| ApiError::Internal(format!("session store task failed: {e}")))??)
 }
 
 /// Create a session. The body is optional; an empty body takes every default.
@@ -83,11 +76,18 @@ async fn blocking<T: Send + 'static>(state: &SharedState, f: impl FnOnce(&Shared
         (status = 429, description = "Session limit reached", body = ErrorBody),
         (status = 503, description = "The session store is unavailable", body = ErrorBody),
     ))]
-pub async fn create_session(State(state): State<SharedState>, body: Result<Bytes, axum::extract::rejection::BytesRejection>) -> Result<(StatusCode, Json<SessionCreated>), ApiError> {
-    let bytes = body_bytes(body, state.limits.max_body_bytes)?;
-    let req: CreateSession = if bytes.iter().all(u8::is_ascii_whitespace) { CreateSession::default() } else { serde_json::from_slice(&bytes).map_err(ApiError::from_json)? };
-    let config = session_config(&state, req)?;
-    let entry = blocking(&state, move |state| state.create_session(config)).await?;
+pub async fn create_session(
+    State(state): State<SharedState>,
+    body: Result<Bytes, axum::extract::rejection::BytesRejection>,
+) -> Result<(StatusCode, Json<SessionCreated>), ApiError> {
+    let bytes = body_bytes(body, state.http.max_body_bytes)?;
+    let req: CreateSession = if bytes.iter().all(u8::is_ascii_whitespace) {
+        CreateSession::default()
+    } else {
+        serde_json::from_slice(&bytes).map_err(ApiError::from_json)?
+    };
+    let config = state.service.session_config(new_session(req))?;
+    let entry = blocking(&state, move |service| service.create_session(config)).await?;
     tracing::info!(session = %entry.id, ?config, "session created");
     Ok((StatusCode::CREATED, Json(SessionCreated { id: entry.id.clone() })))
 }
@@ -95,15 +95,18 @@ pub async fn create_session(State(state): State<SharedState>, body: Result<Bytes
 /// List sessions, oldest first.
 #[utoipa::path(get, path = "/v1/sessions", tag = "sessions", responses((status = 200, body = SessionList)))]
 pub async fn list_sessions(State(state): State<SharedState>) -> Json<SessionList> {
-    Json(SessionList { sessions: state.sessions().iter().map(|e| session_info(e)).collect() })
+    Json(SessionList { sessions: state.service.sessions().iter().map(|e| session_info(e)).collect() })
 }
 
 /// A session's config, counts and timings.
 #[utoipa::path(get, path = "/v1/sessions/{id}", tag = "sessions",
     params(("id" = String, Path, description = "Session id")),
     responses((status = 200, body = SessionInfo), (status = 404, body = ErrorBody)))]
-pub async fn get_session(State(state): State<SharedState>, Path(id): Path<String>) -> Result<Json<SessionInfo>, ApiError> {
-    let entry = state.session(&id)?;
+pub async fn get_session(
+    State(state): State<SharedState>,
+    Path(id): Path<String>,
+) -> Result<Json<SessionInfo>, ApiError> {
+    let entry = state.service.session(&id)?;
     Ok(Json(session_info(&entry)))
 }
 
@@ -113,7 +116,7 @@ pub async fn get_session(State(state): State<SharedState>, Path(id): Path<String
     responses((status = 204, description = "Deleted, from the store too"), (status = 404, body = ErrorBody), (status = 503, description = "The session store is unavailable", body = ErrorBody)))]
 pub async fn delete_session(State(state): State<SharedState>, Path(id): Path<String>) -> Result<StatusCode, ApiError> {
     let target = id.clone();
-    blocking(&state, move |state| state.delete_session(&target)).await?;
+    blocking(&state, move |service| service.delete_session(&target)).await?;
     tracing::info!(session = %id, "session deleted");
     Ok(StatusCode::NO_CONTENT)
 }

@@ -31,17 +31,26 @@ const NDJSON: &str = "application/x-ndjson";
         (status = 404, body = ErrorBody),
         (status = 503, body = ErrorBody),
     ))]
-pub async fn post_stream(State(state): State<SharedState>, Path(id): Path<String>, req: Request) -> Result<Response, ApiError> {
-    let entry = state.session(&id)?;
-    if state.engine.model_info().is_none() {
-        return Err(ApiError::from(crate::engine::SubmitError::NotReady));
+pub async fn post_stream(
+    State(state): State<SharedState>,
+    Path(id): Path<String>,
+    req: Request,
+) -> Result<Response, ApiError> {
+    let entry = state.service.session(&id)?;
+    if state.service.engine.model_info().is_none() {
+        return Err(ApiError::Service(crate::engine::SubmitError::NotReady.into()));
     }
     let content_type = req.headers().get(CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     let essence = content_type.split(';').next().unwrap_or("").trim().to_string();
-    if !(essence.is_empty() || essence == NDJSON || essence == "application/jsonl" || essence == "application/json-seq" || essence == "text/plain") {
+    if !(essence.is_empty()
+        || essence == NDJSON
+        || essence == "application/jsonl"
+        || essence == "application/json-seq"
+        || essence == "text/plain")
+    {
         return Err(ApiError::UnsupportedMediaType(content_type));
     }
-    let lines = frame_stream::ndjson_lines(req.into_body().into_data_stream(), state.limits.max_body_bytes);
+    let lines = frame_stream::ndjson_lines(req.into_body().into_data_stream(), state.http.max_body_bytes);
     let (tx, rx) = mpsc::channel::<String>(64);
     tokio::spawn(frame_stream::run(state.clone(), entry, lines, tx));
     let body = Body::from_stream(ReceiverStream::new(rx).map(|mut line| {
@@ -65,18 +74,21 @@ pub async fn websocket(
     Path(id): Path<String>,
     ws: Result<WebSocketUpgrade, axum::extract::ws::rejection::WebSocketUpgradeRejection>,
 ) -> Result<Response, ApiError> {
-    let entry = state.session(&id)?;
+    let entry = state.service.session(&id)?;
     let ws = ws.map_err(|e| ApiError::InvalidRequest(format!("not a WebSocket upgrade: {}", e.body_text())))?;
-    let limit = state.limits.max_body_bytes;
+    let limit = state.http.max_body_bytes;
     Ok(ws.max_message_size(limit).on_upgrade(move |socket| serve_socket(state, entry, socket)).into_response())
 }
 
-async fn serve_socket(state: SharedState, entry: std::sync::Arc<crate::server::state::SessionEntry>, socket: WebSocket) {
+async fn serve_socket(state: SharedState, entry: std::sync::Arc<crate::service::SessionEntry>, socket: WebSocket) {
     let (mut sink, stream) = socket.split();
     let messages = Box::pin(stream.filter_map(|m| async move {
         match m {
             Ok(Message::Text(t)) => Some(Ok(t.to_string())),
-            Ok(Message::Binary(b)) => Some(String::from_utf8(b.to_vec()).map_err(|_| ApiError::InvalidRequest("binary message is not UTF-8 JSON".into()))),
+            Ok(Message::Binary(b)) => Some(
+                String::from_utf8(b.to_vec())
+                    .map_err(|_| ApiError::InvalidRequest("binary message is not UTF-8 JSON".into())),
+            ),
             Ok(_) => None,
             Err(e) => Some(Err(ApiError::InvalidRequest(format!("websocket: {e}")))),
         }
@@ -92,8 +104,8 @@ async fn serve_socket(state: SharedState, entry: std::sync::Arc<crate::server::s
         }
         let _ = sink.send(Message::Close(None)).await;
     });
-    if state.engine.model_info().is_none() {
-        let e = ApiError::from(crate::engine::SubmitError::NotReady);
+    if state.service.engine.model_info().is_none() {
+        let e = ApiError::Service(crate::engine::SubmitError::NotReady.into());
         let body = StreamError { line: 0, frame_id: None, error: e.to_string(), error_type: e.error_type().into() };
         let _ = tx.send(serde_json::to_string(&body).unwrap_or_default()).await;
         drop(tx);

@@ -20,19 +20,23 @@ pub async fn health() -> Json<Health> {
 /// Readiness: 200 only once the weights are loaded and a warm-up forward pass has run.
 #[utoipa::path(get, path = "/ready", tag = "system", responses((status = 200, body = Ready), (status = 503, body = Ready)))]
 pub async fn ready(State(state): State<SharedState>) -> (StatusCode, Json<Ready>) {
-    match state.engine.status() {
+    match state.service.engine.status() {
         EngineStatus::Ready(_) => (StatusCode::OK, Json(Ready { ready: true, status: "ready".into() })),
-        EngineStatus::Loading => (StatusCode::SERVICE_UNAVAILABLE, Json(Ready { ready: false, status: "loading".into() })),
-        EngineStatus::Failed(msg) => (StatusCode::SERVICE_UNAVAILABLE, Json(Ready { ready: false, status: format!("failed: {msg}") })),
+        EngineStatus::Loading => {
+            (StatusCode::SERVICE_UNAVAILABLE, Json(Ready { ready: false, status: "loading".into() }))
+        }
+        EngineStatus::Failed(msg) => {
+            (StatusCode::SERVICE_UNAVAILABLE, Json(Ready { ready: false, status: format!("failed: {msg}") }))
+        }
     }
 }
 
 /// The model, its dimensions and mode, limits and versions.
 #[utoipa::path(get, path = "/info", tag = "system", responses((status = 200, body = Info)))]
 pub async fn info(State(state): State<SharedState>) -> Json<Info> {
-    let limits = &state.limits;
-    let engine = state.engine.config();
-    let model = state.engine.model_info().map(|m| ModelOut {
+    let limits = &state.service.limits;
+    let engine = state.service.engine.config();
+    let model = state.service.engine.model_info().map(|m| ModelOut {
         mode: m.mode.into(),
         dinov2: state.specs.dinov2.clone(),
         aomsg: state.specs.aomsg.clone(),
@@ -58,7 +62,7 @@ pub async fn info(State(state): State<SharedState>) -> Json<Info> {
         limits: LimitsOut {
             max_batch: engine.max_batch,
             queue_capacity: engine.queue_capacity,
-            max_body_bytes: limits.max_body_bytes,
+            max_body_bytes: state.http.max_body_bytes,
             max_pixels: limits.max_pixels,
             max_boxes: limits.max_boxes,
             max_sessions: limits.max_sessions,
@@ -71,7 +75,8 @@ pub async fn info(State(state): State<SharedState>) -> Json<Info> {
 /// Prometheus text exposition (format 0.0.4).
 #[utoipa::path(get, path = "/metrics", tag = "system", responses((status = 200, description = "Prometheus text", content_type = "text/plain", body = String)))]
 pub async fn prometheus(State(state): State<SharedState>) -> Response {
-    ([(CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], metrics::render(&state)).into_response()
+    ([(CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], metrics::render(&state.metrics, &state.service))
+        .into_response()
 }
 
 /// This API's OpenAPI document (the same as `api/openapi.json`).

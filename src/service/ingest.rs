@@ -1,0 +1,293 @@
+//! From uploaded frames to applied graph deltas, shared by every upload route:
+//! 1. `check_frames`: decode every image and validate every box of the request (on the
+//!    blocking pool, off the async workers) before anything is queued, so one bad frame
+//!    leaves the session unchanged;
+//! 2. `submit`: reserve the frame ids (duplicates -> 409) and queue the frames as one
+//!    engine job;
+//! 3. the job's completion, on the engine thread in queue order, applies the frames to the
+//!    session's mapper and publishes the deltas.
+
+use std::collections::HashSet;
+use std::sync::atomic::Ordering;
+use std::sync::Arc;
+
+use tokio::sync::oneshot;
+
+use crate::engine::{CancelFlag, EngineError, JobOutput, SubmitError};
+use crate::graph::mapper::{FrameInput, MapperError};
+use crate::model::aomsg::FrameVectors;
+use crate::model::embedder::PreparedFrame;
+use crate::model::preprocess::{decode_image, BoxSource, PreprocessError};
+use crate::pipeline::{mapper_input, validate_detections, Detection, FrameSubmission};
+use crate::service::delta::FrameDelta;
+use crate::service::error::ServiceError;
+use crate::service::limits::Limits;
+use crate::service::registry::{LiveSession, Service, SessionEntry};
+use crate::service::session::{now_ms, Session};
+use crate::service::thumbnail::{make_thumbnail, THUMBNAIL_MAX_SIDE};
+use crate::store::{RestoredSession, StoreError};
+
+/// A frame as uploaded: encoded image bytes and detections in original pixels.
+pub struct RawFrame {
+    pub frame_id: String,
+    pub image: Vec<u8>,
+    pub detections: Vec<Detection>,
+}
+
+/// A validated frame: what the mapper needs afterwards, and the model input.
+pub struct CheckedFrame {
+    pub frame_id: String,
+    pub image_size: (u32, u32),
+    pub detections: Vec<Detection>,
+    pub prepared: PreparedFrame,
+    /// Small JPEG for the web viewer, stored once the frame is applied.
+    pub thumbnail: Option<Vec<u8>>,
+}
+
+/// JPEG decoders fill a file cut short with grey and report success, which would feed the
+/// model a half-grey frame; a JPEG must carry its end-of-image marker (trailing padding
+/// after it is tolerated).
+fn check_jpeg_complete(bytes: &[u8]) -> Result<(), PreprocessError> {
+    const TRAILER_WINDOW: usize = 4096;
+    if !bytes.starts_with(&[0xFF, 0xD8, 0xFF]) {
+        return Ok(());
+    }
+    let tail = &bytes[bytes.len().saturating_sub(TRAILER_WINDOW)..];
+    if tail.windows(2).any(|w| w == [0xFF, 0xD9]) {
+        Ok(())
+    } else {
+        Err(PreprocessError::Decode("the JPEG is truncated (no end-of-image marker)".into()))
+    }
+}
+
+fn check_one(raw: RawFrame, limits: &Limits, box_source: BoxSource) -> Result<CheckedFrame, ServiceError> {
+    check_jpeg_complete(&raw.image).map_err(|e| ServiceError::from_image(&raw.frame_id, e))?;
+    let image = decode_image(&raw.image, limits.max_pixels).map_err(|e| ServiceError::from_image(&raw.frame_id, e))?;
+    validate_detections(&raw.detections, image.width, image.height, limits.max_boxes)
+        .map_err(|e| ServiceError::from_detections(&raw.frame_id, e))?;
+    let submission = FrameSubmission { frame_id: raw.frame_id, image, detections: raw.detections, box_source };
+    let prepared = submission.prepare();
+    // A thumbnail that cannot be encoded only costs the viewer a placeholder.
+    let thumbnail = make_thumbnail(&submission.image, THUMBNAIL_MAX_SIDE).ok();
+    Ok(CheckedFrame {
+        image_size: submission.image_size(),
+        frame_id: submission.frame_id,
+        detections: submission.detections,
+        prepared,
+        thumbnail,
+    })
+}
+
+fn check_ids(frames: &[RawFrame]) -> Result<(), ServiceError> {
+    let mut seen = HashSet::new();
+    for f in frames {
+        if f.frame_id.is_empty() {
+            return Err(ServiceError::InvalidRequest("frame_id must not be empty".into()));
+        }
+        if !seen.insert(f.frame_id.as_str()) {
+            return Err(ServiceError::DuplicateFrame(f.frame_id.clone()));
+        }
+    }
+    Ok(())
+}
+
+/// Refuses at once (429) when the queue has no room for `frames` more, before the body is
+/// read or any image decoded: under overload a refusal must cost next to nothing, or the
+/// refusals themselves eat the CPU the model needs (measured: with 32 clients retrying
+/// on a full queue, decoding before refusing cut throughput several-fold). The check is
+/// advisory (the queue may fill meanwhile); `submit` remains the authority.
+pub fn shed_when_full(state: &Service, frames: usize) -> Result<(), ServiceError> {
+    let capacity = state.engine.config().queue_capacity;
+    if state.engine.queue_depth() + frames > capacity && frames <= capacity {
+        return Err(ServiceError::from(SubmitError::QueueFull { capacity }));
+    }
+    Ok(())
+}
+
+/// Decodes and validates every frame of a request (all or nothing), off the async runtime.
+pub async fn check_frames(
+    limits: &Limits,
+    box_source: BoxSource,
+    frames: Vec<RawFrame>,
+) -> Result<Vec<CheckedFrame>, ServiceError> {
+    if frames.is_empty() {
+        return Err(ServiceError::InvalidRequest("no frames in the request".into()));
+    }
+    check_ids(&frames)?;
+    let limits = limits.clone();
+    tokio::task::spawn_blocking(move || frames.into_iter().map(|f| check_one(f, &limits, box_source)).collect())
+        .await
+        .map_err(|e| ServiceError::Internal(format!("frame validation task failed: {e}")))?
+}
+
+/// What a submitted job resolves to.
+pub type Applied = Result<Vec<FrameDelta>, ServiceError>;
+
+/// Reserves the frame ids and queues the frames; the receiver yields the applied deltas.
+/// Dropping the receiver before the model runs abandons the frames (nothing is applied).
+pub fn submit(
+    state: &Arc<Service>,
+    entry: &Arc<SessionEntry>,
+    frames: Vec<CheckedFrame>,
+    cancel: Option<CancelFlag>,
+) -> Result<oneshot::Receiver<Applied>, ServiceError> {
+    let mut live = entry.lock();
+    if let Some(dup) =
+        frames.iter().find(|f| live.session.contains_frame(&f.frame_id) || live.pending.contains(&f.frame_id))
+    {
+        return Err(ServiceError::DuplicateFrame(dup.frame_id.clone()));
+    }
+    let ids: Vec<String> = frames.iter().map(|f| f.frame_id.clone()).collect();
+    let mut prepared = Vec::with_capacity(frames.len());
+    let mut metas = Vec::with_capacity(frames.len());
+    for f in frames {
+        // The mapper needs the model-space boxes after the pixels have gone to the engine.
+        let boxes = PreparedFrame { pixels: Vec::new(), boxes_224: f.prepared.boxes_224.clone() };
+        prepared.push(f.prepared);
+        metas.push((f.frame_id, f.image_size, f.detections, boxes, f.thumbnail));
+    }
+    let app = state.clone();
+    let target = entry.clone();
+    // Enqueue under the session lock: reservation and queue position are taken together,
+    // so the queue order of this session's jobs is the order they were accepted in.
+    let rx = state.engine.submit(prepared, cancel, move |result| apply(&app, &target, metas, result))?;
+    live.pending.extend(ids);
+    Ok(rx)
+}
+
+type FrameMeta = (String, (u32, u32), Vec<Detection>, PreparedFrame, Option<Vec<u8>>);
+
+/// Runs on the engine thread, once per job, in queue order.
+fn apply(
+    state: &Service,
+    entry: &SessionEntry,
+    metas: Vec<FrameMeta>,
+    result: Result<JobOutput, EngineError>,
+) -> Applied {
+    let mut live = entry.lock();
+    for (id, ..) in &metas {
+        live.pending.remove(id);
+    }
+    let out = result?;
+    if out.vectors.len() != metas.len() {
+        return Err(ServiceError::Internal(format!(
+            "model returned {} results for {} frames",
+            out.vectors.len(),
+            metas.len()
+        )));
+    }
+    let inputs: Vec<FrameInput> = metas
+        .iter()
+        .zip(out.vectors)
+        .map(|((id, size, dets, boxes, _), v)| mapper_input(id, *size, dets, boxes, v))
+        .collect();
+    let first_seq = live.session.mapper().places().len() as u64;
+    // The mapper consumes its input; the store needs the same frames afterwards.
+    let record = inputs.clone();
+    let deltas = live.session.apply(inputs).map_err(|e| match e {
+        MapperError::DuplicateFrame { frame_id } => ServiceError::DuplicateFrame(frame_id),
+        other => ServiceError::Model(other.to_string()),
+    })?;
+    persist(state, entry, &mut live, first_seq, &record)?;
+    for (frame_id, .., thumbnail) in metas {
+        if let Some(jpeg) = thumbnail {
+            state.thumbnails.insert(&entry.id, &frame_id, jpeg);
+        }
+    }
+    let n = deltas.len() as f64;
+    live.session.stats.model_ms_total += out.model_ms * n;
+    live.session.stats.queued_ms_total += out.queued_ms * n;
+    state.count_applied(deltas.len());
+    Ok(deltas
+        .into_iter()
+        .map(|d| entry.events.push(|seq| FrameDelta::new(seq, d, out.queued_ms, out.model_ms, out.batch_frames)))
+        .collect())
+}
+
+/// Makes the applied frames durable before anyone is told they were applied. If the store
+/// refuses, the graph is ahead of the store, so it is rebuilt from the store (the truth)
+/// and the request fails: nothing unacknowledged survives in memory either.
+fn persist(
+    state: &Service,
+    entry: &SessionEntry,
+    live: &mut LiveSession,
+    first_seq: u64,
+    frames: &[FrameInput],
+) -> Result<(), ServiceError> {
+    let id = entry.id.as_str();
+    if let Err(e) = state.store.append(id, first_seq, frames, now_ms()) {
+        tracing::error!(session = id, error = %e, "storing frames failed; rolling the session back to the store");
+        match reload(state, id) {
+            Ok(session) => live.session = session,
+            Err(reload) => {
+                // Unservable until the store is back; a restart restores it from the store.
+                tracing::error!(session = id, error = %reload, "cannot reload the session from the store; unloading it");
+                state.forget(id);
+            }
+        }
+        return Err(ServiceError::Store(e));
+    }
+    if state.snapshots.due(first_seq, first_seq + frames.len() as u64) {
+        snapshot_in_background(state, entry, live);
+    }
+    Ok(())
+}
+
+fn reload(state: &Service, id: &str) -> Result<Session, StoreError> {
+    let stored = state.store.load(id)?.ok_or_else(|| StoreError::SessionNotFound(id.to_string()))?;
+    let (meta, last_active_ms) = (stored.meta.clone(), stored.last_active_ms);
+    Session::restored(RestoredSession { meta, last_active_ms, mapper: stored.restore()? })
+}
+
+/// Encoding and writing a snapshot of an hour-long session takes about half a second, too
+/// long for the model thread; it gets a copy of the graph (a memcpy) and a thread of its
+/// own. One at a time per session; a due point skipped while one runs is caught up at the
+/// next. A failed snapshot loses nothing (the log is whole).
+fn snapshot_in_background(state: &Service, entry: &SessionEntry, live: &LiveSession) {
+    let busy = entry.snapshot_busy.clone();
+    if busy.swap(true, Ordering::AcqRel) {
+        return;
+    }
+    let (store, id, mapper) = (state.store.clone(), entry.id.clone(), live.session.mapper().clone());
+    let spawned = std::thread::Builder::new().name("snapshot".into()).spawn(move || {
+        if let Err(e) = store.save_snapshot(&id, &mapper) {
+            tracing::warn!(session = %id, error = %e, "snapshot failed");
+        }
+        busy.store(false, Ordering::Release);
+    });
+    if let Err(e) = spawned {
+        tracing::warn!(session = %entry.id, error = %e, "cannot start a snapshot thread");
+        entry.snapshot_busy.store(false, Ordering::Release);
+    }
+}
+
+/// Waits for a submitted job.
+pub async fn applied(rx: oneshot::Receiver<Applied>) -> Applied {
+    rx.await.unwrap_or_else(|_| Err(ServiceError::NotReady("the engine stopped".into())))
+}
+
+/// The name a localisation query is validated under (it appears in error messages only).
+const QUERY_FRAME_ID: &str = "query";
+
+/// Runs a session's model on an image without adding it to the graph: validated as frames
+/// are, queued with them (so it obeys the same limits and waits its turn).
+pub async fn embed_query(
+    state: &Service,
+    entry: &SessionEntry,
+    image: Vec<u8>,
+    detections: Vec<Detection>,
+) -> Result<FrameVectors, ServiceError> {
+    let box_source = entry.lock().session.config.box_source;
+    let raw = RawFrame { frame_id: QUERY_FRAME_ID.to_string(), image, detections };
+    let prepared = check_frames(&state.limits, box_source, vec![raw])
+        .await?
+        .pop()
+        .map(|c| c.prepared)
+        .ok_or_else(|| ServiceError::Internal("the query frame vanished".into()))?;
+    let rx = state.engine.submit(vec![prepared], None, |result| result.map(|out| out.vectors))?;
+    let vectors = rx.await.map_err(|_| ServiceError::NotReady("the engine stopped".into()))??;
+    vectors
+        .into_iter()
+        .next()
+        .ok_or_else(|| ServiceError::Internal("the model returned no vectors for the query".into()))
+}

@@ -1,0 +1,309 @@
+//! The session registry: the live sessions, the engine that embeds their frames and the
+//! store behind them, with their lifecycle (create, delete, restore, expire).
+//!
+//! The store is the truth: a session is created, extended and deleted there first, and the
+//! in-memory copy follows only once the store has committed.
+
+use std::collections::{HashMap, HashSet};
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard, RwLock};
+use std::time::Duration;
+
+use crate::engine::Engine;
+use crate::model::embedder::Mode;
+use crate::model::preprocess::BoxSource;
+use crate::service::error::ServiceError;
+use crate::service::events::EventLog;
+use crate::service::limits::Limits;
+use crate::service::session::{now_ms, Session, SessionConfig};
+use crate::service::thumbnail::ThumbnailStore;
+use crate::store::{MemoryStore, SessionStore, SnapshotPolicy, StoreError};
+
+/// The mutable part of a session: its graph and the frame ids accepted but not yet applied
+/// (so a duplicate is refused at submission, before any model work).
+pub struct LiveSession {
+    pub session: Session,
+    pub pending: HashSet<String>,
+}
+
+pub struct SessionEntry {
+    pub id: String,
+    live: Mutex<LiveSession>,
+    pub events: EventLog,
+    /// Set while a snapshot of this session is being written.
+    pub snapshot_busy: Arc<AtomicBool>,
+}
+
+impl SessionEntry {
+    /// Held briefly (validation of ids, one mapper update); never across an `.await`.
+    pub fn lock(&self) -> MutexGuard<'_, LiveSession> {
+        self.live.lock().unwrap_or_else(|e| e.into_inner())
+    }
+}
+
+/// How sessions are kept.
+pub struct ServiceOptions {
+    pub store: Arc<dyn SessionStore>,
+    pub snapshots: SnapshotPolicy,
+    /// Idle sessions older than this are deleted; None keeps them.
+    pub session_ttl: Option<Duration>,
+}
+
+impl Default for ServiceOptions {
+    /// In memory, no expiry: what in-process tests want.
+    fn default() -> Self {
+        ServiceOptions { store: Arc::new(MemoryStore::new()), snapshots: SnapshotPolicy::default(), session_ttl: None }
+    }
+}
+
+/// What [`Service::restore_sessions`] found.
+#[derive(Debug, Default)]
+pub struct RestoreReport {
+    pub sessions: usize,
+    pub frames: u64,
+    /// Sessions that could not be rebuilt (left in the store, not served).
+    pub failed: Vec<(String, StoreError)>,
+}
+
+/// A session as a client asks for it; unset fields take the server's defaults.
+#[derive(Clone, Copy, Debug, Default)]
+pub struct NewSession {
+    pub mode: Option<Mode>,
+    pub pp_threshold: Option<f32>,
+    pub object_threshold: Option<f32>,
+    pub box_source: Option<BoxSource>,
+}
+
+fn check_threshold(name: &str, v: f32) -> Result<f32, ServiceError> {
+    if v.is_finite() && (-1.0..=1.0).contains(&v) {
+        Ok(v)
+    } else {
+        Err(ServiceError::InvalidConfig(format!("{name} {v} must be a cosine similarity in [-1, 1]")))
+    }
+}
+
+pub struct Service {
+    pub limits: Limits,
+    pub engine: Arc<Engine>,
+    pub store: Arc<dyn SessionStore>,
+    pub snapshots: SnapshotPolicy,
+    pub session_ttl: Option<Duration>,
+    /// Frame thumbnails for the web viewer (memory only).
+    pub thumbnails: Arc<ThumbnailStore>,
+    /// Frames applied since start, all sessions.
+    pub frames_applied: AtomicU64,
+    sessions: RwLock<HashMap<String, Arc<SessionEntry>>>,
+    /// Set when shutdown begins, so endless responses (SSE, open uploads) wind down and
+    /// graceful shutdown can complete.
+    closing: tokio::sync::watch::Sender<bool>,
+}
+
+impl Service {
+    pub fn new(limits: Limits, engine: Arc<Engine>, options: ServiceOptions) -> Arc<Service> {
+        let (closing, _) = tokio::sync::watch::channel(false);
+        let ServiceOptions { store, snapshots, session_ttl } = options;
+        Arc::new(Service {
+            limits,
+            engine,
+            store,
+            snapshots,
+            session_ttl,
+            thumbnails: Arc::new(ThumbnailStore::new()),
+            frames_applied: AtomicU64::new(0),
+            sessions: RwLock::new(HashMap::new()),
+            closing,
+        })
+    }
+
+    pub fn begin_shutdown(&self) {
+        self.closing.send_replace(true);
+    }
+
+    /// Resolves once shutdown has begun.
+    pub fn closed(&self) -> impl std::future::Future<Output = ()> + Send + 'static {
+        let mut rx = self.closing.subscribe();
+        async move {
+            let _ = rx.wait_for(|closing| *closing).await;
+        }
+    }
+
+    pub fn session(&self, id: &str) -> Result<Arc<SessionEntry>, ServiceError> {
+        self.sessions
+            .read()
+            .unwrap_or_else(|e| e.into_inner())
+            .get(id)
+            .cloned()
+            .ok_or_else(|| ServiceError::SessionNotFound(id.to_string()))
+    }
+
+    fn entry(&self, session: Session, pending: HashSet<String>) -> Arc<SessionEntry> {
+        let applied = session.stats.frames;
+        Arc::new(SessionEntry {
+            id: session.id.clone(),
+            live: Mutex::new(LiveSession { session, pending }),
+            // Event ids continue from the stored frames, so Last-Event-ID survives a restart.
+            events: EventLog::resume(self.limits.event_buffer, applied),
+            snapshot_busy: Arc::new(AtomicBool::new(false)),
+        })
+    }
+
+    /// The settings a session gets for `req`: the server's mode (another is refused),
+    /// thresholds in [-1, 1].
+    pub fn session_config(&self, req: NewSession) -> Result<SessionConfig, ServiceError> {
+        let server_mode = self.limits.mode;
+        if let Some(requested) = req.mode {
+            if requested != server_mode {
+                return Err(ServiceError::ModeMismatch {
+                    server: server_mode.to_string(),
+                    requested: requested.to_string(),
+                });
+            }
+        }
+        Ok(SessionConfig {
+            mode: server_mode,
+            pp_threshold: check_threshold("pp_threshold", req.pp_threshold.unwrap_or(self.limits.pp_threshold))?,
+            object_threshold: check_threshold(
+                "object_threshold",
+                req.object_threshold.unwrap_or(self.limits.object_threshold),
+            )?,
+            box_source: req.box_source.unwrap_or(BoxSource::Detector),
+        })
+    }
+
+    /// Creates a session, in the store first. Blocks on the store's commit: call it from
+    /// a blocking context.
+    pub fn create_session(&self, config: SessionConfig) -> Result<Arc<SessionEntry>, ServiceError> {
+        if self.session_count() >= self.limits.max_sessions {
+            return Err(ServiceError::SessionLimit(self.limits.max_sessions));
+        }
+        let id = uuid::Uuid::new_v4().simple().to_string();
+        let session = Session::new(id.clone(), config);
+        self.store.create(&session.store_meta())?;
+        let mut sessions = self.sessions.write().unwrap_or_else(|e| e.into_inner());
+        // Checked again under the lock: concurrent creates may have filled the table.
+        if sessions.len() >= self.limits.max_sessions {
+            drop(sessions);
+            let _ = self.store.delete(&id);
+            return Err(ServiceError::SessionLimit(self.limits.max_sessions));
+        }
+        let entry = self.entry(session, HashSet::new());
+        sessions.insert(id, entry.clone());
+        Ok(entry)
+    }
+
+    /// Deletes the session from the store, then from memory; queued frames of it still
+    /// run but land nowhere visible (their append finds no session). Blocks on the store.
+    /// A session only the store has (one that failed to restore) is deleted too.
+    pub fn delete_session(&self, id: &str) -> Result<(), ServiceError> {
+        let stored = self.store.delete(id)?;
+        if !self.forget(id) && !stored {
+            return Err(ServiceError::SessionNotFound(id.to_string()));
+        }
+        Ok(())
+    }
+
+    /// Drops the in-memory copy and the thumbnails (the store has already let the session
+    /// go, or still holds it); false if there was no copy.
+    pub fn forget(&self, id: &str) -> bool {
+        self.thumbnails.remove_session(id);
+        let entry = self.sessions.write().unwrap_or_else(|e| e.into_inner()).remove(id);
+        entry.map(|e| e.events.close()).is_some()
+    }
+
+    /// Loads every stored session into memory (at startup, before serving). Blocks.
+    pub fn restore_sessions(&self) -> Result<RestoreReport, StoreError> {
+        let (restored, failed) = self.store.restore_all()?;
+        let mut report = RestoreReport { failed, ..RestoreReport::default() };
+        let mut sessions = self.sessions.write().unwrap_or_else(|e| e.into_inner());
+        for r in restored {
+            let id = r.meta.id.clone();
+            match Session::restored(r) {
+                Ok(session) => {
+                    report.sessions += 1;
+                    report.frames += session.stats.frames;
+                    sessions.insert(id, self.entry(session, HashSet::new()));
+                }
+                Err(e) => report.failed.push((id, e)),
+            }
+        }
+        Ok(report)
+    }
+
+    /// Deletes the sessions idle for longer than the TTL, from the store and memory;
+    /// returns their ids. Blocks.
+    pub fn expire_idle(&self) -> Result<Vec<String>, StoreError> {
+        let Some(ttl) = self.session_ttl else { return Ok(Vec::new()) };
+        let cutoff = now_ms().saturating_sub(ttl.as_millis() as u64);
+        let gone = self.store.expire(cutoff)?;
+        for id in &gone {
+            self.forget(id);
+        }
+        Ok(gone)
+    }
+
+    /// Drops expired sessions, then loads the rest: at start, before the listener opens, so
+    /// a client that retries after a restart finds its session, never a 404.
+    pub async fn restore_at_start(self: &Arc<Self>) -> anyhow::Result<()> {
+        use anyhow::Context;
+        let started = std::time::Instant::now();
+        let svc = self.clone();
+        let (expired, report) = tokio::task::spawn_blocking(move || -> Result<_, StoreError> {
+            Ok((svc.expire_idle()?, svc.restore_sessions()?))
+        })
+        .await
+        .context("restore task")?
+        .context("restoring sessions")?;
+        for (id, e) in &report.failed {
+            tracing::error!(session = %id, error = %e, "stored session cannot be restored; left in the store, not served");
+        }
+        tracing::info!(
+            sessions = report.sessions,
+            frames = report.frames,
+            expired = expired.len(),
+            failed = report.failed.len(),
+            ms = started.elapsed().as_millis() as u64,
+            "sessions restored"
+        );
+        Ok(())
+    }
+
+    /// Every so often (a quarter of the TTL, between 1 s and 1 min), deletes idle sessions,
+    /// until shutdown. Returns at once without a TTL.
+    pub async fn expire_idle_sessions(self: Arc<Self>) {
+        let Some(ttl) = self.session_ttl else { return };
+        let period = (ttl / 4).clamp(Duration::from_secs(1), Duration::from_secs(60));
+        let mut tick = tokio::time::interval(period);
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let closed = self.closed();
+        tokio::pin!(closed);
+        loop {
+            tokio::select! {
+                _ = &mut closed => return,
+                _ = tick.tick() => {}
+            }
+            let svc = self.clone();
+            match tokio::task::spawn_blocking(move || svc.expire_idle()).await {
+                Ok(Ok(gone)) if !gone.is_empty() => tracing::info!(sessions = ?gone, "idle sessions expired"),
+                Ok(Ok(_)) => {}
+                Ok(Err(e)) => tracing::error!(error = %e, "expiring idle sessions failed"),
+                Err(e) => tracing::error!(error = %e, "expiry task failed"),
+            }
+        }
+    }
+
+    /// All sessions, oldest first.
+    pub fn sessions(&self) -> Vec<Arc<SessionEntry>> {
+        let mut all: Vec<Arc<SessionEntry>> =
+            self.sessions.read().unwrap_or_else(|e| e.into_inner()).values().cloned().collect();
+        all.sort_by_key(|e| (e.lock().session.created_at_ms, e.id.clone()));
+        all
+    }
+
+    pub fn session_count(&self) -> usize {
+        self.sessions.read().unwrap_or_else(|e| e.into_inner()).len()
+    }
+
+    pub(crate) fn count_applied(&self, frames: usize) {
+        self.frames_applied.fetch_add(frames as u64, Ordering::Relaxed);
+    }
+}

@@ -1,0 +1,32 @@
+//! `msg-server bench --what gemm`: the GEMM peak report lists every kernel this build has
+//! at every projection shape, with a time and a GFLOP/s figure consistent with it.
+
+use serde_json::Value;
+use std::process::Command;
+
+#[test]
+fn gemm_bench_reports_each_kernel_and_shape() {
+    let out = Command::new(env!("CARGO_BIN_EXE_msg-server"))
+        .args(["bench", "--what", "gemm", "--iters", "1"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let report: Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(report["target"], "gemm");
+    let rows = report["results"].as_array().unwrap();
+    let mut kernels = vec!["candle-f32"];
+    if msg_server::model::gemm::HAS_MKL {
+        kernels.push("mkl-f32");
+        if msg_server::model::gemm::unavailable_reason(msg_server::model::gemm::GemmPrecision::Bf16).is_none() {
+            kernels.push("mkl-bf16");
+        }
+    }
+    assert_eq!(rows.len(), 3 * kernels.len(), "{rows:?}");
+    for row in rows {
+        assert!(kernels.contains(&row["kernel"].as_str().unwrap()), "{row}");
+        let (m, n, k) = (row["m"].as_f64().unwrap(), row["n"].as_f64().unwrap(), row["k"].as_f64().unwrap());
+        let (ms, gflops) = (row["ms"].as_f64().unwrap(), row["gflop_per_s"].as_f64().unwrap());
+        assert!(ms > 0.0 && gflops > 0.0);
+        assert!((2.0 * m * n * k / (ms * 1e-3) / 1e9 - gflops).abs() <= 1e-6 * gflops, "{row}");
+    }
+}

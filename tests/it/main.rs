@@ -1,0 +1,29 @@
+//! Every integration test in one binary, so the dependency tree is linked once instead
+//! of once per test file. Each module is one former test file; run one with
+//! `cargo test --test it <module>::` (e.g. `cargo test --test it model_parity:: -- --nocapture`).
+
+#[macro_use]
+mod common;
+mod server_harness;
+
+mod bf16_agreement;
+mod cli_bench;
+mod cli_calibrate;
+mod cli_errors;
+mod cli_infer;
+mod eval_metrics;
+mod graph_mapper;
+mod layering;
+mod model_fast;
+mod model_parity;
+mod pth_reader;
+mod server_api;
+mod server_bad_input;
+mod server_concurrency;
+mod server_errors;
+mod server_openapi;
+mod server_parity;
+mod server_store;
+mod store_durability;
+mod viewer_chromium;
+mod viewer_routes;
