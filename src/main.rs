@@ -23,6 +23,8 @@ enum Command {
     Embed(cli::embed::EmbedArgs),
     /// Sweep place/object thresholds on a posed MSG dataset: best thresholds and a PNG of the curves.
     Calibrate(cli::calibrate::CalibrateArgs),
+    /// GroundingDINO boxes for image files (JSON keyed by file name without extension).
+    Detect(cli::detect::DetectArgs),
     /// Throughput of the published configuration (random weights of the real shapes) or of the mapper.
     Bench(cli::bench::BenchArgs),
 }
@@ -43,6 +45,7 @@ fn main() {
         Command::Eval(a) => cli::eval::run(a),
         Command::Embed(a) => cli::embed::run(a),
         Command::Bench(a) => cli::bench::run(a),
+        Command::Detect(a) => cli::detect::run(a),
         Command::Calibrate(a) => cli::calibrate::run(a),
     };
     if let Err(e) = result {

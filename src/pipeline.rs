@@ -3,6 +3,7 @@
 //! service all go through it, so a frame gives the same graph whichever way it came in.
 
 use crate::graph::mapper::{DetectionInput, FrameInput};
+use crate::graph::scene_graph::{class_label, DETECTOR_SOURCE_ID, UNKNOWN_LABEL};
 use crate::model::aomsg::FrameVectors;
 use crate::model::embedder::PreparedFrame;
 use crate::model::preprocess::{box_to_model_space, pixel_values, BoxSource, RgbFrame};
@@ -19,6 +20,20 @@ pub struct Detection {
     /// `"<class>:<source id>"`, kept through to `results.json`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub uniq: Option<String>,
+}
+
+impl Detection {
+    /// A box of the in-process detector, labelled like the published data: `label` is the
+    /// ARKitScenes class index when the prompt phrase names one (unknown otherwise), `uniq`
+    /// is `"<phrase>:1"` (source id 1: a detector, as the published detections).
+    pub fn from_detector(bbox: [f32; 4], score: f32, phrase: &str) -> Detection {
+        Detection {
+            bbox,
+            label: Some(class_label(phrase).unwrap_or(UNKNOWN_LABEL)),
+            score: Some(score),
+            uniq: Some(format!("{phrase}:{DETECTOR_SOURCE_ID}")),
+        }
+    }
 }
 
 #[derive(Clone, Debug, PartialEq, thiserror::Error)]

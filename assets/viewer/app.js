@@ -40,7 +40,12 @@
     return ((h >>> 0) / 4294967296) - 0.5;
   }
 
-  function objectColor(id) {
+  // `#id class`: the class part of the object's uniq (`<class>:<source>`), when it has one.
+function objectName(o) {
+  return '#' + o.objectId + (o.uniq ? ' ' + o.uniq.split(':')[0] : '');
+}
+
+function objectColor(id) {
     return 'hsl(' + ((id * 137.508) % 360).toFixed(1) + ', 70%, 45%)';
   }
 
@@ -237,7 +242,7 @@
       ctx.fillStyle = objectColor(n.objectId);
       ctx.beginPath(); ctx.arc(sx(n), sy(n), OBJECT_R, 0, 2 * Math.PI); ctx.fill();
       ctx.fillStyle = '#222'; ctx.font = '10px sans-serif';
-      ctx.fillText('#' + n.objectId, sx(n) + OBJECT_R + 1, sy(n) + 3);
+      ctx.fillText(objectName(n), sx(n) + OBJECT_R + 1, sy(n) + 3);
       drawn++;
     }
     for (const n of visible.nodes) {
@@ -297,7 +302,7 @@
       c.strokeStyle = objectColor(o.objectId); c.lineWidth = 2;
       c.strokeRect(b[0] * scale, b[1] * scale, (b[2] - b[0]) * scale, (b[3] - b[1]) * scale);
       c.fillStyle = objectColor(o.objectId); c.font = 'bold 11px sans-serif';
-      c.fillText('#' + o.objectId, b[0] * scale + 2, b[1] * scale + 12);
+      c.fillText(objectName(o), b[0] * scale + 2, b[1] * scale + 12);
       count++;
     }
     return count;

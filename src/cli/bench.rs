@@ -25,6 +25,9 @@ pub struct BenchArgs {
     /// Timed repetitions per batch size (after one warm-up).
     #[arg(long, default_value_t = 5)]
     pub iters: usize,
+    /// Image sizes `HxW` for the detector (the processor's output sizes: 800x1066 is a 4:3 frame at the published 800).
+    #[arg(long, default_value = "800x1066,480x640")]
+    pub sizes: String,
     #[command(flatten)]
     pub compute: ComputeArgs,
     /// Frames in the synthetic mapper session.
@@ -46,6 +49,8 @@ pub enum BenchTarget {
     /// The GEMM kernels alone at the ViT-B projection shapes (batch 8): GFLOP/s of
     /// candle's f32 matmul and, in an mkl build, MKL f32 and bf16. The machine's peak.
     Gemm,
+    /// GroundingDINO at the grounding-dino-tiny shapes: seconds per frame at `--sizes`.
+    Detector,
 }
 
 pub fn dinov2_config(name: &str) -> Result<Dinov2Config> {
@@ -256,6 +261,9 @@ pub fn run(args: BenchArgs) -> Result<()> {
         BenchTarget::Backbone => bench_model(&args, true)?,
         BenchTarget::Mapper => bench_mapper(&args)?,
         BenchTarget::Gemm => bench_gemm(&args)?,
+        BenchTarget::Detector => {
+            super::bench_detector::bench_detector(&super::bench_detector::parse_sizes(&args.sizes)?, args.iters)?
+        }
     };
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())

@@ -8,8 +8,10 @@ use super::video::{read_detections_file, run_video, DetectionSource};
 use crate::eval::dataset::{video_dirs, GtVideo};
 use crate::graph::mapper::MapperConfig;
 use crate::graph::scene_graph::results_json;
+use crate::model::detector::{Detector, DetectorSettings};
 use crate::model::embedder::Mode;
-use crate::model::spec::ModelArgs;
+use crate::model::spec::{load_detector, ModelArgs, PromptArgs};
+use crate::pipeline::Detection;
 
 #[derive(clap::Args, Debug)]
 pub struct InferArgs {
@@ -26,8 +28,15 @@ pub struct InferArgs {
     pub object_threshold: Option<f32>,
     /// Detector boxes instead of GT: a folder with `<video>/results.json` (or
     /// `eval_results.json`) in results.json format.
-    #[arg(long)]
+    #[arg(long, conflicts_with = "detector")]
     pub detections: Option<PathBuf>,
+    /// Boxes from GroundingDINO run on every frame (a local folder or a Hugging Face id):
+    /// the same as `--detections` with those boxes; they are written to
+    /// `<out>/<video>/detections.json` (the `detect` format, keyed by frame id).
+    #[arg(long)]
+    pub detector: Option<String>,
+    #[command(flatten)]
+    pub prompt: PromptArgs,
     /// Frames per model batch.
     #[arg(long, default_value_t = 8)]
     pub batch: usize,
@@ -53,7 +62,17 @@ pub fn prediction_file(dir: &std::path::Path, video: &str) -> Result<PathBuf> {
 }
 
 pub fn run(args: InferArgs) -> Result<()> {
-    let (embedder, _device) = args.model.load_on_device()?;
+    let (embedder, device) = args.model.load_on_device()?;
+    let settings = args.prompt.settings();
+    let detector = match &args.detector {
+        Some(spec) => {
+            let d = load_detector(spec, &device, args.prompt.detector_size)?;
+            // A bad prompt or threshold is refused before any video runs.
+            d.phrases(&settings)?;
+            Some(d)
+        }
+        None => None,
+    };
     let config = mapper_config(args.model.mode, args.pp_threshold, args.object_threshold);
     let dirs = video_dirs(&args.dataset)?;
     if dirs.is_empty() {
@@ -70,13 +89,14 @@ pub fn run(args: InferArgs) -> Result<()> {
             continue;
         }
         written += 1;
-        let source = match &args.detections {
-            None => DetectionSource::GroundTruth,
-            Some(d) => DetectionSource::Detector(read_detections_file(&prediction_file(d, &gt.video_id)?)?),
-        };
-        let run = run_video(&embedder, &gt, &|f| gt.frame_path(f), &source, config, args.batch)?;
         let out = args.out.join(&gt.video_id);
         std::fs::create_dir_all(&out).with_context(|| format!("{}: cannot create", out.display()))?;
+        let source = match (&args.detections, &detector) {
+            (Some(d), _) => DetectionSource::Detector(read_detections_file(&prediction_file(d, &gt.video_id)?)?),
+            (None, Some(detector)) => DetectionSource::Detector(detect_video(detector, &gt, &settings, &out)?),
+            (None, None) => DetectionSource::GroundTruth,
+        };
+        let run = run_video(&embedder, &gt, &|f| gt.frame_path(f), &source, config, args.batch)?;
         let results = results_json(&run.mapper, &gt.video_id, true);
         let path = out.join("results.json");
         std::fs::write(&path, serde_json::to_vec(&results)?)
@@ -95,4 +115,40 @@ pub fn run(args: InferArgs) -> Result<()> {
         anyhow::bail!("{}: no video has a frames folder (<vid>_frames/lowres_wide)", args.dataset.display());
     }
     Ok(())
+}
+
+/// GroundingDINO boxes for every frame of a video (each frame alone), as the mapper's
+/// detections ([`Detection::from_detector`]), and
+/// the same boxes written to `<out>/detections.json` in the `detect` format.
+fn detect_video(
+    detector: &Detector,
+    gt: &GtVideo,
+    settings: &DetectorSettings,
+    out: &std::path::Path,
+) -> Result<std::collections::HashMap<String, Vec<Detection>>> {
+    let started = std::time::Instant::now();
+    let mut boxes = std::collections::HashMap::new();
+    let mut frames = std::collections::BTreeMap::new();
+    for frame in &gt.frames {
+        let path = gt.frame_path(frame);
+        let image = super::video::read_frame(&path)?;
+        let found = detector.detect(&[&image], settings)?.pop().context("the detector returned no frame")?;
+        boxes.insert(
+            frame.to_string(),
+            found.detections.iter().map(|d| Detection::from_detector(d.bbox, d.score, &d.label)).collect(),
+        );
+        frames.insert(frame.to_string(), super::detect::FrameOut::from(found));
+    }
+    let report = super::detect::DetectReport {
+        prompt: settings.prompt.clone(),
+        phrases: detector.phrases(settings)?,
+        box_threshold: settings.box_threshold,
+        text_threshold: settings.text_threshold,
+        frames,
+    };
+    let path = out.join("detections.json");
+    std::fs::write(&path, serde_json::to_vec_pretty(&report)?)
+        .with_context(|| format!("{}: cannot write", path.display()))?;
+    tracing::info!(video = %gt.video_id, frames = gt.frames.len(), seconds = started.elapsed().as_secs_f64(), "detector boxes written to {}", path.display());
+    Ok(boxes)
 }

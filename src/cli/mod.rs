@@ -2,7 +2,9 @@
 //! function. `main.rs` only dispatches.
 
 pub mod bench;
+pub mod bench_detector;
 pub mod calibrate;
+pub mod detect;
 pub mod embed;
 pub mod eval;
 pub mod infer;

@@ -11,7 +11,7 @@ use crate::eval::dataset::GtVideo;
 use crate::graph::mapper::{Mapper, MapperConfig};
 use crate::model::aomsg::FrameVectors;
 use crate::model::embedder::Embedder;
-use crate::model::preprocess::{decode_image, BoxSource};
+use crate::model::preprocess::{decode_image, BoxSource, RgbFrame};
 use crate::model::weights::save_safetensors;
 use crate::pipeline::{mapper_input, validate_detections, Detection, FrameSubmission};
 
@@ -98,10 +98,15 @@ pub struct VideoRun {
     pub seconds: f64,
 }
 
+/// A frame's image, decoded.
+pub fn read_frame(frame_path: &Path) -> Result<RgbFrame> {
+    let bytes = std::fs::read(frame_path).with_context(|| format!("{}: cannot read frame", frame_path.display()))?;
+    decode_image(&bytes, MAX_PIXELS).with_context(|| format!("{}: bad image", frame_path.display()))
+}
+
 /// One frame's submission: the image from `frame_path`, its detections from `source`.
 fn load_frame(gt: &GtVideo, frame_path: &Path, frame: &str, source: &DetectionSource) -> Result<FrameSubmission> {
-    let bytes = std::fs::read(frame_path).with_context(|| format!("{}: cannot read frame", frame_path.display()))?;
-    let image = decode_image(&bytes, MAX_PIXELS).with_context(|| format!("{}: bad image", frame_path.display()))?;
+    let image = read_frame(frame_path)?;
     let size = (image.width as u32, image.height as u32);
     let (detections, box_source) = match source {
         DetectionSource::GroundTruth => {

@@ -7,8 +7,8 @@ use std::time::Instant;
 
 use tokio::sync::{oneshot, OwnedSemaphorePermit};
 
+use super::EngineFrame;
 use super::{EngineError, JobOutput};
-use crate::model::embedder::PreparedFrame;
 
 /// Shared by the jobs of one connection; set once any of them is skipped.
 pub type CancelFlag = Arc<AtomicBool>;
@@ -41,7 +41,7 @@ where
 }
 
 pub(super) struct Job {
-    pub frames: Vec<PreparedFrame>,
+    pub frames: Vec<EngineFrame>,
     pub submitted: Instant,
     completion: Option<Box<dyn Completion>>,
     cancel: Option<CancelFlag>,
@@ -51,7 +51,7 @@ pub(super) struct Job {
 
 impl Job {
     pub fn new(
-        frames: Vec<PreparedFrame>,
+        frames: Vec<EngineFrame>,
         completion: Box<dyn Completion>,
         cancel: Option<CancelFlag>,
         permit: OwnedSemaphorePermit,

@@ -29,7 +29,9 @@ use std::time::Instant;
 use tokio::sync::{oneshot, watch, Semaphore};
 
 use crate::model::aomsg::FrameVectors;
+use crate::model::detector::{Detection, Detector, DetectorSettings};
 use crate::model::embedder::{Embedder, Mode, PreparedFrame};
+use crate::model::preprocess::RgbFrame;
 
 pub use job::CancelFlag;
 use job::{Job, Reply};
@@ -42,6 +44,39 @@ pub struct EngineConfig {
     pub max_batch: usize,
     /// Most frames queued or running at once.
     pub queue_capacity: usize,
+}
+
+/// A frame whose boxes come from the detector: the decoded image it runs on and what to look
+/// for. Its boxes replace the frame's (empty) `boxes_224` before the embedder runs.
+pub struct DetectRequest {
+    pub image: RgbFrame,
+    pub settings: Arc<DetectorSettings>,
+}
+
+/// One frame of a job.
+pub struct EngineFrame {
+    pub prepared: PreparedFrame,
+    pub detect: Option<DetectRequest>,
+}
+
+impl From<PreparedFrame> for EngineFrame {
+    fn from(prepared: PreparedFrame) -> EngineFrame {
+        EngineFrame { prepared, detect: None }
+    }
+}
+
+/// The detector's dimensions, for `/info`.
+#[derive(Clone, Debug)]
+pub struct DetectorInfo {
+    pub backbone_embed_dim: usize,
+    pub backbone_depths: Vec<usize>,
+    pub text_hidden_size: usize,
+    pub d_model: usize,
+    pub encoder_layers: usize,
+    pub decoder_layers: usize,
+    pub num_queries: usize,
+    /// Shortest image edge it resizes to (`--detector-size`).
+    pub shortest_edge: usize,
 }
 
 /// What the loaded model is, reported once it has been loaded and warmed up.
@@ -96,6 +131,10 @@ pub enum SubmitError {
 #[derive(Debug)]
 pub struct JobOutput {
     pub vectors: Vec<FrameVectors>,
+    /// Per frame: the detector's boxes (original pixels), for frames that asked for them.
+    pub detections: Vec<Option<Vec<Detection>>>,
+    /// Detector time of this job's frames.
+    pub detector_ms: f64,
     /// Time from submission to the start of the model run.
     pub queued_ms: f64,
     /// Duration of the batch's model run(s) this job was part of.
@@ -106,6 +145,19 @@ pub struct JobOutput {
 
 /// Builds the model on the engine thread (so loading never blocks the runtime).
 pub type Loader = Box<dyn FnOnce() -> anyhow::Result<Embedder> + Send + 'static>;
+/// Builds the detector, on a thread of its own: its download and load (hundreds of MB) do
+/// not hold up the embedder's readiness.
+pub type DetectorLoader = Box<dyn FnOnce() -> anyhow::Result<Detector> + Send + 'static>;
+
+/// Where the detector stands.
+#[derive(Clone, Debug, PartialEq)]
+pub enum DetectorStatus {
+    /// The server runs without one (`--detector off`).
+    Off,
+    Loading,
+    Ready,
+    Failed(String),
+}
 
 /// Handle to the model thread; cheap to share behind an `Arc`.
 pub struct Engine {
@@ -115,16 +167,52 @@ pub struct Engine {
     status: watch::Receiver<EngineStatus>,
     stats: Arc<EngineStats>,
     thread: std::sync::Mutex<Option<std::thread::JoinHandle<()>>>,
+    /// Set once the detector has loaded and warmed up: the worker runs it, the service checks
+    /// prompts against its tokenizer.
+    detector: Arc<std::sync::OnceLock<Arc<Detector>>>,
+    detector_status: Arc<std::sync::RwLock<DetectorStatus>>,
 }
 
 impl Engine {
     /// Starts the model thread: load, warm up with one forward pass, then serve jobs.
     pub fn start(loader: Loader, config: EngineConfig) -> std::io::Result<Engine> {
+        Engine::start_with_detector(loader, None, config)
+    }
+
+    /// [`Engine::start`], and the detector loaded beside it (when given) on a thread of its
+    /// own; frames that need it wait in the same queue once it is ready.
+    pub fn start_with_detector(
+        loader: Loader,
+        detector_loader: Option<DetectorLoader>,
+        config: EngineConfig,
+    ) -> std::io::Result<Engine> {
         let config = EngineConfig { max_batch: config.max_batch.max(1), queue_capacity: config.queue_capacity.max(1) };
         let (tx, rx) = std::sync::mpsc::channel::<Job>();
         let (status_tx, status_rx) = watch::channel(EngineStatus::Loading);
         let stats = Arc::new(EngineStats::default());
-        let worker = worker::Worker { rx, max_batch: config.max_batch, stats: stats.clone() };
+        let detector: Arc<std::sync::OnceLock<Arc<Detector>>> = Arc::new(std::sync::OnceLock::new());
+        let detector_status = Arc::new(std::sync::RwLock::new(match detector_loader {
+            Some(_) => DetectorStatus::Loading,
+            None => DetectorStatus::Off,
+        }));
+        if let Some(load) = detector_loader {
+            let (slot, status) = (detector.clone(), detector_status.clone());
+            std::thread::Builder::new().name("msg-detector-load".into()).spawn(move || {
+                let set = |s: DetectorStatus| *status.write().unwrap_or_else(|e| e.into_inner()) = s;
+                match load_detector(load) {
+                    Ok(d) => {
+                        let _ = slot.set(Arc::new(d));
+                        set(DetectorStatus::Ready);
+                    }
+                    Err(e) => {
+                        tracing::error!(error = %e, "the detector could not be loaded; sessions with model boxes are refused");
+                        set(DetectorStatus::Failed(e));
+                    }
+                }
+            })?;
+        }
+        let worker =
+            worker::Worker { rx, max_batch: config.max_batch, stats: stats.clone(), detector: detector.clone() };
         let thread =
             std::thread::Builder::new().name("msg-engine".into()).spawn(move || worker.run(loader, status_tx))?;
         Ok(Engine {
@@ -134,6 +222,8 @@ impl Engine {
             status: status_rx,
             stats,
             thread: std::sync::Mutex::new(Some(thread)),
+            detector,
+            detector_status,
         })
     }
 
@@ -176,6 +266,31 @@ impl Engine {
         &self.stats
     }
 
+    /// The loaded detector (None while loading, or when the server runs none).
+    pub fn detector(&self) -> Option<Arc<Detector>> {
+        self.detector.get().cloned()
+    }
+
+    /// The loaded detector's dimensions.
+    pub fn detector_info(&self) -> Option<DetectorInfo> {
+        let d = self.detector.get()?;
+        let cfg = d.model().config();
+        Some(DetectorInfo {
+            backbone_embed_dim: cfg.backbone_config.embed_dim,
+            backbone_depths: cfg.backbone_config.depths.clone(),
+            text_hidden_size: cfg.text_config.hidden_size,
+            d_model: cfg.d_model,
+            encoder_layers: cfg.encoder_layers,
+            decoder_layers: cfg.decoder_layers,
+            num_queries: cfg.num_queries,
+            shortest_edge: d.model().image_processor_config().shortest_edge,
+        })
+    }
+
+    pub fn detector_status(&self) -> DetectorStatus {
+        self.detector_status.read().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
     /// Queues `frames` for one model run. If this returns `Ok`, `complete` runs on the
     /// engine thread exactly once, in submission order relative to every other job: with the vectors, or with
     /// the reason the job did not run. Its result is sent to the returned receiver; drop
@@ -183,6 +298,20 @@ impl Engine {
     pub fn submit<T, F>(
         &self,
         frames: Vec<PreparedFrame>,
+        cancel: Option<CancelFlag>,
+        complete: F,
+    ) -> Result<oneshot::Receiver<T>, SubmitError>
+    where
+        T: Send + 'static,
+        F: FnOnce(Result<JobOutput, EngineError>) -> T + Send + 'static,
+    {
+        self.submit_frames(frames.into_iter().map(EngineFrame::from).collect(), cancel, complete)
+    }
+
+    /// [`Engine::submit`] for frames of which some need the detector first.
+    pub fn submit_frames<T, F>(
+        &self,
+        frames: Vec<EngineFrame>,
         cancel: Option<CancelFlag>,
         complete: F,
     ) -> Result<oneshot::Receiver<T>, SubmitError>
@@ -230,4 +359,15 @@ impl Engine {
 /// A new cancel flag to share between the jobs of one connection.
 pub fn cancel_flag() -> CancelFlag {
     Arc::new(AtomicBool::new(false))
+}
+
+/// Loads and warms up the detector (one small grey frame through the whole model, so a
+/// shape problem shows now rather than at a client's first frame).
+fn load_detector(load: DetectorLoader) -> Result<Detector, String> {
+    let started = Instant::now();
+    let detector = load().map_err(|e| format!("{e:#}"))?;
+    let grey = RgbFrame::new(64, 48, vec![128; 64 * 48 * 3]);
+    detector.detect(&[&grey], &DetectorSettings::default()).map_err(|e| format!("detector warm-up failed: {e}"))?;
+    tracing::info!(ms = started.elapsed().as_millis() as u64, "detector ready");
+    Ok(detector)
 }

@@ -58,6 +58,10 @@ pub struct EngineStats {
     pub batch_size: Histogram,
     /// Seconds per batch (all `embed` calls of it).
     pub batch_seconds: Histogram,
+    /// Frames the detector ran on.
+    pub detector_frames_total: AtomicU64,
+    /// Seconds per detector run (one frame).
+    pub detector_seconds: Histogram,
 }
 
 impl Default for EngineStats {
@@ -69,6 +73,8 @@ impl Default for EngineStats {
             model_errors_total: AtomicU64::new(0),
             batch_size: Histogram::new(&[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0]),
             batch_seconds: Histogram::new(&[0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0]),
+            detector_frames_total: AtomicU64::new(0),
+            detector_seconds: Histogram::new(&[0.1, 0.25, 0.5, 1.0, 2.5, 5.0, 10.0, 25.0, 60.0]),
         }
     }
 }

@@ -8,15 +8,17 @@ use std::time::Instant;
 use tokio::sync::watch;
 
 use super::job::Job;
-use super::{EngineError, EngineStats, EngineStatus, JobOutput, Loader, ModelInfo};
+use super::{EngineError, EngineFrame, EngineStats, EngineStatus, JobOutput, Loader, ModelInfo};
 use crate::model::aomsg::FrameVectors;
+use crate::model::detector::{Detection, Detector};
 use crate::model::embedder::{Embedder, Head, PreparedFrame};
-use crate::model::preprocess::MODEL_SIZE;
+use crate::model::preprocess::{box_to_model_space, BoxSource, MODEL_SIZE};
 
 pub(super) struct Worker {
     pub rx: Receiver<Job>,
     pub max_batch: usize,
     pub stats: Arc<EngineStats>,
+    pub detector: Arc<std::sync::OnceLock<Arc<Detector>>>,
 }
 
 /// A mid-grey frame with one box: exercises the backbone, RoIAlign and the head.
@@ -64,7 +66,7 @@ impl Worker {
         tracing::info!(mode = %info.mode, output_dim = info.output_dim, load_ms, warmup_ms = info.warmup_ms, "model ready");
         status.send_replace(EngineStatus::Ready(Arc::new(info)));
         while let Some(jobs) = self.next_batch() {
-            self.run_batch(&embedder, jobs);
+            self.run_batch(&embedder, self.detector.get().map(|d| d.as_ref()), jobs);
         }
         tracing::info!("engine stopped");
     }
@@ -92,7 +94,7 @@ impl Worker {
         Some(jobs)
     }
 
-    fn run_batch(&self, embedder: &Embedder, jobs: Vec<Job>) {
+    fn run_batch(&self, embedder: &Embedder, detector: Option<&Detector>, jobs: Vec<Job>) {
         let mut live = Vec::with_capacity(jobs.len());
         let mut skipped = 0;
         for job in jobs {
@@ -109,11 +111,22 @@ impl Worker {
             return;
         }
         let counts: Vec<usize> = live.iter().map(|j| j.frames.len()).collect();
-        let mut frames: Vec<PreparedFrame> = Vec::with_capacity(counts.iter().sum());
+        let mut work: Vec<EngineFrame> = Vec::with_capacity(counts.iter().sum());
         for job in &mut live {
-            frames.append(&mut job.frames);
+            work.append(&mut job.frames);
         }
         let started = Instant::now();
+        let (frames, detections, detector_ms) = match self.detect_boxes(detector, work) {
+            Ok(d) => d,
+            Err(e) => {
+                self.stats.model_errors_total.fetch_add(1, Ordering::Relaxed);
+                tracing::error!(error = %e, "detector run failed");
+                for mut job in live {
+                    job.finish(Err(EngineError::Model(e.clone())));
+                }
+                return;
+            }
+        };
         let result = self.embed_chunks(embedder, &frames);
         let model_ms = started.elapsed().as_secs_f64() * 1e3;
         self.stats.batches_total.fetch_add(1, Ordering::Relaxed);
@@ -124,10 +137,14 @@ impl Worker {
         match result {
             Ok(vectors) => {
                 let mut it = vectors.into_iter();
+                let mut dets = detections.into_iter().zip(detector_ms);
                 for (mut job, n) in live.into_iter().zip(counts) {
                     let queued_ms = started.duration_since(job.submitted).as_secs_f64() * 1e3;
+                    let (detections, times): (Vec<_>, Vec<f64>) = dets.by_ref().take(n).unzip();
                     let out = JobOutput {
                         vectors: it.by_ref().take(n).collect(),
+                        detections,
+                        detector_ms: times.iter().sum(),
                         queued_ms,
                         model_ms,
                         batch_frames: frames.len(),
@@ -143,6 +160,47 @@ impl Worker {
                 }
             }
         }
+    }
+
+    /// Runs the detector on the frames that ask for it (each alone, as the reference runs a
+    /// single image) and puts its boxes, in model space, into their `boxes_224`.
+    #[allow(clippy::type_complexity)]
+    fn detect_boxes(
+        &self,
+        detector: Option<&Detector>,
+        work: Vec<EngineFrame>,
+    ) -> Result<(Vec<PreparedFrame>, Vec<Option<Vec<Detection>>>, Vec<f64>), String> {
+        let mut frames = Vec::with_capacity(work.len());
+        let mut detections = Vec::with_capacity(work.len());
+        let mut times = Vec::with_capacity(work.len());
+        for EngineFrame { mut prepared, detect } in work {
+            let Some(req) = detect else {
+                frames.push(prepared);
+                detections.push(None);
+                times.push(0.0);
+                continue;
+            };
+            let detector = detector.ok_or("this server runs no detector")?;
+            let started = Instant::now();
+            let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| {
+                detector.detect(&[&req.image], &req.settings)
+            }));
+            let found = match run {
+                Ok(Ok(mut f)) => f.pop().map(|f| f.detections).unwrap_or_default(),
+                Ok(Err(e)) => return Err(format!("detector: {e}")),
+                Err(_) => return Err("the detector panicked on this frame".into()),
+            };
+            let ms = started.elapsed().as_secs_f64() * 1e3;
+            self.stats.detector_frames_total.fetch_add(1, Ordering::Relaxed);
+            self.stats.detector_seconds.observe(ms / 1e3);
+            tracing::info!(boxes = found.len(), ms = format!("{ms:.0}"), "detector");
+            let (w, h) = (req.image.width, req.image.height);
+            prepared.boxes_224 = found.iter().map(|d| box_to_model_space(d.bbox, w, h, BoxSource::Detector)).collect();
+            frames.push(prepared);
+            detections.push(Some(found));
+            times.push(ms);
+        }
+        Ok((frames, detections, times))
     }
 
     /// One `embed` call per `max_batch` frames (a single large request may exceed it).

@@ -118,6 +118,22 @@ pub struct ObjectTrack {
     pub appearances: Vec<Appearance>,
 }
 
+impl ObjectTrack {
+    /// The object's label: the most frequent label of its detections (ties: the one seen
+    /// first); None when no detection had one.
+    pub fn label(&self) -> Option<i64> {
+        let mut counts: Vec<(i64, usize)> = Vec::new();
+        for label in self.appearances.iter().filter_map(|a| a.label) {
+            match counts.iter_mut().find(|(l, _)| *l == label) {
+                Some((_, n)) => *n += 1,
+                None => counts.push((label, 1)),
+            }
+        }
+        // max_by_key keeps the last maximum: reversed, that is the first seen.
+        counts.into_iter().rev().max_by_key(|&(_, n)| n).map(|(l, _)| l)
+    }
+}
+
 /// Where one detection of the frame went.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct DetectionAssignment {
@@ -277,7 +293,28 @@ impl Mapper {
         Ok(delta)
     }
 
+    /// Whether [`Mapper::update`] would accept `frames`, in order, without changing
+    /// anything: so a caller can make them durable first and apply them after, knowing the
+    /// graph will take them.
+    pub fn check(&self, frames: &[FrameInput]) -> Result<(), MapperError> {
+        let mut dims = (self.place_dim, self.object_dim);
+        let mut seen = std::collections::HashSet::new();
+        for frame in frames {
+            if !seen.insert(frame.frame_id.as_str()) {
+                return Err(MapperError::DuplicateFrame { frame_id: frame.frame_id.clone() });
+            }
+            self.validate_with(frame, &mut dims)?;
+        }
+        Ok(())
+    }
+
     fn validate(&self, frame: &FrameInput) -> Result<(), MapperError> {
+        self.validate_with(frame, &mut (self.place_dim, self.object_dim))
+    }
+
+    /// Validates `frame` against the graph with `dims` (place, object vector sizes) as
+    /// they would be by then; sets the ones still unknown.
+    fn validate_with(&self, frame: &FrameInput, dims: &mut (Option<usize>, Option<usize>)) -> Result<(), MapperError> {
         let frame_id = &frame.frame_id;
         if self.frame_index.contains_key(frame_id) {
             return Err(MapperError::DuplicateFrame { frame_id: frame_id.clone() });
@@ -287,16 +324,11 @@ impl Mapper {
             return Err(MapperError::ImageSize { frame_id: frame_id.clone(), width, height });
         }
         check_vector(frame_id, "place vector", &frame.place)?;
-        if let Some(expected) = self.place_dim {
-            if frame.place.len() != expected {
-                return Err(MapperError::PlaceDimension {
-                    frame_id: frame_id.clone(),
-                    expected,
-                    got: frame.place.len(),
-                });
-            }
+        let expected = *dims.0.get_or_insert(frame.place.len());
+        if frame.place.len() != expected {
+            return Err(MapperError::PlaceDimension { frame_id: frame_id.clone(), expected, got: frame.place.len() });
         }
-        let mut object_dim = self.object_dim;
+        let object_dim = &mut dims.1;
         for (k, det) in frame.detections.iter().enumerate() {
             check_vector(frame_id, &format!("detection {k} vector"), &det.vector)?;
             if det.bbox.iter().any(|v| !v.is_finite()) {

@@ -2,6 +2,7 @@
 //!
 //! - [`assignment`]: scipy-compatible linear sum assignment (used by the mapper and the
 //!   evaluator).
+//! - [`frame_id`]: what a frame id may be (the rule every upload is checked against).
 //! - [`mapper`]: the online place bank + object memory bank, one frame at a time.
 //! - [`localize`]: a query image's nearest places and objects, read-only.
 //! - [`subgraph`]: the places and objects within k hops of a node.
@@ -9,6 +10,7 @@
 //!   `results.json`, GraphML, hloc `pairs.txt`) and the order-preserving JSON map type.
 
 pub mod assignment;
+pub mod frame_id;
 pub mod localize;
 pub mod mapper;
 pub mod scene_graph;

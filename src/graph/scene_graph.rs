@@ -14,6 +14,7 @@ use serde::de::{Deserialize, Deserializer, MapAccess, Visitor};
 use serde::ser::{Serialize, SerializeMap, Serializer};
 use serde_json::{json, Value};
 
+use crate::graph::frame_id::pairs_token;
 use crate::graph::mapper::{Appearance, Mapper};
 
 /// Class vocabulary of the published ARKitScenes configuration: `label` ints index it.
@@ -242,7 +243,7 @@ pub fn node_link_json(mapper: &Mapper) -> Value {
             .collect();
         nodes.push(json!({
             "id": object_node_id(obj.id), "type": "object", "object_id": obj.id,
-            "label": first.label, "uniq": first.uniq, "appearances": appearances,
+            "label": obj.label().unwrap_or(UNKNOWN_LABEL), "uniq": first.uniq, "appearances": appearances,
         }));
         for a in &obj.appearances {
             let d = detection_record(a);
@@ -255,6 +256,10 @@ pub fn node_link_json(mapper: &Mapper) -> Value {
     json!({"directed": false, "multigraph": false, "graph": {}, "nodes": nodes, "links": links})
 }
 
+/// `s` as XML 1.0 character data or attribute text. XML 1.0 cannot carry C0 controls
+/// other than tab/newline/CR, U+FFFE or U+FFFF at all, even as character references, so
+/// they become U+FFFD; tab, newline and CR are written as references so a parser does not
+/// normalise them away (attribute values turn them into spaces, CR+LF into LF).
 fn xml_escape(s: &str) -> String {
     let mut out = String::with_capacity(s.len());
     for c in s.chars() {
@@ -264,8 +269,10 @@ fn xml_escape(s: &str) -> String {
             '>' => out.push_str("&gt;"),
             '"' => out.push_str("&quot;"),
             '\'' => out.push_str("&apos;"),
-            // XML 1.0 cannot carry other control characters, even escaped.
-            c if (c as u32) < 0x20 && !matches!(c, '\t' | '\n' | '\r') => out.push('\u{FFFD}'),
+            '\t' => out.push_str("&#9;"),
+            '\n' => out.push_str("&#10;"),
+            '\r' => out.push_str("&#13;"),
+            c if (c as u32) < 0x20 || c == '\u{FFFE}' || c == '\u{FFFF}' => out.push('\u{FFFD}'),
             c => out.push(c),
         }
     }
@@ -285,6 +292,8 @@ pub fn graphml(mapper: &Mapper) -> String {
         ("d_etype", "edge", "type", "string"),
         ("d_sim", "edge", "similarity", "double"),
         ("d_bbox", "edge", "bbox", "string"),
+        ("d_elabel", "edge", "label", "long"),
+        ("d_score", "edge", "score", "double"),
     ] {
         let _ = writeln!(out, "  <key id=\"{id}\" for=\"{domain}\" attr.name=\"{name}\" attr.type=\"{ty}\"/>");
     }
@@ -304,7 +313,7 @@ pub fn graphml(mapper: &Mapper) -> String {
             out,
             "    <node id=\"{}\"><data key=\"d_type\">object</data><data key=\"d_label\">{}</data><data key=\"d_uniq\">{}</data></node>",
             object_node_id(obj.id),
-            first.label,
+            obj.label().unwrap_or(UNKNOWN_LABEL),
             xml_escape(&first.uniq)
         );
     }
@@ -321,13 +330,14 @@ pub fn graphml(mapper: &Mapper) -> String {
     }
     for obj in mapper.objects() {
         for a in &obj.appearances {
-            let b = a.bbox;
+            let d = detection_record(a);
+            let b = d.bbox;
             let _ = writeln!(
                 out,
-                "    <edge source=\"{}\" target=\"{}\"><data key=\"d_etype\">place-object</data><data key=\"d_bbox\">{} {} {} {}</data></edge>",
+                "    <edge source=\"{}\" target=\"{}\"><data key=\"d_etype\">place-object</data><data key=\"d_bbox\">{} {} {} {}</data><data key=\"d_elabel\">{}</data><data key=\"d_score\">{}</data></edge>",
                 place_node_id(a.place),
                 object_node_id(obj.id),
-                b[0], b[1], b[2], b[3]
+                b[0], b[1], b[2], b[3], d.label, d.score
             );
         }
     }
@@ -340,9 +350,10 @@ pub fn graphml(mapper: &Mapper) -> String {
 /// back to the frame id.
 pub fn pairs_txt(mapper: &Mapper, image_names: &HashMap<String, String>) -> String {
     let places = mapper.places();
+    // One token per name, so one edge is one `a b` line whatever was stored.
     let name = |i: usize| {
         let id = &places[i].frame_id;
-        image_names.get(id).map_or(id.as_str(), String::as_str).to_string()
+        pairs_token(image_names.get(id).map_or(id.as_str(), String::as_str)).into_owned()
     };
     let mut out = String::new();
     for (i, place) in places.iter().enumerate() {

@@ -8,6 +8,7 @@ use std::fmt::Write as _;
 use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
+use crate::graph::frame_id::pairs_token;
 use crate::graph::mapper::Mapper;
 
 /// Where the neighbourhood starts.
@@ -97,7 +98,8 @@ impl Subgraph {
     /// hloc / COLMAP image pairs of the subgraph's place-place edges, one `a b` line each,
     /// names from `image_names` (frame id -> file name) falling back to the frame id.
     pub fn pairs_txt(&self, image_names: &HashMap<String, String>) -> String {
-        let name = |id: &str| image_names.get(id).map_or(id, String::as_str).to_string();
+        // One token per name, so one edge is one `a b` line whatever was stored.
+        let name = |id: &str| pairs_token(image_names.get(id).map_or(id, String::as_str)).into_owned();
         let mut out = String::new();
         for e in &self.place_edges {
             let _ = writeln!(out, "{} {}", name(&e.source), name(&e.target));

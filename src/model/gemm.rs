@@ -544,7 +544,7 @@ pub fn project_rows<'a>(
 ) -> &'a mut [f32] {
     let (_, n, k) = w.0.dims();
     assert!(
-        x.len() % k == 0 && out.len() == x.len() / k * n,
+        x.len().is_multiple_of(k) && out.len() == x.len() / k * n,
         "project_rows: {} inputs and {} outputs for {k} -> {n}",
         x.len(),
         out.len()
@@ -822,7 +822,7 @@ mod tests {
         let threads = rayon::current_num_threads();
         for m in [1, 15, 16, 17, 257, 1000, 2056, 8 * 1370] {
             let r = block_rows(m);
-            assert!(r >= 1 && r <= MAX_BLOCK_ROWS, "m {m}: {r} rows");
+            assert!((1..=MAX_BLOCK_ROWS).contains(&r), "m {m}: {r} rows");
             let blocks = m.div_ceil(r);
             // Per thread, the busiest and the idlest differ by at most one block.
             let per_thread = blocks.div_ceil(threads);

@@ -10,6 +10,9 @@ use std::path::{Path, PathBuf};
 pub const DEFAULT_AOMSG: &str = "hf://datasets/ai4ce/MSG/chkpt/aomsg-s-4.pth";
 /// The backbone the published decoder was trained on.
 pub const DEFAULT_DINOV2: &str = "facebook/dinov2-base";
+/// The paper's detector, at the revision whose `model.safetensors` digest the manifest
+/// records (`weights/manifest.json`, entry `grounding-dino-tiny`).
+pub const DEFAULT_DETECTOR: &str = "IDEA-Research/grounding-dino-tiny@a2bb814dd30d776dcf7e30523b00659f4f141c71";
 
 #[derive(Debug, thiserror::Error)]
 pub enum HubError {
@@ -112,35 +115,61 @@ pub fn resolve_aomsg(spec: &str) -> Result<PathBuf, HubError> {
     fetch(&file, "--aomsg path/to/aomsg-s-4.pth")
 }
 
-/// The DINOv2 folder (config.json + model.safetensors): a local folder, or a hub model id
-/// like `facebook/dinov2-base[@rev]`.
-pub fn resolve_dinov2(spec: &str) -> Result<PathBuf, HubError> {
+/// A model folder in Hugging Face layout: a local folder, or a hub model id
+/// (`owner/name[@rev]`) whose `files` are fetched into one snapshot folder of the cache.
+fn resolve_model_dir(spec: &str, files: &[&str], expected: &'static str, hint: &str) -> Result<PathBuf, HubError> {
     let local = Path::new(spec);
     if local.is_dir() {
         return Ok(local.to_path_buf());
     }
-    let bad = || HubError::BadSpec {
-        spec: spec.into(),
-        expected: "a folder with config.json + model.safetensors, or e.g. facebook/dinov2-base",
-    };
+    let bad = || HubError::BadSpec { spec: spec.into(), expected };
     if spec.starts_with('.') || spec.starts_with('/') {
         return Err(bad());
     }
     let id = spec.strip_prefix("hf://").unwrap_or(spec);
-    let config = parse_hub_file(&format!("{id}/config.json")).ok_or_else(bad)?;
-    let weights = HubFile { path: "model.safetensors".into(), ..config.clone() };
-    let hint = "--dinov2 path/to/folder-with-config.json-and-model.safetensors";
-    let cfg_path = fetch(&config, hint)?;
-    let weights_path = fetch(&weights, hint)?;
-    // Both land in the same snapshot folder of the cache.
-    let dir = cfg_path.parent().map(Path::to_path_buf).unwrap_or_default();
-    debug_assert_eq!(weights_path.parent(), Some(dir.as_path()));
-    Ok(dir)
+    let first = parse_hub_file(&format!("{id}/{}", files[0])).ok_or_else(bad)?;
+    let mut dir = None;
+    for file in files {
+        let path = fetch(&HubFile { path: file.to_string(), ..first.clone() }, hint)?;
+        // Every file of one revision lands in the same snapshot folder of the cache.
+        dir.get_or_insert_with(|| path.parent().map(Path::to_path_buf).unwrap_or_default());
+    }
+    Ok(dir.unwrap_or_default())
+}
+
+/// The DINOv2 folder (config.json + model.safetensors): a local folder, or a hub model id
+/// like `facebook/dinov2-base[@rev]`.
+pub fn resolve_dinov2(spec: &str) -> Result<PathBuf, HubError> {
+    resolve_model_dir(
+        spec,
+        &["config.json", "model.safetensors"],
+        "a folder with config.json + model.safetensors, or e.g. facebook/dinov2-base",
+        "--dinov2 path/to/folder-with-config.json-and-model.safetensors",
+    )
+}
+
+/// The GroundingDINO folder (config.json + model.safetensors + tokenizer.json): a local
+/// folder, or a hub model id like [`DEFAULT_DETECTOR`] (pinned revision).
+pub fn resolve_detector(spec: &str) -> Result<PathBuf, HubError> {
+    resolve_model_dir(
+        spec,
+        &["config.json", "tokenizer.json", "model.safetensors"],
+        "a folder with config.json + model.safetensors + tokenizer.json, or e.g. IDEA-Research/grounding-dino-tiny",
+        "--detector path/to/grounding-dino-folder",
+    )
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_default_detector_is_pinned_to_the_manifest_revision() {
+        let f = parse_hub_file(&format!("{DEFAULT_DETECTOR}/model.safetensors")).unwrap();
+        let entry = crate::model::weights::Manifest::published().by_name("grounding-dino-tiny").unwrap();
+        assert_eq!((f.repo.as_str(), Some(f.revision.as_str())), (entry.repo.as_str(), entry.revision.as_deref()));
+        assert_eq!(f.path, entry.path);
+    }
 
     #[test]
     fn parses_hub_specs() {

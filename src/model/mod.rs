@@ -5,6 +5,7 @@ pub mod alloc;
 pub mod aomsg;
 pub mod bicubic;
 pub mod dense;
+pub mod detector;
 pub mod dinov2;
 pub mod embedder;
 #[cfg(feature = "mkl")]

@@ -5,6 +5,7 @@
 
 use candle_core::{DType, Device};
 
+use super::detector::{self, Detector, DetectorSettings};
 use super::embedder::{Embedder, Mode};
 use super::gemm::{self, GemmPrecision, Numerics};
 use super::hub::{self, DEFAULT_AOMSG, DEFAULT_DINOV2};
@@ -145,6 +146,49 @@ impl ModelArgs {
             compute: ComputeArgs { precision: Precision::F32, device: DeviceSpec::Cpu },
         }
     }
+}
+
+/// What the detector looks for: shared by `detect`, `infer --detector` and `serve` (the
+/// default of sessions that ask for model boxes).
+#[derive(clap::Args, Clone, Debug)]
+pub struct PromptArgs {
+    /// Class names separated by ` . ` (GroundingDINO's caption); default the paper's
+    /// ARKitScenes classes.
+    #[arg(long, env = "MSG_PROMPT", default_value = detector::DEFAULT_PROMPT)]
+    pub prompt: String,
+    /// Keep a box when its best token's probability is above this (strict), in (0, 1).
+    #[arg(long, env = "MSG_BOX_THRESHOLD", default_value_t = detector::DEFAULT_BOX_THRESHOLD)]
+    pub box_threshold: f32,
+    /// A token joins a box's `text` when its probability is above this, in (0, 1).
+    #[arg(long, env = "MSG_TEXT_THRESHOLD", default_value_t = detector::DEFAULT_TEXT_THRESHOLD)]
+    pub text_threshold: f32,
+    /// Shortest image edge the detector resizes to (published 800; the longest stays under
+    /// 1333): smaller is faster and finds fewer small objects.
+    #[arg(long, env = "MSG_DETECTOR_SIZE", default_value_t = detector::DEFAULT_SHORTEST_EDGE)]
+    pub detector_size: usize,
+}
+
+impl PromptArgs {
+    pub fn settings(&self) -> DetectorSettings {
+        DetectorSettings {
+            prompt: self.prompt.clone(),
+            box_threshold: self.box_threshold,
+            text_threshold: self.text_threshold,
+        }
+    }
+}
+
+/// Resolves a detector spec (local folder or Hugging Face id, fetched once into the cache)
+/// and loads it.
+pub fn load_detector(spec: &str, device: &Device, shortest_edge: usize) -> anyhow::Result<Detector> {
+    if shortest_edge < 32 {
+        anyhow::bail!("--detector-size {shortest_edge}: must be at least 32 pixels");
+    }
+    let dir = hub::resolve_detector(spec)?;
+    let started = std::time::Instant::now();
+    let detector = Detector::load(&dir, device, shortest_edge)?;
+    tracing::info!(detector = %dir.display(), ms = started.elapsed().as_millis() as u64, "detector loaded");
+    Ok(detector)
 }
 
 #[cfg(test)]

@@ -73,6 +73,9 @@ pub struct ManifestEntry {
     pub repo: String,
     pub repo_type: String,
     pub path: String,
+    /// The pinned hub revision, where the manifest pins one.
+    #[serde(default)]
+    pub revision: Option<String>,
     pub size: Option<u64>,
     pub sha256: String,
 }

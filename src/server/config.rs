@@ -5,7 +5,8 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use crate::model::spec::ModelArgs;
+use crate::model::hub::DEFAULT_DETECTOR;
+use crate::model::spec::{ModelArgs, PromptArgs};
 use crate::server::state::DEFAULT_MAX_BODY_BYTES;
 use crate::service::limits::{DEFAULT_EVENT_BUFFER, DEFAULT_MAX_BOXES, DEFAULT_MAX_PIXELS, DEFAULT_MAX_SESSIONS};
 use crate::service::Limits;
@@ -66,6 +67,14 @@ pub struct ServeArgs {
     /// Require `Authorization: Bearer <key>` (or `x-api-key: <key>`) on every route but /health.
     #[arg(long, env = "MSG_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,
+    /// GroundingDINO for sessions that ask for model boxes: a local folder (config.json,
+    /// model.safetensors, tokenizer.json) or a Hugging Face id, loaded in the background at
+    /// start (downloaded once into the cache); `off` runs without one.
+    #[arg(long, env = "MSG_DETECTOR", default_value = DEFAULT_DETECTOR)]
+    pub detector: String,
+    /// Defaults of model-boxes sessions, and the detector's image size.
+    #[command(flatten)]
+    pub prompt: PromptArgs,
 }
 
 /// `--session-ttl`: None keeps sessions forever.
@@ -89,7 +98,13 @@ impl ServeArgs {
             max_boxes: self.max_boxes,
             max_sessions: self.max_sessions,
             event_buffer: self.event_buffer.max(1),
+            detector: self.prompt.settings(),
         }
+    }
+
+    /// The detector to load, or None with `--detector off`.
+    pub fn detector_spec(&self) -> Option<&str> {
+        (self.detector != "off").then_some(self.detector.as_str())
     }
 
     pub fn addr(&self) -> anyhow::Result<SocketAddr> {

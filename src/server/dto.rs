@@ -74,8 +74,34 @@ pub struct CreateSession {
     pub pp_threshold: Option<f32>,
     /// Object association threshold (strict `>`).
     pub object_threshold: Option<f32>,
-    /// Default `detector`.
+    /// How the client's boxes are scaled (default `detector`: boxes from a detector, as floats).
     pub box_source: Option<BoxSourceName>,
+    /// Boxes from the server's GroundingDINO instead of the client: frames then carry no
+    /// detections. Unset fields take the server's `--prompt`, `--box-threshold`,
+    /// `--text-threshold`. 422 `detector_unavailable` when the server runs none.
+    pub model_boxes: Option<ModelBoxesIn>,
+}
+
+/// What the detector looks for in a model-boxes session.
+#[derive(Debug, Default, Deserialize, Serialize, ToSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ModelBoxesIn {
+    /// Class names separated by ` . `, e.g. `"chair . table ."`; at most 256 tokens.
+    pub prompt: Option<String>,
+    /// Keep a box when its best token's probability is above this; in (0, 1).
+    #[schema(exclusive_minimum = 0.0, exclusive_maximum = 1.0)]
+    pub box_threshold: Option<f32>,
+    /// Tokens above this probability make a box's `text`; in (0, 1).
+    #[schema(exclusive_minimum = 0.0, exclusive_maximum = 1.0)]
+    pub text_threshold: Option<f32>,
+}
+
+/// A model-boxes session's detector settings.
+#[derive(Debug, Deserialize, Serialize, ToSchema)]
+pub struct ModelBoxesOut {
+    pub prompt: String,
+    pub box_threshold: f32,
+    pub text_threshold: f32,
 }
 
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
@@ -89,6 +115,8 @@ pub struct SessionConfigOut {
     pub pp_threshold: f32,
     pub object_threshold: f32,
     pub box_source: BoxSourceName,
+    /// Present when the session's boxes come from the server's detector.
+    pub model_boxes: Option<ModelBoxesOut>,
 }
 
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
@@ -128,6 +156,16 @@ pub struct SessionInfo {
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
 pub struct SessionList {
     pub sessions: Vec<SessionInfo>,
+    /// Stored sessions that cannot be read or rebuilt (corrupt records): not served, left in
+    /// the store for inspection; `DELETE` removes one.
+    pub unreadable: Vec<UnreadableSession>,
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct UnreadableSession {
+    pub id: String,
+    /// Why it cannot be served.
+    pub error: String,
 }
 
 /// A detection in original-image pixels.
@@ -260,4 +298,34 @@ pub struct Info {
     pub default_object_threshold: f32,
     pub limits: LimitsOut,
     pub device: String,
+    pub detector: DetectorOut,
+}
+
+/// The loaded detector's dimensions.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct DetectorModelOut {
+    pub backbone_embed_dim: usize,
+    pub backbone_depths: Vec<usize>,
+    pub text_hidden_size: usize,
+    pub d_model: usize,
+    pub encoder_layers: usize,
+    pub decoder_layers: usize,
+    pub num_queries: usize,
+    /// Shortest image edge it resizes to (`--detector-size`).
+    pub shortest_edge: usize,
+}
+
+/// The server's detector: status (`off`, `loading`, `ready`, `failed` with its reason),
+/// where it came from, its dimensions once loaded, and the defaults of model-boxes sessions.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct DetectorOut {
+    /// `off`, `loading`, `ready` or `failed`.
+    pub status: String,
+    /// Why it failed to load.
+    pub reason: Option<String>,
+    pub weights: Option<String>,
+    pub model: Option<DetectorModelOut>,
+    pub default_prompt: String,
+    pub default_box_threshold: f32,
+    pub default_text_threshold: f32,
 }

@@ -62,9 +62,12 @@ fn service_status(e: &ServiceError) -> StatusCode {
         SessionNotFound(_) => StatusCode::NOT_FOUND,
         InvalidImage { .. } | InvalidRequest(_) => StatusCode::BAD_REQUEST,
         ImageTooLarge { .. } | TooManyFrames { .. } => StatusCode::PAYLOAD_TOO_LARGE,
-        InvalidDetections { .. } | TooManyBoxes { .. } | ModeMismatch { .. } | InvalidConfig(_) => {
-            StatusCode::UNPROCESSABLE_ENTITY
-        }
+        InvalidDetections { .. }
+        | TooManyBoxes { .. }
+        | ModeMismatch { .. }
+        | InvalidConfig(_)
+        | DetectorUnavailable(_)
+        | BoxesFromDetector(_) => StatusCode::UNPROCESSABLE_ENTITY,
         DuplicateFrame(_) => StatusCode::CONFLICT,
         Overloaded(_) | SessionLimit(_) => StatusCode::TOO_MANY_REQUESTS,
         NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
@@ -90,6 +93,8 @@ fn service_error_type(e: &ServiceError) -> &'static str {
         DuplicateFrame(_) => "duplicate_frame",
         ModeMismatch { .. } => "mode_mismatch",
         InvalidConfig(_) => "invalid_config",
+        DetectorUnavailable(_) => "detector_unavailable",
+        BoxesFromDetector(_) => "invalid_detections",
         TooManyFrames { .. } => "too_many_frames",
         Overloaded(_) => "overloaded",
         SessionLimit(_) => "session_limit",

@@ -51,8 +51,8 @@ async fn accept(
     let queued: Result<_, ApiError> = async {
         ingest::shed_when_full(&state.service, 1)?;
         let raw = frame.into_raw()?;
-        let box_source = entry.lock().session.config.box_source;
-        let checked = ingest::check_frames(&state.service.limits, box_source, vec![raw]).await?;
+        let boxes = entry.lock().session.config.boxes();
+        let checked = ingest::check_frames(&state.service.limits, boxes, vec![raw]).await?;
         Ok(ingest::submit(&state.service, entry, checked, Some(cancel.clone()))?)
     }
     .await;

@@ -106,6 +106,8 @@ pub fn render(m: &Metrics, service: &Service) -> String {
     write_histogram(&mut out, "msg_batch_size", "", &stats.batch_size);
     header(&mut out, "msg_batch_duration_seconds", "histogram", "Model time per batch.");
     write_histogram(&mut out, "msg_batch_duration_seconds", "", &stats.batch_seconds);
+    header(&mut out, "msg_detector_duration_seconds", "histogram", "Detector time per frame (model-boxes sessions).");
+    write_histogram(&mut out, "msg_detector_duration_seconds", "", &stats.detector_seconds);
     for (name, help, v) in [
         ("msg_model_frames_total", "Frames run through the model.", stats.frames_total.load(Ordering::Relaxed)),
         ("msg_batches_total", "Model batches run.", stats.batches_total.load(Ordering::Relaxed)),
@@ -115,6 +117,11 @@ pub fn render(m: &Metrics, service: &Service) -> String {
             stats.jobs_skipped_total.load(Ordering::Relaxed),
         ),
         ("msg_model_errors_total", "Batches whose model run failed.", stats.model_errors_total.load(Ordering::Relaxed)),
+        (
+            "msg_detector_frames_total",
+            "Frames run through the detector.",
+            stats.detector_frames_total.load(Ordering::Relaxed),
+        ),
         (
             "msg_frames_applied_total",
             "Frames applied to session graphs.",
@@ -128,5 +135,7 @@ pub fn render(m: &Metrics, service: &Service) -> String {
     let _ = writeln!(out, "msg_sessions {}", service.session_count());
     header(&mut out, "msg_ready", "gauge", "1 once the model is loaded and warmed up.");
     let _ = writeln!(out, "msg_ready {}", u8::from(engine.model_info().is_some()));
+    header(&mut out, "msg_detector_ready", "gauge", "1 once the detector is loaded and warmed up.");
+    let _ = writeln!(out, "msg_detector_ready {}", u8::from(engine.detector().is_some()));
     out
 }

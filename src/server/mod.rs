@@ -23,9 +23,9 @@ pub use config::ServeArgs;
 pub use routes::router;
 pub use state::{AppState, HttpLimits, ModelSpecs, ServerOptions, SharedState};
 
-use crate::engine::{Engine, EngineConfig, Loader};
+use crate::engine::{DetectorLoader, Engine, EngineConfig, Loader};
 use crate::model::embedder::Mode;
-use crate::model::spec::ModelArgs;
+use crate::model::spec::{load_detector, ModelArgs};
 use crate::service::ServiceOptions;
 use crate::store::{MemoryStore, RedbStore, SessionStore, SnapshotPolicy};
 
@@ -36,6 +36,23 @@ pub fn model_loader(model: ModelArgs) -> anyhow::Result<Loader> {
     // Refused here, before listening, rather than after the weights are fetched.
     let (device, numerics) = model.compute.resolve()?;
     Ok(Box::new(move || model.load(&device, numerics)))
+}
+
+/// The engine's detector loader for `--detector` (None with `off`): resolving and loading
+/// run on a thread of their own, so a first-start download does not hold up `/ready`.
+pub fn detector_loader(args: &ServeArgs) -> anyhow::Result<Option<DetectorLoader>> {
+    let Some(spec) = args.detector_spec() else { return Ok(None) };
+    let settings = args.prompt.settings();
+    crate::model::detector::model::check_thresholds(&settings.thresholds())
+        .map_err(|e| anyhow::anyhow!("--box-threshold / --text-threshold: {e}"))?;
+    let (device, _) = args.model.compute.resolve()?;
+    let (spec, size) = (spec.to_string(), args.prompt.detector_size);
+    Ok(Some(Box::new(move || {
+        let detector = load_detector(&spec, &device, size)?;
+        // The sessions' default prompt must be usable: refused here, not at their first frame.
+        detector.phrases(&settings).map_err(|e| anyhow::anyhow!("--prompt: {e}"))?;
+        Ok(detector)
+    })))
 }
 
 /// The store, snapshot policy, TTL, HTTP limits and API key from the flags; opens (and
@@ -117,15 +134,22 @@ pub async fn shutdown_signal() {
 /// Fails if the model cannot be loaded.
 pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     let limits = args.limits();
+    // The store first: a damaged database must stop the start before any weights are
+    // fetched or loaded, with its one error line.
+    let options = server_options(&args)?;
     let engine_config = EngineConfig { max_batch: args.max_batch, queue_capacity: args.queue_capacity };
-    let engine = Arc::new(Engine::start(model_loader(args.model.clone())?, engine_config)?);
+    let engine = Arc::new(Engine::start_with_detector(
+        model_loader(args.model.clone())?,
+        detector_loader(&args)?,
+        engine_config,
+    )?);
     let model = &args.model;
     let specs = ModelSpecs {
         dinov2: model.dinov2.clone(),
         aomsg: (model.mode == Mode::Aomsg).then(|| model.aomsg.clone()),
         device: model.compute.device.to_string(),
+        detector: args.detector_spec().map(str::to_string),
     };
-    let options = server_options(&args)?;
     let state = AppState::with_options(limits, engine.clone(), specs, options);
     state.service.restore_at_start().await?;
     tokio::spawn(state.service.clone().expire_idle_sessions());

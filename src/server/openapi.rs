@@ -38,7 +38,7 @@ use crate::server::routes::{events, frames, graph, sessions, stream, system};
     ),
     components(schemas(
         ErrorBody, ModeName, BoxSourceName, CreateSession, SessionCreated, SessionConfigOut, SessionCounts,
-        SessionTimings, SessionInfo, SessionList, DetectionIn, FrameIn, FramesRequest, PlaceEdgeOut,
+        SessionTimings, SessionInfo, SessionList, UnreadableSession, DetectionIn, FrameIn, FramesRequest, PlaceEdgeOut,
         AssignmentOut, FrameDelta, FramesResponse, StreamError, Health, Ready, ModelOut, LimitsOut, Info,
         frames::FramesMultipart, graph::GraphFormat,
     )),

@@ -14,6 +14,8 @@ pub struct ModelSpecs {
     pub dinov2: String,
     pub aomsg: Option<String>,
     pub device: String,
+    /// The detector's weights (None with `--detector off`).
+    pub detector: Option<String>,
 }
 
 /// Limits of the HTTP layer (the service enforces the rest, see [`Limits`]).

@@ -26,6 +26,19 @@ pub struct AssignmentOut {
     pub similarity: Option<f32>,
 }
 
+/// A detection of the frame as the mapper used it: client boxes as sent, detector boxes as
+/// found (clipped to the image).
+#[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
+pub struct DetectionOut {
+    /// `[x1, y1, x2, y2]` in the frame's own pixels.
+    pub bbox: [f32; 4],
+    pub score: Option<f32>,
+    /// Class index: the client's, or the 1-based index of the detector prompt's phrase.
+    pub label: Option<i64>,
+    /// The detector prompt's phrase (model boxes only).
+    pub label_name: Option<String>,
+}
+
 /// What one frame changed in the graph.
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
 pub struct FrameDelta {
@@ -35,6 +48,8 @@ pub struct FrameDelta {
     /// Index of the new place node.
     pub place_index: usize,
     pub place_edges: Vec<PlaceEdgeOut>,
+    /// The frame's detections, in order (`assignments[i]` is `detections[i]`'s object).
+    pub detections: Vec<DetectionOut>,
     /// One entry per detection, in detection order.
     pub assignments: Vec<AssignmentOut>,
     pub objects_created: Vec<usize>,
@@ -48,7 +63,14 @@ pub struct FrameDelta {
 }
 
 impl FrameDelta {
-    pub fn new(seq: u64, d: GraphDelta, queued_ms: f64, model_ms: f64, batch_frames: usize) -> FrameDelta {
+    pub fn new(
+        seq: u64,
+        d: GraphDelta,
+        detections: Vec<DetectionOut>,
+        queued_ms: f64,
+        model_ms: f64,
+        batch_frames: usize,
+    ) -> FrameDelta {
         FrameDelta {
             seq,
             frame_id: d.frame_id,
@@ -62,6 +84,7 @@ impl FrameDelta {
                     similarity: e.similarity,
                 })
                 .collect(),
+            detections,
             assignments: d
                 .assignments
                 .into_iter()

@@ -28,6 +28,13 @@ pub enum ServiceError {
     ModeMismatch { server: String, requested: String },
     #[error("invalid session config: {0}")]
     InvalidConfig(String),
+    /// The session asks for model boxes and the server has no detector (`--detector off`,
+    /// or it failed to load).
+    #[error("this server runs no detector ({0}); send boxes with each frame instead")]
+    DetectorUnavailable(String),
+    /// A frame of a model-boxes session carries its own boxes.
+    #[error("frame {0:?}: this session's boxes come from the detector; send the frame without detections")]
+    BoxesFromDetector(String),
     #[error("too many frames in one request: {frames}, the queue holds {capacity}")]
     TooManyFrames { frames: usize, capacity: usize },
     #[error("server overloaded: {0}")]

@@ -13,17 +13,18 @@ use std::sync::Arc;
 
 use tokio::sync::oneshot;
 
-use crate::engine::{CancelFlag, EngineError, JobOutput, SubmitError};
+use crate::engine::{CancelFlag, DetectRequest, EngineError, EngineFrame, JobOutput, SubmitError};
+use crate::graph::frame_id::check_frame_id;
 use crate::graph::mapper::{FrameInput, MapperError};
 use crate::model::aomsg::FrameVectors;
 use crate::model::embedder::PreparedFrame;
-use crate::model::preprocess::{decode_image, BoxSource, PreprocessError};
+use crate::model::preprocess::{box_to_model_space, decode_image, BoxSource, PreprocessError};
 use crate::pipeline::{mapper_input, validate_detections, Detection, FrameSubmission};
-use crate::service::delta::FrameDelta;
+use crate::service::delta::{DetectionOut, FrameDelta};
 use crate::service::error::ServiceError;
 use crate::service::limits::Limits;
 use crate::service::registry::{LiveSession, Service, SessionEntry};
-use crate::service::session::{now_ms, Session};
+use crate::service::session::{now_ms, FrameBoxes, Session};
 use crate::service::thumbnail::{make_thumbnail, THUMBNAIL_MAX_SIDE};
 use crate::store::{RestoredSession, StoreError};
 
@@ -42,6 +43,8 @@ pub struct CheckedFrame {
     pub prepared: PreparedFrame,
     /// Small JPEG for the web viewer, stored once the frame is applied.
     pub thumbnail: Option<Vec<u8>>,
+    /// The decoded image and what to look for, when the detector finds the boxes.
+    pub detect: Option<DetectRequest>,
 }
 
 /// JPEG decoders fill a file cut short with grey and report success, which would feed the
@@ -60,30 +63,43 @@ fn check_jpeg_complete(bytes: &[u8]) -> Result<(), PreprocessError> {
     }
 }
 
-fn check_one(raw: RawFrame, limits: &Limits, box_source: BoxSource) -> Result<CheckedFrame, ServiceError> {
+fn check_one(raw: RawFrame, limits: &Limits, boxes: &FrameBoxes) -> Result<CheckedFrame, ServiceError> {
     check_jpeg_complete(&raw.image).map_err(|e| ServiceError::from_image(&raw.frame_id, e))?;
     let image = decode_image(&raw.image, limits.max_pixels).map_err(|e| ServiceError::from_image(&raw.frame_id, e))?;
     validate_detections(&raw.detections, image.width, image.height, limits.max_boxes)
         .map_err(|e| ServiceError::from_detections(&raw.frame_id, e))?;
+    let box_source = match boxes {
+        FrameBoxes::Client(source) => *source,
+        FrameBoxes::Detector(_) if !raw.detections.is_empty() => {
+            return Err(ServiceError::BoxesFromDetector(raw.frame_id));
+        }
+        FrameBoxes::Detector(_) => BoxSource::Detector,
+    };
     let submission = FrameSubmission { frame_id: raw.frame_id, image, detections: raw.detections, box_source };
     let prepared = submission.prepare();
     // A thumbnail that cannot be encoded only costs the viewer a placeholder.
     let thumbnail = make_thumbnail(&submission.image, THUMBNAIL_MAX_SIDE).ok();
+    let image_size = submission.image_size();
+    let detect = match boxes {
+        FrameBoxes::Detector(settings) => Some(DetectRequest { image: submission.image, settings: settings.clone() }),
+        FrameBoxes::Client(_) => None,
+    };
     Ok(CheckedFrame {
-        image_size: submission.image_size(),
+        image_size,
         frame_id: submission.frame_id,
         detections: submission.detections,
         prepared,
         thumbnail,
+        detect,
     })
 }
 
 fn check_ids(frames: &[RawFrame]) -> Result<(), ServiceError> {
     let mut seen = HashSet::new();
     for f in frames {
-        if f.frame_id.is_empty() {
-            return Err(ServiceError::InvalidRequest("frame_id must not be empty".into()));
-        }
+        // Every upload route comes through here, so this is the one place the rule is
+        // enforced; ids end up verbatim in every export.
+        check_frame_id(&f.frame_id).map_err(|e| ServiceError::InvalidRequest(format!("{e}: {:?}", f.frame_id)))?;
         if !seen.insert(f.frame_id.as_str()) {
             return Err(ServiceError::DuplicateFrame(f.frame_id.clone()));
         }
@@ -107,7 +123,7 @@ pub fn shed_when_full(state: &Service, frames: usize) -> Result<(), ServiceError
 /// Decodes and validates every frame of a request (all or nothing), off the async runtime.
 pub async fn check_frames(
     limits: &Limits,
-    box_source: BoxSource,
+    boxes: FrameBoxes,
     frames: Vec<RawFrame>,
 ) -> Result<Vec<CheckedFrame>, ServiceError> {
     if frames.is_empty() {
@@ -115,7 +131,7 @@ pub async fn check_frames(
     }
     check_ids(&frames)?;
     let limits = limits.clone();
-    tokio::task::spawn_blocking(move || frames.into_iter().map(|f| check_one(f, &limits, box_source)).collect())
+    tokio::task::spawn_blocking(move || frames.into_iter().map(|f| check_one(f, &limits, &boxes)).collect())
         .await
         .map_err(|e| ServiceError::Internal(format!("frame validation task failed: {e}")))?
 }
@@ -143,14 +159,14 @@ pub fn submit(
     for f in frames {
         // The mapper needs the model-space boxes after the pixels have gone to the engine.
         let boxes = PreparedFrame { pixels: Vec::new(), boxes_224: f.prepared.boxes_224.clone() };
-        prepared.push(f.prepared);
+        prepared.push(EngineFrame { prepared: f.prepared, detect: f.detect });
         metas.push((f.frame_id, f.image_size, f.detections, boxes, f.thumbnail));
     }
     let app = state.clone();
     let target = entry.clone();
     // Enqueue under the session lock: reservation and queue position are taken together,
     // so the queue order of this session's jobs is the order they were accepted in.
-    let rx = state.engine.submit(prepared, cancel, move |result| apply(&app, &target, metas, result))?;
+    let rx = state.engine.submit_frames(prepared, cancel, move |result| apply(&app, &target, metas, result))?;
     live.pending.extend(ids);
     Ok(rx)
 }
@@ -161,7 +177,7 @@ type FrameMeta = (String, (u32, u32), Vec<Detection>, PreparedFrame, Option<Vec<
 fn apply(
     state: &Service,
     entry: &SessionEntry,
-    metas: Vec<FrameMeta>,
+    mut metas: Vec<FrameMeta>,
     result: Result<JobOutput, EngineError>,
 ) -> Applied {
     let mut live = entry.lock();
@@ -176,19 +192,64 @@ fn apply(
             metas.len()
         )));
     }
+    // Names of the detector's labels, per frame (None for client boxes).
+    let mut label_names: Vec<Vec<Option<String>>> = Vec::with_capacity(metas.len());
+    for ((_, size, dets, boxes, _), found) in metas.iter_mut().zip(&out.detections) {
+        match found {
+            Some(found) => {
+                // The engine scaled the same boxes the same way for the embedder.
+                let (w, h) = (size.0 as usize, size.1 as usize);
+                boxes.boxes_224 = found.iter().map(|d| box_to_model_space(d.bbox, w, h, BoxSource::Detector)).collect();
+                *dets = found.iter().map(|d| Detection::from_detector(d.bbox, d.score, &d.label)).collect();
+                label_names.push(found.iter().map(|d| Some(d.label.clone())).collect());
+            }
+            None => label_names.push(vec![None; dets.len()]),
+        }
+    }
+    let detection_outs: Vec<Vec<DetectionOut>> = metas
+        .iter()
+        .zip(label_names)
+        .map(|((_, _, dets, _, _), names)| {
+            dets.iter()
+                .zip(names)
+                .map(|(d, label_name)| DetectionOut { bbox: d.bbox, score: d.score, label: d.label, label_name })
+                .collect()
+        })
+        .collect();
     let inputs: Vec<FrameInput> = metas
         .iter()
         .zip(out.vectors)
         .map(|((id, size, dets, boxes, _), v)| mapper_input(id, *size, dets, boxes, v))
         .collect();
     let first_seq = live.session.mapper().places().len() as u64;
-    // The mapper consumes its input; the store needs the same frames afterwards.
-    let record = inputs.clone();
-    let deltas = live.session.apply(inputs).map_err(|e| match e {
+    let to_service = |e: MapperError| match e {
         MapperError::DuplicateFrame { frame_id } => ServiceError::DuplicateFrame(frame_id),
         other => ServiceError::Model(other.to_string()),
-    })?;
-    persist(state, entry, &mut live, first_seq, &record)?;
+    };
+    // Checked, then stored, then applied: a store that refuses (full disk, I/O error)
+    // leaves the graph untouched, so the session stays served, unchanged, while the store
+    // recovers; nothing has to be rebuilt from a store that may be unreadable just then.
+    live.session.mapper().check(&inputs).map_err(to_service)?;
+    persist(state, &entry.id, first_seq, &inputs)?;
+    let deltas = match live.session.apply(inputs) {
+        Ok(deltas) => deltas,
+        Err(e) => {
+            // Stored but refused after the check passed (an assignment failure): the store
+            // is the truth, so the graph is rebuilt from it.
+            tracing::error!(session = %entry.id, error = %e, "stored frames could not be applied; reloading the session");
+            match reload(state, &entry.id) {
+                Ok(session) => live.session = session,
+                Err(reload) => {
+                    tracing::error!(session = %entry.id, error = %reload, "cannot reload the session from the store; unloading it");
+                    state.forget(&entry.id);
+                }
+            }
+            return Err(to_service(e));
+        }
+    };
+    if state.snapshots.due(first_seq, first_seq + deltas.len() as u64) {
+        snapshot_in_background(state, entry, &live);
+    }
     for (frame_id, .., thumbnail) in metas {
         if let Some(jpeg) = thumbnail {
             state.thumbnails.insert(&entry.id, &frame_id, jpeg);
@@ -200,37 +261,19 @@ fn apply(
     state.count_applied(deltas.len());
     Ok(deltas
         .into_iter()
-        .map(|d| entry.events.push(|seq| FrameDelta::new(seq, d, out.queued_ms, out.model_ms, out.batch_frames)))
+        .zip(detection_outs)
+        .map(|(d, dets)| {
+            entry.events.push(|seq| FrameDelta::new(seq, d, dets, out.queued_ms, out.model_ms, out.batch_frames))
+        })
         .collect())
 }
 
-/// Makes the applied frames durable before anyone is told they were applied. If the store
-/// refuses, the graph is ahead of the store, so it is rebuilt from the store (the truth)
-/// and the request fails: nothing unacknowledged survives in memory either.
-fn persist(
-    state: &Service,
-    entry: &SessionEntry,
-    live: &mut LiveSession,
-    first_seq: u64,
-    frames: &[FrameInput],
-) -> Result<(), ServiceError> {
-    let id = entry.id.as_str();
-    if let Err(e) = state.store.append(id, first_seq, frames, now_ms()) {
-        tracing::error!(session = id, error = %e, "storing frames failed; rolling the session back to the store");
-        match reload(state, id) {
-            Ok(session) => live.session = session,
-            Err(reload) => {
-                // Unservable until the store is back; a restart restores it from the store.
-                tracing::error!(session = id, error = %reload, "cannot reload the session from the store; unloading it");
-                state.forget(id);
-            }
-        }
-        return Err(ServiceError::Store(e));
-    }
-    if state.snapshots.due(first_seq, first_seq + frames.len() as u64) {
-        snapshot_in_background(state, entry, live);
-    }
-    Ok(())
+/// Makes the frames durable before they are applied and anyone is told.
+fn persist(state: &Service, id: &str, first_seq: u64, frames: &[FrameInput]) -> Result<(), ServiceError> {
+    state.store.append(id, first_seq, frames, now_ms()).map_err(|e| {
+        tracing::error!(session = id, error = %e, "storing frames failed; nothing was applied");
+        ServiceError::Store(e)
+    })
 }
 
 fn reload(state: &Service, id: &str) -> Result<Session, StoreError> {
@@ -277,14 +320,14 @@ pub async fn embed_query(
     image: Vec<u8>,
     detections: Vec<Detection>,
 ) -> Result<FrameVectors, ServiceError> {
-    let box_source = entry.lock().session.config.box_source;
+    let boxes = entry.lock().session.config.boxes();
     let raw = RawFrame { frame_id: QUERY_FRAME_ID.to_string(), image, detections };
-    let prepared = check_frames(&state.limits, box_source, vec![raw])
+    let checked = check_frames(&state.limits, boxes, vec![raw])
         .await?
         .pop()
-        .map(|c| c.prepared)
         .ok_or_else(|| ServiceError::Internal("the query frame vanished".into()))?;
-    let rx = state.engine.submit(vec![prepared], None, |result| result.map(|out| out.vectors))?;
+    let frame = EngineFrame { prepared: checked.prepared, detect: checked.detect };
+    let rx = state.engine.submit_frames(vec![frame], None, |result| result.map(|out| out.vectors))?;
     let vectors = rx.await.map_err(|_| ServiceError::NotReady("the engine stopped".into()))??;
     vectors
         .into_iter()

@@ -1,5 +1,6 @@
 //! What the service enforces on sessions and frames, whatever route they came by.
 
+use crate::model::detector::DetectorSettings;
 use crate::model::embedder::Mode;
 
 pub const DEFAULT_MAX_PIXELS: u64 = 4096 * 4096;
@@ -20,6 +21,8 @@ pub struct Limits {
     pub max_sessions: usize,
     /// Graph deltas kept per session for `/events` resumption.
     pub event_buffer: usize,
+    /// What a session asking for model boxes looks for unless it says otherwise.
+    pub detector: DetectorSettings,
 }
 
 impl Limits {
@@ -34,6 +37,7 @@ impl Limits {
             max_boxes: DEFAULT_MAX_BOXES,
             max_sessions: DEFAULT_MAX_SESSIONS,
             event_buffer: DEFAULT_EVENT_BUFFER,
+            detector: DetectorSettings::default(),
         }
     }
 }

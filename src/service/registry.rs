@@ -9,7 +9,8 @@ use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::sync::{Arc, Mutex, MutexGuard, RwLock};
 use std::time::Duration;
 
-use crate::engine::Engine;
+use crate::engine::{DetectorStatus, Engine};
+use crate::model::detector::DetectorSettings;
 use crate::model::embedder::Mode;
 use crate::model::preprocess::BoxSource;
 use crate::service::error::ServiceError;
@@ -66,12 +67,22 @@ pub struct RestoreReport {
 }
 
 /// A session as a client asks for it; unset fields take the server's defaults.
-#[derive(Clone, Copy, Debug, Default)]
+#[derive(Clone, Debug, Default)]
 pub struct NewSession {
     pub mode: Option<Mode>,
     pub pp_threshold: Option<f32>,
     pub object_threshold: Option<f32>,
     pub box_source: Option<BoxSource>,
+    /// Model boxes: the detector finds each frame's boxes; unset fields take the server's.
+    pub detector: Option<DetectorRequest>,
+}
+
+/// A session's detector settings as asked for.
+#[derive(Clone, Debug, Default)]
+pub struct DetectorRequest {
+    pub prompt: Option<String>,
+    pub box_threshold: Option<f32>,
+    pub text_threshold: Option<f32>,
 }
 
 fn check_threshold(name: &str, v: f32) -> Result<f32, ServiceError> {
@@ -167,7 +178,31 @@ impl Service {
                 req.object_threshold.unwrap_or(self.limits.object_threshold),
             )?,
             box_source: req.box_source.unwrap_or(BoxSource::Detector),
+            detector: req.detector.map(|d| self.detector_settings(d)).transpose()?,
         })
+    }
+
+    /// The settings of a model-boxes session, checked against the loaded detector's
+    /// tokenizer (empty prompt, over 256 tokens, thresholds outside (0, 1) are refused).
+    fn detector_settings(&self, req: DetectorRequest) -> Result<DetectorSettings, ServiceError> {
+        let defaults = &self.limits.detector;
+        let settings = DetectorSettings {
+            prompt: req.prompt.unwrap_or_else(|| defaults.prompt.clone()),
+            box_threshold: req.box_threshold.unwrap_or(defaults.box_threshold),
+            text_threshold: req.text_threshold.unwrap_or(defaults.text_threshold),
+        };
+        match self.engine.detector_status() {
+            DetectorStatus::Ready => {}
+            DetectorStatus::Loading => return Err(ServiceError::NotReady("the detector is loading".into())),
+            DetectorStatus::Off => return Err(ServiceError::DetectorUnavailable("started with --detector off".into())),
+            DetectorStatus::Failed(why) => {
+                return Err(ServiceError::DetectorUnavailable(format!("it failed to load: {why}")))
+            }
+        }
+        let detector =
+            self.engine.detector().ok_or_else(|| ServiceError::NotReady("the detector is loading".into()))?;
+        detector.phrases(&settings).map_err(|e| ServiceError::InvalidConfig(format!("detector: {e}")))?;
+        Ok(settings)
     }
 
     /// Creates a session, in the store first. Blocks on the store's commit: call it from

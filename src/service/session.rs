@@ -4,17 +4,43 @@
 use serde::{Deserialize, Serialize};
 
 use crate::graph::mapper::{FrameInput, GraphDelta, Mapper, MapperConfig, MapperError};
+use std::sync::Arc;
+
+use crate::model::detector::DetectorSettings;
 use crate::model::embedder::Mode;
 use crate::model::preprocess::BoxSource;
 use crate::store::{RestoredSession, SessionMeta, StoreError};
 
-#[derive(Clone, Copy, Debug, PartialEq, Serialize, Deserialize)]
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
 pub struct SessionConfig {
     pub mode: Mode,
     pub pp_threshold: f32,
     pub object_threshold: f32,
-    /// How boxes are scaled to model space (ground truth is truncated like the published loader).
+    /// How client boxes are scaled to model space (ground truth is truncated like the
+    /// published loader).
     pub box_source: BoxSource,
+    /// Boxes from the in-process detector instead of the client (frames then carry none).
+    /// Absent in sessions stored before the detector existed.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub detector: Option<DetectorSettings>,
+}
+
+/// Where a session's boxes come from.
+#[derive(Clone, Debug)]
+pub enum FrameBoxes {
+    /// Sent with each frame, scaled to model space as `BoxSource` says.
+    Client(BoxSource),
+    /// Found by the detector with these settings.
+    Detector(Arc<DetectorSettings>),
+}
+
+impl SessionConfig {
+    pub fn boxes(&self) -> FrameBoxes {
+        match &self.detector {
+            Some(d) => FrameBoxes::Detector(Arc::new(d.clone())),
+            None => FrameBoxes::Client(self.box_source),
+        }
+    }
 }
 
 /// Counters kept per session.

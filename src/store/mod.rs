@@ -35,6 +35,12 @@ pub enum StoreError {
     Database(String),
     #[error("session store: cannot encode {what}: {detail}")]
     Encode { what: &'static str, detail: String },
+    /// The database file exists but is not a database this build can open (zero-length,
+    /// truncated, damaged, another format). It is left as it is.
+    #[error(
+        "session store {path} is not a valid database ({detail}); it was left unchanged: move it away to start with an empty store, or restore a backup"
+    )]
+    InvalidFile { path: String, detail: String },
     #[error("session store: {what} is corrupt: {detail}")]
     Corrupt { what: &'static str, detail: String },
     #[error("session store: session {0:?} not found")]
@@ -167,21 +173,51 @@ pub trait SessionStore: Send + Sync + 'static {
         Ok(gone)
     }
 
-    /// Loads and replays every stored session. One that cannot be rebuilt is reported and
-    /// left in the store (for inspection), so it does not keep the others from starting.
-    fn restore_all(&self) -> Result<(Vec<RestoredSession>, Vec<FailedRestore>), StoreError> {
-        let mut restored = Vec::new();
-        let mut failed = Vec::new();
-        for summary in self.list()? {
-            let Some(stored) = self.load(&summary.id)? else { continue };
-            let (meta, last_active_ms) = (stored.meta.clone(), stored.last_active_ms);
-            match stored.restore() {
-                Ok(mapper) => restored.push(RestoredSession { meta, last_active_ms, mapper }),
-                Err(e) => failed.push((summary.id, e)),
-            }
-        }
-        Ok((restored, failed))
+    /// Sessions whose stored row cannot be read at all (ids with why); [`SessionStore::list`]
+    /// leaves them out.
+    fn list_unreadable(&self) -> Result<Vec<FailedRestore>, StoreError> {
+        Ok(Vec::new())
     }
+
+    /// Loads and replays every stored session. One that cannot be read or rebuilt is
+    /// reported and left in the store (for inspection), so it does not keep the others
+    /// from starting.
+    fn restore_all(&self) -> Result<(Vec<RestoredSession>, Vec<FailedRestore>), StoreError> {
+        restore_each(self)
+    }
+
+    /// The sessions the last [`SessionStore::restore_all`] could not rebuild, with why, until
+    /// they are deleted (for listing them next to the served ones).
+    fn failed_sessions(&self) -> Vec<(String, String)> {
+        Vec::new()
+    }
+}
+
+/// [`SessionStore::restore_all`]'s default: each session on its own, so one corrupt record
+/// costs only its session.
+pub fn restore_each<S: SessionStore + ?Sized>(
+    store: &S,
+) -> Result<(Vec<RestoredSession>, Vec<FailedRestore>), StoreError> {
+    let mut restored = Vec::new();
+    let mut failed = store.list_unreadable()?;
+    for summary in store.list()? {
+        let stored = match store.load(&summary.id) {
+            Ok(Some(stored)) => stored,
+            Ok(None) => continue,
+            // The database itself failing is not this session's fault: stop.
+            Err(e @ StoreError::Database(_)) => return Err(e),
+            Err(e) => {
+                failed.push((summary.id, e));
+                continue;
+            }
+        };
+        let (meta, last_active_ms) = (stored.meta.clone(), stored.last_active_ms);
+        match stored.restore() {
+            Ok(mapper) => restored.push(RestoredSession { meta, last_active_ms, mapper }),
+            Err(e) => failed.push((summary.id, e)),
+        }
+    }
+    Ok((restored, failed))
 }
 
 /// When to write a snapshot: each time the frame count crosses a multiple of `every`

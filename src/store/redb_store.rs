@@ -11,15 +11,29 @@
 //!   snapshot would need one contiguous region of the file per size, and a growing session
 //!   would leave a trail of freed regions too small for the next one (measured: 2 GiB for
 //!   one hour-long session); small chunks reuse the freed space.
+//!
+//! Faults: an existing file is only ever opened, never initialised (a zero-length or
+//! foreign file is an error, not an empty store). After a failed write (a full disk, an
+//! I/O error) redb refuses every later transaction until the database is reopened, so the
+//! store drops and reopens it by itself before the next operation (at most every
+//! [`REOPEN_INTERVAL`]); until that succeeds operations fail with `Database` (503).
 
+use std::fs::OpenOptions;
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Mutex, RwLock};
+use std::time::{Duration, Instant};
 
-use redb::{Database, Durability, ReadableTable, ReadableTableMetadata, TableDefinition};
+use redb::backends::FileBackend;
+use redb::{Database, Durability, ReadableTable, ReadableTableMetadata, StorageBackend, TableDefinition};
 use serde::{Deserialize, Serialize};
 
 use crate::graph::mapper::{FrameInput, Mapper};
 use crate::store::codec::{decode, encode};
-use crate::store::{SessionMeta, SessionStore, SessionSummary, Snapshot, StoreError, StoredSession};
+use crate::store::{
+    restore_each, FailedRestore, RestoredSession, SessionMeta, SessionStore, SessionSummary, Snapshot, StoreError,
+    StoredSession,
+};
 
 const SESSIONS: TableDefinition<&str, &[u8]> = TableDefinition::new("sessions");
 const FRAMES: TableDefinition<(&str, u64), &[u8]> = TableDefinition::new("frames");
@@ -68,20 +82,53 @@ macro_rules! database_errors {
 }
 database_errors!(redb::DatabaseError, redb::TransactionError, redb::TableError, redb::StorageError, redb::CommitError);
 
+/// Shortest time between two attempts to reopen a failed database: a dead disk must not
+/// turn every request into a file open plus repair.
+pub const REOPEN_INTERVAL: Duration = Duration::from_millis(200);
+
+/// Wraps the file backend of every (re)open; the identity in production, a fault injector
+/// in tests.
+type WrapBackend = dyn Fn(FileBackend) -> Box<dyn StorageBackend> + Send + Sync;
+
 pub struct RedbStore {
-    db: Database,
+    /// None only between dropping a failed database and reopening it.
+    db: RwLock<Option<Database>>,
+    /// Set by a failed write: the database must be reopened before it is used again.
+    broken: AtomicBool,
+    last_reopen: Mutex<Option<Instant>>,
     path: PathBuf,
+    wrap: Box<WrapBackend>,
+    /// Sessions [`SessionStore::restore_all`] could not rebuild, with why (until deleted).
+    failed: Mutex<Vec<(String, String)>>,
 }
 
 impl RedbStore {
-    /// Opens (or creates) `<dir>/sessions.redb`, creating `dir` if needed. After a crash
-    /// redb repairs the file here, before the first request.
+    /// Opens `<dir>/sessions.redb`, creating `dir` and the file only if the file is missing.
+    /// After a crash redb repairs the file here, before the first request. A file that is
+    /// not a valid database (zero-length, truncated, foreign) is an error and is left as it
+    /// is: replacing it with an empty store would silently drop every session in it.
     pub fn open(dir: &Path) -> Result<RedbStore, StoreError> {
+        Self::open_with_backend(dir, |file| Box::new(file))
+    }
+
+    /// [`RedbStore::open`] with every file backend (of the first open and of each reopen
+    /// after a fault) passed through `wrap`: for fault injection.
+    pub fn open_with_backend(
+        dir: &Path,
+        wrap: impl Fn(FileBackend) -> Box<dyn StorageBackend> + Send + Sync + 'static,
+    ) -> Result<RedbStore, StoreError> {
         std::fs::create_dir_all(dir).map_err(|e| StoreError::Database(format!("creating {}: {e}", dir.display())))?;
         let path = dir.join(FILE_NAME);
-        let db =
-            Database::create(&path).map_err(|e| StoreError::Database(format!("opening {}: {e}", path.display())))?;
-        let store = RedbStore { db, path };
+        let wrap: Box<WrapBackend> = Box::new(wrap);
+        let db = open_database(&path, &wrap)?;
+        let store = RedbStore {
+            db: RwLock::new(Some(db)),
+            broken: AtomicBool::new(false),
+            last_reopen: Mutex::new(None),
+            path,
+            wrap,
+            failed: Mutex::new(Vec::new()),
+        };
         // Create the tables once, so read transactions never meet a missing table.
         store.write(|txn| {
             txn.open_table(SESSIONS)?;
@@ -97,14 +144,70 @@ impl RedbStore {
         &self.path
     }
 
+    /// Whether the database failed and has not been reopened yet.
+    pub fn is_broken(&self) -> bool {
+        self.broken.load(Ordering::Acquire)
+    }
+
+    /// Drops the failed database and opens the file again (redb repairs it), at most once
+    /// per [`REOPEN_INTERVAL`].
+    fn reopen(&self) -> Result<(), StoreError> {
+        let mut db = self.db.write().unwrap_or_else(|e| e.into_inner());
+        if !self.is_broken() {
+            return Ok(());
+        }
+        let mut last = self.last_reopen.lock().unwrap_or_else(|e| e.into_inner());
+        if last.is_some_and(|t| t.elapsed() < REOPEN_INTERVAL) {
+            return Err(StoreError::Database("unavailable after a failed write; reopening shortly".into()));
+        }
+        *last = Some(Instant::now());
+        // The old handle holds the file lock; it must be gone before the file is opened.
+        *db = None;
+        match open_database(&self.path, &self.wrap) {
+            Ok(fresh) => {
+                *db = Some(fresh);
+                self.broken.store(false, Ordering::Release);
+                tracing::info!(path = %self.path.display(), "session store reopened after a failed write");
+                Ok(())
+            }
+            Err(e) => {
+                tracing::warn!(path = %self.path.display(), error = %e, "session store still unavailable");
+                Err(StoreError::Database(format!("unavailable after a failed write: {e}")))
+            }
+        }
+    }
+
+    /// Runs `f` on the database, reopening it first if a write failed before. A
+    /// `Database` error from `f` (I/O, full disk) marks it for reopening.
+    fn with_db<T>(&self, f: impl FnOnce(&Database) -> Result<T, StoreError>) -> Result<T, StoreError> {
+        if self.is_broken() {
+            self.reopen()?;
+        }
+        let guard = self.db.read().unwrap_or_else(|e| e.into_inner());
+        let db = guard.as_ref().ok_or_else(|| StoreError::Database("unavailable: being reopened".into()))?;
+        let out = f(db);
+        if let Err(StoreError::Database(e)) = &out {
+            if !self.broken.swap(true, Ordering::AcqRel) {
+                tracing::error!(path = %self.path.display(), error = %e, "session store failed; it will be reopened");
+            }
+        }
+        out
+    }
+
     /// Runs `f` in one write transaction, committed durably if it returns Ok and rolled
     /// back (dropped uncommitted) otherwise.
     fn write<T>(&self, f: impl FnOnce(&redb::WriteTransaction) -> Result<T, StoreError>) -> Result<T, StoreError> {
-        let mut txn = self.db.begin_write()?;
-        txn.set_durability(Durability::Immediate);
-        let out = f(&txn)?;
-        txn.commit()?;
-        Ok(out)
+        self.with_db(|db| {
+            let mut txn = db.begin_write()?;
+            txn.set_durability(Durability::Immediate);
+            let out = f(&txn)?;
+            txn.commit()?;
+            Ok(out)
+        })
+    }
+
+    fn read<T>(&self, f: impl FnOnce(&redb::ReadTransaction) -> Result<T, StoreError>) -> Result<T, StoreError> {
+        self.with_db(|db| f(&db.begin_read()?))
     }
 
     fn row(
@@ -113,6 +216,125 @@ impl RedbStore {
     ) -> Result<Option<SessionRow>, StoreError> {
         table.get(id)?.map(|v| decode("session row", v.value())).transpose()
     }
+
+    /// Every session row: the decodable ones, and the ids of those that are not, with why.
+    fn rows(&self) -> Result<(Vec<SessionRow>, Vec<FailedRestore>), StoreError> {
+        self.read(|txn| {
+            let sessions = txn.open_table(SESSIONS)?;
+            let mut rows = Vec::with_capacity(sessions.len()? as usize);
+            let mut bad = Vec::new();
+            for entry in sessions.iter()? {
+                let (key, value) = entry?;
+                match decode::<SessionRow>("session row", value.value()) {
+                    Ok(row) => rows.push(row),
+                    Err(e) => bad.push((key.value().to_string(), e)),
+                }
+            }
+            Ok((rows, bad))
+        })
+    }
+}
+
+/// Opens the database file: initialised only when it does not exist yet.
+fn open_database(path: &Path, wrap: &WrapBackend) -> Result<Database, StoreError> {
+    let shown = path.display();
+    let invalid = |detail: String| StoreError::InvalidFile { path: shown.to_string(), detail };
+    let (file, created) = match OpenOptions::new().read(true).write(true).create_new(true).open(path) {
+        Ok(f) => (f, true),
+        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => {
+            let f = OpenOptions::new()
+                .read(true)
+                .write(true)
+                .open(path)
+                .map_err(|e| StoreError::Database(format!("opening {shown}: {e}")))?;
+            (f, false)
+        }
+        Err(e) => return Err(StoreError::Database(format!("creating {shown}: {e}"))),
+    };
+    let len = file.metadata().map_err(|e| StoreError::Database(format!("reading {shown}: {e}")))?.len();
+    if !created && len == 0 {
+        // redb would initialise an empty file; one that exists was a store once.
+        return Err(invalid("the file is empty".into()));
+    }
+    let backend = FileBackend::new(file).map_err(|e| match e {
+        redb::DatabaseError::DatabaseAlreadyOpen => {
+            StoreError::Database(format!("{shown} is in use by another process (another server on this data dir?)"))
+        }
+        other => StoreError::Database(format!("opening {shown}: {other}")),
+    })?;
+    // redb asserts on some damaged files (e.g. one cut short) instead of returning an
+    // error; that panic is this file's fault, not a bug here, so it becomes the error.
+    let opened = quietly(|| Database::builder().create_with_backend(Wrapped(wrap(backend))));
+    let opened = match opened {
+        Ok(result) => result,
+        Err(panic) => return Err(invalid(format!("the database engine rejected it: {panic}"))),
+    };
+    match opened {
+        Ok(db) => Ok(db),
+        Err(e) if created => Err(StoreError::Database(format!("creating {shown}: {e}"))),
+        Err(redb::DatabaseError::Storage(redb::StorageError::Io(io))) if is_io_fault(&io) => {
+            Err(StoreError::Database(format!("opening {shown}: {io}")))
+        }
+        Err(e) => Err(invalid(e.to_string())),
+    }
+}
+
+thread_local! {
+    /// Set while [`quietly`] runs on this thread.
+    static QUIET: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
+/// Runs `f`, turning a panic into `Err(its message)` without the panic hook printing it
+/// (a damaged file must give one error line, not a backtrace). Panics on other threads
+/// still reach the previous hook.
+fn quietly<T>(f: impl FnOnce() -> T) -> Result<T, String> {
+    static HOOK: std::sync::Once = std::sync::Once::new();
+    HOOK.call_once(|| {
+        let previous = std::panic::take_hook();
+        std::panic::set_hook(Box::new(move |info| {
+            if !QUIET.with(|q| q.get()) {
+                previous(info);
+            }
+        }));
+    });
+    QUIET.with(|q| q.set(true));
+    let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+    QUIET.with(|q| q.set(false));
+    out.map_err(|payload| {
+        payload
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| payload.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "unknown failure".into())
+    })
+}
+
+/// A boxed backend as redb's `impl StorageBackend`.
+#[derive(Debug)]
+struct Wrapped(Box<dyn StorageBackend>);
+
+impl StorageBackend for Wrapped {
+    fn len(&self) -> Result<u64, std::io::Error> {
+        self.0.len()
+    }
+    fn read(&self, offset: u64, len: usize) -> Result<Vec<u8>, std::io::Error> {
+        self.0.read(offset, len)
+    }
+    fn set_len(&self, len: u64) -> Result<(), std::io::Error> {
+        self.0.set_len(len)
+    }
+    fn sync_data(&self, eventual: bool) -> Result<(), std::io::Error> {
+        self.0.sync_data(eventual)
+    }
+    fn write(&self, offset: u64, data: &[u8]) -> Result<(), std::io::Error> {
+        self.0.write(offset, data)
+    }
+}
+
+/// I/O errors that say something about the disk rather than the file's contents (reading
+/// a foreign or truncated file fails with UnexpectedEof / InvalidData).
+fn is_io_fault(e: &std::io::Error) -> bool {
+    !matches!(e.kind(), std::io::ErrorKind::UnexpectedEof | std::io::ErrorKind::InvalidData)
 }
 
 impl SessionStore for RedbStore {
@@ -178,76 +400,55 @@ impl SessionStore for RedbStore {
     }
 
     fn load(&self, id: &str) -> Result<Option<StoredSession>, StoreError> {
-        let txn = self.db.begin_read()?;
-        let Some(row) = Self::row(&txn.open_table(SESSIONS)?, id)? else { return Ok(None) };
-        // A snapshot is only a shortcut: one this build cannot read means a longer replay.
-        let snapshot = match read_snapshot(&txn, id) {
-            Ok(Some(s)) if s.frames <= row.frames => Some(s),
-            Ok(Some(s)) => {
-                tracing::warn!(
-                    session = id,
-                    snapshot_frames = s.frames,
-                    frames = row.frames,
-                    "snapshot is ahead of the log; replaying the whole log"
-                );
-                None
-            }
-            Ok(None) => None,
-            Err(e) => {
-                tracing::warn!(session = id, error = %e, "unreadable snapshot; replaying the whole log");
-                None
-            }
-        };
-        let start = snapshot.as_ref().map_or(0, |s| s.frames);
-        let log = txn.open_table(FRAMES)?;
-        let mut tail = Vec::with_capacity((row.frames - start) as usize);
-        for (expected, entry) in (start..).zip(log.range((id, start)..(id, row.frames))?) {
-            let (key, value) = entry?;
-            let seq = key.value().1;
-            if seq != expected {
-                return Err(StoreError::Corrupt {
-                    what: "frame log",
-                    detail: format!("session {id:?}: frame {expected} is missing (next is {seq})"),
-                });
-            }
-            tail.push(decode("frame", value.value())?);
-        }
-        Ok(Some(StoredSession {
-            frames: row.frames,
-            last_active_ms: row.last_active_ms,
-            meta: row.meta,
-            snapshot,
-            tail,
-        }))
+        self.read(|txn| load_in(txn, id))
     }
 
     fn list(&self) -> Result<Vec<SessionSummary>, StoreError> {
-        let txn = self.db.begin_read()?;
-        let sessions = txn.open_table(SESSIONS)?;
-        let mut all = Vec::with_capacity(sessions.len()? as usize);
-        for entry in sessions.iter()? {
-            let (_, value) = entry?;
-            all.push(decode::<SessionRow>("session row", value.value())?.summary());
+        let (rows, bad) = self.rows()?;
+        for (id, e) in &bad {
+            tracing::warn!(session = %id, error = %e, "unreadable session row; not listed");
         }
+        let mut all: Vec<SessionSummary> = rows.iter().map(SessionRow::summary).collect();
         all.sort_by(|a, b| (a.created_at_ms, &a.id).cmp(&(b.created_at_ms, &b.id)));
         Ok(all)
     }
 
+    fn list_unreadable(&self) -> Result<Vec<FailedRestore>, StoreError> {
+        Ok(self.rows()?.1)
+    }
+
+    fn restore_all(&self) -> Result<(Vec<RestoredSession>, Vec<FailedRestore>), StoreError> {
+        let (restored, failed) = restore_each(self)?;
+        *self.failed.lock().unwrap_or_else(|e| e.into_inner()) =
+            failed.iter().map(|(id, e)| (id.clone(), e.to_string())).collect();
+        Ok((restored, failed))
+    }
+
+    fn failed_sessions(&self) -> Vec<(String, String)> {
+        self.failed.lock().unwrap_or_else(|e| e.into_inner()).clone()
+    }
+
     fn delete(&self, id: &str) -> Result<bool, StoreError> {
-        self.write(|txn| delete_in(txn, id))
+        let existed = self.write(|txn| delete_in(txn, id))?;
+        self.failed.lock().unwrap_or_else(|e| e.into_inner()).retain(|(f, _)| f != id);
+        Ok(existed)
     }
 
     fn expire(&self, idle_before_ms: u64) -> Result<Vec<String>, StoreError> {
-        // One transaction: the check and the deletion see the same state.
+        // One transaction: the check and the deletion see the same state. An unreadable
+        // row is skipped (kept for inspection), so it cannot stop expiry of the others.
         self.write(|txn| {
             let idle: Vec<String> = {
                 let sessions = txn.open_table(SESSIONS)?;
                 let mut idle = Vec::new();
                 for entry in sessions.iter()? {
                     let (key, value) = entry?;
-                    let row: SessionRow = decode("session row", value.value())?;
-                    if row.last_active_ms < idle_before_ms {
-                        idle.push(key.value().to_string());
+                    match decode::<SessionRow>("session row", value.value()) {
+                        Ok(row) if row.last_active_ms < idle_before_ms => idle.push(key.value().to_string()),
+                        Ok(_) => {}
+                        Err(e) => {
+                            tracing::warn!(session = %key.value(), error = %e, "unreadable session row; not expired")
+                        }
                     }
                 }
                 idle
@@ -258,6 +459,43 @@ impl SessionStore for RedbStore {
             Ok(idle)
         })
     }
+}
+
+fn load_in(txn: &redb::ReadTransaction, id: &str) -> Result<Option<StoredSession>, StoreError> {
+    let Some(row) = RedbStore::row(&txn.open_table(SESSIONS)?, id)? else { return Ok(None) };
+    // A snapshot is only a shortcut: one this build cannot read means a longer replay.
+    let snapshot = match read_snapshot(txn, id) {
+        Ok(Some(s)) if s.frames <= row.frames => Some(s),
+        Ok(Some(s)) => {
+            tracing::warn!(
+                session = id,
+                snapshot_frames = s.frames,
+                frames = row.frames,
+                "snapshot is ahead of the log; replaying the whole log"
+            );
+            None
+        }
+        Ok(None) => None,
+        Err(e) => {
+            tracing::warn!(session = id, error = %e, "unreadable snapshot; replaying the whole log");
+            None
+        }
+    };
+    let start = snapshot.as_ref().map_or(0, |s| s.frames);
+    let log = txn.open_table(FRAMES)?;
+    let mut tail = Vec::with_capacity((row.frames - start) as usize);
+    for (expected, entry) in (start..).zip(log.range((id, start)..(id, row.frames))?) {
+        let (key, value) = entry?;
+        let seq = key.value().1;
+        if seq != expected {
+            return Err(StoreError::Corrupt {
+                what: "frame log",
+                detail: format!("session {id:?}: frame {expected} is missing (next is {seq})"),
+            });
+        }
+        tail.push(decode("frame", value.value())?);
+    }
+    Ok(Some(StoredSession { frames: row.frames, last_active_ms: row.last_active_ms, meta: row.meta, snapshot, tail }))
 }
 
 fn read_snapshot(txn: &redb::ReadTransaction, id: &str) -> Result<Option<Snapshot>, StoreError> {

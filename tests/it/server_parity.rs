@@ -83,6 +83,7 @@ async fn session_reproduces_the_published_graph() {
         aomsg_file: fx.join("aomsg-tiny/aomsg-tiny.pth"),
         loader: None,
         server: Default::default(),
+        detector: None,
     };
     let srv = TestServer::start(opts).await;
     let id = srv

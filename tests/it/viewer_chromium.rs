@@ -143,7 +143,12 @@ async fn start_server(shared: &Path) -> Served {
         Engine::start(server::model_loader(model).unwrap(), EngineConfig { max_batch: 8, queue_capacity: 256 })
             .unwrap(),
     );
-    let specs = ModelSpecs { dinov2: "dinov2-tiny".into(), aomsg: Some("aomsg-tiny".into()), device: "cpu".into() };
+    let specs = ModelSpecs {
+        dinov2: "dinov2-tiny".into(),
+        aomsg: Some("aomsg-tiny".into()),
+        device: "cpu".into(),
+        detector: None,
+    };
     let state = AppState::new(Limits::for_mode(Mode::Aomsg), engine.clone(), specs);
     let event_streams = Arc::new(AtomicUsize::new(0));
     let counter = event_streams.clone();

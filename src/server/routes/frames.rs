@@ -125,8 +125,8 @@ pub async fn post_frames(
         return Err(ApiError::UnsupportedMediaType(content_type));
     };
     ingest::shed_when_full(&state.service, raw.len())?;
-    let box_source = entry.lock().session.config.box_source;
-    let checked = ingest::check_frames(&state.service.limits, box_source, raw).await?;
+    let boxes = entry.lock().session.config.boxes();
+    let checked = ingest::check_frames(&state.service.limits, boxes, raw).await?;
     let n = checked.len();
     // If this request is dropped (client gone) before the model runs, dropping `rx`
     // abandons the job and nothing is applied.

@@ -10,10 +10,13 @@ pub mod system;
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
 use axum::extract::DefaultBodyLimit;
+use axum::http::header::X_CONTENT_TYPE_OPTIONS;
+use axum::http::HeaderValue;
 use axum::http::{StatusCode, Uri};
 use axum::routing::{get, post};
 use axum::{middleware, Router};
 use std::sync::Arc;
+use tower_http::set_header::SetResponseHeaderLayer;
 use tower_http::trace::{DefaultOnFailure, TraceLayer};
 use tracing::Level;
 
@@ -68,5 +71,8 @@ pub fn router(state: SharedState) -> Router {
         // Failures are logged once, with their reason, by ApiError; a 503 from /ready while
         // loading is expected and not worth an error line per probe.
         .layer(TraceLayer::new_for_http().on_failure(DefaultOnFailure::new().level(Level::DEBUG)))
+        // Outermost, so every response carries it (401s, 404s, thumbnails, the viewer): a
+        // browser must never sniff an uploaded frame or an error body into HTML or script.
+        .layer(SetResponseHeaderLayer::overriding(X_CONTENT_TYPE_OPTIONS, HeaderValue::from_static("nosniff")))
         .with_state(state)
 }

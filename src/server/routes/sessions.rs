@@ -8,11 +8,13 @@ use axum::Json;
 use crate::model::embedder::Mode;
 use crate::model::preprocess::BoxSource;
 use crate::server::dto::{
-    CreateSession, ErrorBody, SessionConfigOut, SessionCounts, SessionCreated, SessionInfo, SessionList, SessionTimings,
+    CreateSession, ErrorBody, ModelBoxesOut, SessionConfigOut, SessionCounts, SessionCreated, SessionInfo, SessionList,
+    SessionTimings, UnreadableSession,
 };
 use crate::server::error::ApiError;
 use crate::server::routes::body_bytes;
 use crate::server::state::SharedState;
+use crate::service::registry::DetectorRequest;
 use crate::service::{NewSession, Service, SessionEntry};
 
 fn new_session(req: CreateSession) -> NewSession {
@@ -21,6 +23,11 @@ fn new_session(req: CreateSession) -> NewSession {
         pp_threshold: req.pp_threshold,
         object_threshold: req.object_threshold,
         box_source: req.box_source.map(BoxSource::from),
+        detector: req.model_boxes.map(|m| DetectorRequest {
+            prompt: m.prompt,
+            box_threshold: m.box_threshold,
+            text_threshold: m.text_threshold,
+        }),
     }
 }
 
@@ -36,6 +43,11 @@ pub fn session_info(entry: &SessionEntry) -> SessionInfo {
             pp_threshold: s.config.pp_threshold,
             object_threshold: s.config.object_threshold,
             box_source: s.config.box_source.into(),
+            model_boxes: s.config.detector.as_ref().map(|d| ModelBoxesOut {
+                prompt: d.prompt.clone(),
+                box_threshold: d.box_threshold,
+                text_threshold: d.text_threshold,
+            }),
         },
         counts: SessionCounts {
             places: mapper.places().len(),
@@ -87,15 +99,18 @@ pub async fn create_session(
         serde_json::from_slice(&bytes).map_err(ApiError::from_json)?
     };
     let config = state.service.session_config(new_session(req))?;
+    tracing::info!(?config, "creating a session");
     let entry = blocking(&state, move |service| service.create_session(config)).await?;
-    tracing::info!(session = %entry.id, ?config, "session created");
+    tracing::info!(session = %entry.id, "session created");
     Ok((StatusCode::CREATED, Json(SessionCreated { id: entry.id.clone() })))
 }
 
 /// List sessions, oldest first.
 #[utoipa::path(get, path = "/v1/sessions", tag = "sessions", responses((status = 200, body = SessionList)))]
 pub async fn list_sessions(State(state): State<SharedState>) -> Json<SessionList> {
-    Json(SessionList { sessions: state.service.sessions().iter().map(|e| session_info(e)).collect() })
+    let unreadable =
+        state.service.store.failed_sessions().into_iter().map(|(id, error)| UnreadableSession { id, error }).collect();
+    Json(SessionList { sessions: state.service.sessions().iter().map(|e| session_info(e)).collect(), unreadable })
 }
 
 /// A session's config, counts and timings.

@@ -77,7 +77,14 @@ pub async fn websocket(
     let entry = state.service.session(&id)?;
     let ws = ws.map_err(|e| ApiError::InvalidRequest(format!("not a WebSocket upgrade: {}", e.body_text())))?;
     let limit = state.http.max_body_bytes;
-    Ok(ws.max_message_size(limit).on_upgrade(move |socket| serve_socket(state, entry, socket)).into_response())
+    // One limit for the message and each of its frames: the documented `--max-body-bytes`.
+    // The frame limit otherwise stays at tungstenite's 16 MiB, which refused single-frame
+    // messages the message limit allows (and the default limit is 64 MiB).
+    Ok(ws
+        .max_message_size(limit)
+        .max_frame_size(limit)
+        .on_upgrade(move |socket| serve_socket(state, entry, socket))
+        .into_response())
 }
 
 async fn serve_socket(state: SharedState, entry: std::sync::Arc<crate::service::SessionEntry>, socket: WebSocket) {

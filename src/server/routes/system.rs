@@ -6,8 +6,9 @@ use axum::http::StatusCode;
 use axum::response::{IntoResponse, Response};
 use axum::Json;
 
+use crate::engine::DetectorStatus;
 use crate::engine::EngineStatus;
-use crate::server::dto::{Health, Info, LimitsOut, ModelOut, Ready};
+use crate::server::dto::{DetectorModelOut, DetectorOut, Health, Info, LimitsOut, ModelOut, Ready};
 use crate::server::state::SharedState;
 use crate::server::{metrics, openapi};
 
@@ -35,6 +36,7 @@ pub async fn ready(State(state): State<SharedState>) -> (StatusCode, Json<Ready>
 #[utoipa::path(get, path = "/info", tag = "system", responses((status = 200, body = Info)))]
 pub async fn info(State(state): State<SharedState>) -> Json<Info> {
     let limits = &state.service.limits;
+    let detector_status = state.service.engine.detector_status();
     let engine = state.service.engine.config();
     let model = state.service.engine.model_info().map(|m| ModelOut {
         mode: m.mode.into(),
@@ -69,6 +71,33 @@ pub async fn info(State(state): State<SharedState>) -> Json<Info> {
             event_buffer: limits.event_buffer,
         },
         device: state.specs.device.clone(),
+        detector: DetectorOut {
+            status: match &detector_status {
+                DetectorStatus::Off => "off",
+                DetectorStatus::Loading => "loading",
+                DetectorStatus::Ready => "ready",
+                DetectorStatus::Failed(_) => "failed",
+            }
+            .into(),
+            reason: match detector_status {
+                DetectorStatus::Failed(why) => Some(why),
+                _ => None,
+            },
+            weights: state.specs.detector.clone(),
+            model: state.service.engine.detector_info().map(|d| DetectorModelOut {
+                backbone_embed_dim: d.backbone_embed_dim,
+                backbone_depths: d.backbone_depths,
+                text_hidden_size: d.text_hidden_size,
+                d_model: d.d_model,
+                encoder_layers: d.encoder_layers,
+                decoder_layers: d.decoder_layers,
+                num_queries: d.num_queries,
+                shortest_edge: d.shortest_edge,
+            }),
+            default_prompt: limits.detector.prompt.clone(),
+            default_box_threshold: limits.detector.box_threshold,
+            default_text_threshold: limits.detector.text_threshold,
+        },
     })
 }
 

@@ -38,6 +38,8 @@ pub struct Options {
     pub loader: Option<Loader>,
     /// Store, snapshots, TTL, API key (default: in memory, open).
     pub server: ServerOptions,
+    /// A GroundingDINO folder for model-boxes sessions (default: none, as `--detector off`).
+    pub detector: Option<PathBuf>,
 }
 
 impl Options {
@@ -51,6 +53,7 @@ impl Options {
             aomsg_file: w.aomsg_file.clone(),
             loader: None,
             server: ServerOptions::default(),
+            detector: None,
         }
     }
 
@@ -71,16 +74,30 @@ pub struct TestServer {
 impl TestServer {
     /// Starts the server; waits for readiness unless a custom loader is given.
     pub async fn start(opts: Options) -> TestServer {
+        let (server, report) = Self::start_reporting(opts).await;
+        assert!(report.failed.is_empty(), "sessions failed to restore: {:?}", report.failed);
+        server
+    }
+
+    /// [`TestServer::start`] that serves whatever restored and hands back what did not.
+    pub async fn start_reporting(opts: Options) -> (TestServer, msg_server::service::RestoreReport) {
         let wait = opts.loader.is_none();
         let loader = match opts.loader {
             Some(l) => l,
             None => server::model_loader(opts.model()).expect("model loader"),
         };
-        let engine = Arc::new(Engine::start(loader, opts.engine).expect("engine thread"));
+        let detector_loader = opts.detector.clone().map(|dir| -> msg_server::engine::DetectorLoader {
+            Box::new(move || {
+                msg_server::model::spec::load_detector(&dir.display().to_string(), &candle_core::Device::Cpu, 800)
+            })
+        });
+        let engine =
+            Arc::new(Engine::start_with_detector(loader, detector_loader, opts.engine).expect("engine thread"));
         let specs = ModelSpecs {
             dinov2: opts.dinov2_dir.display().to_string(),
             aomsg: Some(opts.aomsg_file.display().to_string()),
             device: "cpu".into(),
+            detector: None,
         };
         let state = AppState::with_options(opts.limits, engine.clone(), specs, opts.server);
         let restore = state.clone();
@@ -88,7 +105,6 @@ impl TestServer {
             .await
             .expect("restore task")
             .expect("restore sessions");
-        assert!(report.failed.is_empty(), "sessions failed to restore: {:?}", report.failed);
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.expect("bind");
         let base = format!("http://{}", listener.local_addr().expect("addr"));
         let (stop, stopped) = oneshot::channel::<()>();
@@ -97,8 +113,11 @@ impl TestServer {
         }));
         if wait {
             engine.wait_ready().await.expect("model loads");
+            while engine.detector_status() == msg_server::engine::DetectorStatus::Loading {
+                tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+            }
         }
-        TestServer { base, http: reqwest::Client::new(), state, stop: Some(stop), task: Some(task) }
+        (TestServer { base, http: reqwest::Client::new(), state, stop: Some(stop), task: Some(task) }, report)
     }
 
     pub fn url(&self, path: &str) -> String {

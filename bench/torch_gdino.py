@@ -1,0 +1,97 @@
+"""Times HF transformers' GroundingDinoForObjectDetection on the grounding-dino-tiny architecture
+(GroundingDinoConfig() defaults: Swin-T, BERT-base, d_model 256, 6+6 layers, 900 queries) with
+random weights, on the same inputs as `msg-server bench --what detector`: one 800x1066 and
+one 480x640 frame, the 44-token ARKitScenes prompt (placeholder word ids, same separators).
+
+    python3 bench/torch_gdino.py [--runs 2] [--threads 2]
+"""
+import argparse
+import resource
+import time
+
+import torch
+from transformers import GroundingDinoConfig, GroundingDinoForObjectDetection
+
+p = argparse.ArgumentParser()
+p.add_argument("--runs", type=int, default=2)
+p.add_argument("--threads", type=int, default=2)
+p.add_argument("--sizes", default="800x1066,480x640")
+p.add_argument("--json", action="store_true", help="one JSON report on stdout (for bench/compare_detector.sh)")
+args = p.parse_args()
+torch.set_num_threads(args.threads)
+torch.manual_seed(0)
+
+cfg = GroundingDinoConfig()
+t = time.perf_counter()
+model = GroundingDinoForObjectDetection(cfg).eval()
+n_params = sum(p.numel() for p in model.parameters())
+log = (lambda *a, **k: print(*a, file=__import__("sys").stderr, **k)) if args.json else print
+log(f"built in {time.perf_counter() - t:.1f}s, {n_params / 1e6:.1f}M parameters, threads {torch.get_num_threads()}")
+
+# Same layout as the Rust bench's prompt: [CLS], 17 phrases (25 word pieces), 17 dots, [SEP].
+pieces = [1, 1, 1, 1, 1, 1, 1, 1, 2, 1, 3, 2, 1, 1, 1, 3, 3]
+ids, nxt = [101], 2000
+for n in pieces:
+    for _ in range(n):
+        ids.append(nxt)
+        nxt += 7
+    ids.append(1012)
+ids.append(102)
+assert len(ids) == 44
+input_ids = torch.tensor([ids])
+
+stages = {}
+
+
+def timed(name, module):
+    def pre(mod, inp):
+        stages[name + "_start"] = time.perf_counter()
+
+    def post(mod, inp, out):
+        stages[name] = time.perf_counter() - stages[name + "_start"]
+
+    module.register_forward_pre_hook(pre)
+    module.register_forward_hook(post)
+
+
+timed("swin", model.model.backbone)
+timed("bert", model.model.text_backbone)
+timed("encoder", model.model.encoder)
+timed("decoder", model.model.decoder)
+
+
+def rss_mib():
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
+results = []
+for size in args.sizes.split(","):
+    h, w = map(int, size.split("x"))
+    pixels = torch.randn(1, 3, h, w)
+    mask = torch.ones(1, h, w, dtype=torch.long)
+    totals = []
+    for i in range(args.runs + 1):
+        t = time.perf_counter()
+        with torch.no_grad():
+            model(pixel_values=pixels, pixel_mask=mask, input_ids=input_ids, attention_mask=torch.ones_like(input_ids))
+        wall = time.perf_counter() - t
+        rest = wall - sum(stages[k] for k in ("swin", "bert", "encoder", "decoder"))
+        log(
+            f"{h}x{w} run {i}{' (warm-up)' if i == 0 else ''}: {wall:.2f}s (swin {stages['swin']:.2f}, "
+            f"bert {stages['bert']:.3f}, encoder {stages['encoder']:.2f}, decoder {stages['decoder']:.2f}, "
+            f"rest {rest:.2f}) peak RSS {rss_mib():.0f} MiB"
+        )
+        if i > 0 or args.runs == 0:
+            totals.append((wall, dict(stages), rest))
+    n = len(totals)
+    mean = lambda k: sum(s[k] for _, s, _ in totals) / n
+    results.append({"height": h, "width": w, "seconds_per_frame": sum(t for t, _, _ in totals) / n})
+    log(
+        f"RESULT {h}x{w}: {sum(t for t, _, _ in totals) / n:.2f} s/frame (mean of {n}): swin {mean('swin'):.2f}, "
+        f"bert {mean('bert'):.3f}, encoder {mean('encoder'):.2f}, decoder {mean('decoder'):.2f}, "
+        f"rest {sum(r for _, _, r in totals) / n:.2f}; peak RSS {rss_mib():.0f} MiB"
+    )
+
+if args.json:
+    import json
+    print(json.dumps({"target": "detector", "results": results, "peak_rss_mib": rss_mib()}))
