@@ -38,7 +38,7 @@ class Server:
     def __init__(self, args, data_dir, log_path):
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
-        cmd = [args.bin, "serve", "--host", "127.0.0.1", "--port", str(self.port),
+        cmd = [args.bin, "serve", "--host", "127.0.0.1", "--port", str(self.port), "--detector", "off",
                "--dinov2", args.dinov2, "--aomsg", args.aomsg, "--data-dir", data_dir,
                "--snapshot-every", str(args.snapshot_every)]
         self.log = open(log_path, "a")

@@ -18,6 +18,10 @@ FIXTURE="$SHARED/fixtures/reference/$VIDEO"
 DATA="$SHARED/data/arkitscenes-minival/$VIDEO"
 DINOV2="$FIXTURE/dinov2-tiny"
 AOMSG="$FIXTURE/aomsg-tiny/aomsg-tiny.pth"
+DETECTOR="$SHARED/fixtures/grounding-dino/$VIDEO/gdino-tiny"
+# Servers run without a detector unless a test names one (`start_server --detector DIR`):
+# the default would fetch the hub weights.
+export MSG_DETECTOR="${MSG_DETECTOR:-off}"
 WORK="$(mktemp -d)"
 SERVER_PID=""
 BASE=""

@@ -9,6 +9,7 @@ mod server_harness;
 mod bf16_agreement;
 mod cli_bench;
 mod cli_calibrate;
+mod cli_detect;
 mod cli_errors;
 mod cli_infer;
 mod detector;

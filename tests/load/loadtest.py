@@ -50,7 +50,7 @@ def main():
     port = free_port()
     base = f"http://127.0.0.1:{port}"
     log = open(os.path.join(work, "server.log"), "w")
-    proc = subprocess.Popen([args.bin, "serve", "--host", "127.0.0.1", "--port", str(port), "--dinov2", args.dinov2, "--aomsg", args.aomsg,
+    proc = subprocess.Popen([args.bin, "serve", "--host", "127.0.0.1", "--port", str(port), "--detector", "off", "--dinov2", args.dinov2, "--aomsg", args.aomsg,
                              "--data-dir", os.path.join(work, "data"), "--queue-capacity", str(args.queue_capacity), "--max-batch", str(args.max_batch)],
                             stdout=log, stderr=subprocess.STDOUT)
     try:
