@@ -179,6 +179,15 @@ pub struct Mapper {
     /// Derived from `places`; rebuilt on deserialisation.
     #[serde(skip)]
     frame_index: HashMap<String, usize>,
+    /// Derived: every place's `vector / norm` (the f32 quotients the similarity multiplies),
+    /// row after row, so a new frame's similarities are one pass of products over
+    /// contiguous memory instead of two divisions per element per stored place.
+    #[serde(skip)]
+    place_units: Vec<f32>,
+    /// Derived: each object's `feature / clamped_norm(feature)`, updated when it changes
+    /// (the bank's norms were recomputed in f64 for every object at every frame).
+    #[serde(skip)]
+    object_units: Vec<Vec<f32>>,
 }
 
 impl PartialEq for Mapper {
@@ -226,6 +235,8 @@ impl TryFrom<MapperState> for Mapper {
                 return Err(format!("mapper state: object {id} is inconsistent"));
             }
         }
+        let place_units = s.places.iter().flat_map(|p| unit(&p.vector, p.norm)).collect();
+        let object_units = s.objects.iter().map(|o| unit(&o.feature, clamped_norm(&o.feature))).collect();
         Ok(Self {
             config: s.config,
             place_dim: s.place_dim,
@@ -233,6 +244,8 @@ impl TryFrom<MapperState> for Mapper {
             places: s.places,
             objects: s.objects,
             frame_index,
+            place_units,
+            object_units,
         })
     }
 }
@@ -246,6 +259,8 @@ impl Mapper {
             places: Vec::new(),
             objects: Vec::new(),
             frame_index: HashMap::new(),
+            place_units: Vec::new(),
+            object_units: Vec::new(),
         }
     }
 
@@ -269,8 +284,8 @@ impl Mapper {
 
     /// Cosine similarity of two stored places, computed exactly as for the edges.
     pub fn place_similarity(&self, a: usize, b: usize) -> f32 {
-        let (pa, pb) = (&self.places[a], &self.places[b]);
-        normalized_dot(&pa.vector, pa.norm, &pb.vector, pb.norm)
+        let d = self.place_dim.unwrap_or(0);
+        unit_dot(&self.place_units[a * d..(a + 1) * d], &self.place_units[b * d..(b + 1) * d])
     }
 
     /// Adds one frame. Validates everything first, so a rejected frame changes nothing.
@@ -358,10 +373,12 @@ impl Mapper {
         self.place_dim = Some(vector.len());
         let index = self.places.len();
         let norm = clamped_norm(&vector);
+        let new_unit = unit(&vector, norm);
         let mut edges = Vec::new();
         let mut delta = Vec::new();
-        for (other, existing) in self.places.iter_mut().enumerate() {
-            let similarity = normalized_dot(&vector, norm, &existing.vector, existing.norm);
+        let rows = self.place_units.chunks_exact(vector.len().max(1));
+        for ((other, existing), existing_unit) in self.places.iter_mut().enumerate().zip(rows) {
+            let similarity = unit_dot(&new_unit, existing_unit);
             if similarity > self.config.pp_threshold {
                 edges.push(PlaceEdge { other, similarity });
                 existing.edges.push(PlaceEdge { other: index, similarity });
@@ -373,6 +390,7 @@ impl Mapper {
             }
         }
         self.places.push(PlaceNode { frame_id: frame_id.to_string(), image_size, vector, norm, edges });
+        self.place_units.extend_from_slice(&new_unit);
         self.frame_index.insert(frame_id.to_string(), index);
         delta
     }
@@ -393,15 +411,11 @@ impl Mapper {
 
         // Similarities against the bank as it was before this frame (K x M, f32 like torch).
         let m = self.objects.len();
-        let bank_norms: Vec<f32> = self.objects.iter().map(|o| clamped_norm(&o.feature)).collect();
         let sims: Vec<f32> = detections
             .iter()
             .flat_map(|det| {
-                let norm = clamped_norm(&det.vector);
-                self.objects
-                    .iter()
-                    .zip(&bank_norms)
-                    .map(move |(obj, &bn)| normalized_dot(&det.vector, norm, &obj.feature, bn))
+                let det_unit = unit(&det.vector, clamped_norm(&det.vector));
+                self.object_units.iter().map(move |obj_unit| unit_dot(&det_unit, obj_unit)).collect::<Vec<_>>()
             })
             .collect();
 
@@ -434,6 +448,7 @@ impl Mapper {
             if let Some(det) = dets[q].take() {
                 let id = self.objects.len();
                 let app = appearance(place, q, image_size, &det);
+                self.object_units.push(unit(&det.vector, clamped_norm(&det.vector)));
                 self.objects.push(ObjectTrack { id, feature: det.vector, appearances: vec![app] });
                 delta.objects_created.push(id);
                 assignments[q] = Some(DetectionAssignment {
@@ -457,6 +472,7 @@ impl Mapper {
         for (b, &e) in obj.feature.iter_mut().zip(vector) {
             *b = (*b * n + e) / (n + 1.0);
         }
+        self.object_units[id] = unit(&obj.feature, clamped_norm(&obj.feature));
     }
 }
 
@@ -497,6 +513,31 @@ pub(crate) fn clamped_norm(v: &[f32]) -> f32 {
     sq.sqrt().max(COSINE_EPS) as f32
 }
 
+/// `v / norm` element by element, in f32: the factor of [`normalized_dot`].
+fn unit(v: &[f32], norm: f32) -> Vec<f32> {
+    v.iter().map(|&x| x / norm).collect()
+}
+
+/// [`normalized_dot`] of two vectors already divided by their norms: the same products in
+/// the same lanes and the same final sum, so bit for bit the same similarity.
+#[inline]
+fn unit_dot(a: &[f32], b: &[f32]) -> f32 {
+    const LANES: usize = 16;
+    let mut acc = [0f32; LANES];
+    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
+    let (ra, rb) = (ca.remainder(), cb.remainder());
+    for (xa, xb) in ca.zip(cb) {
+        for l in 0..LANES {
+            acc[l] += xa[l] * xb[l];
+        }
+    }
+    let mut tail = 0f32;
+    for (&x, &y) in ra.iter().zip(rb) {
+        tail += x * y;
+    }
+    (acc.iter().map(|&v| f64::from(v)).sum::<f64>() + f64::from(tail)) as f32
+}
+
 /// torch >= 2: `sum((a / |a|) * (b / |b|))`; the quotients are f32 as in torch. The sum
 /// runs in 16 independent f32 lanes (torch also reduces in vector lanes) so the compiler can
 /// vectorise it: this loop is the O(N·D) cost of every new frame.
@@ -520,6 +561,27 @@ pub(crate) fn normalized_dot(a: &[f32], na: f32, b: &[f32], nb: f32) -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn cached_unit_vectors_give_bit_identical_similarities() {
+        let mut seed = 0x9e37_79b9_7f4a_7c15u64;
+        let mut next = || {
+            seed ^= seed << 13;
+            seed ^= seed >> 7;
+            seed ^= seed << 17;
+            (seed >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+        };
+        for len in [1, 15, 16, 17, 48, 64, 1000, 1024] {
+            for _ in 0..20 {
+                let a: Vec<f32> = (0..len).map(|_| next() * 3.0).collect();
+                let b: Vec<f32> = (0..len).map(|_| next() * 0.01).collect();
+                let (na, nb) = (clamped_norm(&a), clamped_norm(&b));
+                let slow = normalized_dot(&a, na, &b, nb);
+                let fast = unit_dot(&unit(&a, na), &unit(&b, nb));
+                assert_eq!(slow.to_bits(), fast.to_bits(), "len {len}");
+            }
+        }
+    }
 
     fn det(vector: Vec<f32>) -> DetectionInput {
         DetectionInput { bbox: [0.0, 0.0, 112.0, 112.0], vector, label: Some(3), score: None, uniq: None }
