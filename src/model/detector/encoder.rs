@@ -2,6 +2,7 @@
 //! valid ratios, flattened masks): per layer, image-text fusion, text self-attention ("text enhancer") and
 //! multi-scale deformable self-attention over the image tokens.
 
+use crate::model::detector::attention::MultiheadAttention;
 use crate::model::detector::config::GroundingDinoConfig;
 use crate::model::detector::ms_deform_attn::MultiscaleDeformableAttention;
 use crate::model::detector::position::{get_sine_pos_embed, sine_position_embedding};
@@ -146,48 +147,6 @@ impl FusionLayer {
     }
 }
 
-/// `GroundingDinoMultiheadAttention` (nn.MultiheadAttention, batch first) with an additive mask.
-#[derive(Debug, Clone)]
-struct MultiheadAttention {
-    query: Linear,
-    key: Linear,
-    value: Linear,
-    out_proj: Linear,
-    num_heads: usize,
-}
-
-impl MultiheadAttention {
-    fn new(vb: VarBuilder, d: usize, num_heads: usize) -> Result<Self> {
-        if num_heads == 0 || !d.is_multiple_of(num_heads) {
-            candle_core::bail!("hidden size {d} not divisible by {num_heads} heads");
-        }
-        Ok(Self {
-            query: linear(d, d, vb.pp("query"))?,
-            key: linear(d, d, vb.pp("key"))?,
-            value: linear(d, d, vb.pp("value"))?,
-            out_proj: linear(d, d, vb.pp("out_proj"))?,
-            num_heads,
-        })
-    }
-
-    /// mask: additive, broadcastable to [B, heads, Tq, Tk].
-    fn forward(&self, queries: &Tensor, keys: &Tensor, values: &Tensor, mask: &Tensor) -> Result<Tensor> {
-        let (b, tq, d) = queries.dims3()?;
-        let hd = d / self.num_heads;
-        let split = |x: Tensor| -> Result<Tensor> {
-            let n = x.dim(1)?;
-            x.reshape((b, n, self.num_heads, hd))?.transpose(1, 2)?.contiguous()
-        };
-        let q = split(self.query.forward(queries)?)?;
-        let k = split(self.key.forward(keys)?)?;
-        let v = split(self.value.forward(values)?)?;
-        let scores = (q.matmul(&k.t()?)? / (hd as f64).sqrt())?.broadcast_add(mask)?;
-        let probs = candle_nn::ops::softmax_last_dim(&scores)?;
-        let ctx = probs.matmul(&v)?.transpose(1, 2)?.reshape((b, tq, d))?;
-        self.out_proj.forward(&ctx)
-    }
-}
-
 /// `GroundingDinoTextEnhancerLayer`: post-LN self-attention over the text with q = k = text + position embedding.
 #[derive(Debug, Clone)]
 struct TextEnhancerLayer {
@@ -213,7 +172,7 @@ impl TextEnhancerLayer {
 
     fn forward(&self, hidden: &Tensor, mask: &Tensor, pos: &Tensor) -> Result<Tensor> {
         let qk = (hidden + pos)?;
-        let attn = self.self_attn.forward(&qk, &qk, hidden, mask)?;
+        let attn = self.self_attn.forward(&qk, &qk, hidden, Some(mask))?;
         let hidden = self.layer_norm_before.forward(&(hidden + attn)?)?;
         let ffn = self.fc2.forward(&self.fc1.forward(&hidden)?.relu()?)?;
         self.layer_norm_after.forward(&(hidden + ffn)?)

@@ -4,13 +4,14 @@
 //! `../shared/docs/grounding-dino.md`; parity: `tests/it/detector/`).
 //!
 //! One module per stage, each a candle `struct` with `new(vb, cfg)` and `forward` over the hub
-//! checkpoint's tensor names: [`preprocess`] (resize, normalise, pad), [`text`] (tokens,
+//! checkpoint's tensor names: [`attention`] (the plain multi-head attention), [`preprocess`] (resize, normalise, pad), [`text`] (tokens,
 //! per-phrase masks and positions), [`bert`], [`swin`], [`neck`] (input projections),
 //! [`position`] (sine embeddings), [`ms_deform_attn`] (the multi-scale deformable attention
 //! kernel), [`encoder`] (fusion, text enhancer, deformable layers), [`query_selection`]
 //! (two-stage), [`decoder`], [`heads`], [`postprocess`] (what a detection is), and [`model`]
 //! (loading, the whole forward pass). [`Detector`] is what the rest of msg-server uses.
 
+pub mod attention;
 pub mod bert;
 pub mod config;
 pub mod decoder;
