@@ -185,6 +185,8 @@ pub fn load_detector(spec: &str, device: &Device, shortest_edge: usize) -> anyho
         anyhow::bail!("--detector-size {shortest_edge}: must be at least 32 pixels");
     }
     let dir = hub::resolve_detector(spec)?;
+    // The published file (by size or hub cache folder) must have the manifest's digest.
+    super::weights::verify_if_published(&dir.join("model.safetensors"))?;
     let started = std::time::Instant::now();
     let detector = Detector::load(&dir, device, shortest_edge)?;
     tracing::info!(detector = %dir.display(), ms = started.elapsed().as_millis() as u64, "detector loaded");

@@ -212,3 +212,21 @@ fn infer_with_the_detector_uses_its_boxes_and_writes_them() {
     assert!(keep.iter().any(|f| !written["frames"][f]["detections"].as_array().unwrap().is_empty()));
     common::shared_dir();
 }
+
+/// A copy of the published detector (found by its hub cache folder) whose bytes are not the
+/// published ones is refused before it is loaded, as the other published weights are.
+#[test]
+fn the_published_detector_file_is_checked_against_the_manifest() {
+    let root = tempfile::tempdir().unwrap();
+    let dir = root.path().join("models--IDEA-Research--grounding-dino-tiny/snapshots/rev");
+    std::fs::create_dir_all(&dir).unwrap();
+    for name in ["config.json", "tokenizer.json"] {
+        std::fs::write(dir.join(name), "{}").unwrap();
+    }
+    std::fs::write(dir.join("model.safetensors"), b"not the published weights").unwrap();
+    let err = match msg_server::model::spec::load_detector(dir.to_str().unwrap(), &candle_core::Device::Cpu, 800) {
+        Ok(_) => panic!("a corrupt copy of the published detector loaded"),
+        Err(e) => format!("{e:#}"),
+    };
+    assert!(err.contains("sha256") && err.contains("grounding-dino-tiny"), "{err}");
+}
