@@ -228,5 +228,5 @@ fn the_published_detector_file_is_checked_against_the_manifest() {
         Ok(_) => panic!("a corrupt copy of the published detector loaded"),
         Err(e) => format!("{e:#}"),
     };
-    assert!(err.contains("sha256") && err.contains("grounding-dino-tiny"), "{err}");
+    assert!(err.contains("grounding-dino-tiny") && err.contains("differs from the published"), "{err}");
 }
