@@ -257,14 +257,7 @@ async fn frame_ids_outside_the_rule_are_refused() {
         body.push_str(&synthetic_frame(fid, 2, 1).to_json().to_string());
         body.push('\n');
     }
-    let r = srv
-        .http
-        .post(srv.url(&format!("/v1/sessions/{id}/stream")))
-        .header("content-type", "application/x-ndjson")
-        .body(body)
-        .send()
-        .await
-        .unwrap();
+    let r = srv.post_ndjson(&id, body).await;
     let lines: Vec<Value> = r.text().await.unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert_eq!(lines[0]["error_type"], "invalid_request", "{lines:?}");
     assert_eq!(lines[1]["frame_id"], "ok-1", "{lines:?}");

@@ -163,14 +163,7 @@ async fn ndjson_stream_answers_each_line_while_the_upload_is_open() {
     let (tx, rx) = tokio::sync::mpsc::channel::<Result<axum::body::Bytes, std::io::Error>>(4);
     let body = reqwest::Body::wrap_stream(tokio_stream::wrappers::ReceiverStream::new(rx));
     tx.send(Ok(ndjson(&synthetic_frame("f1", 1, 2)))).await.unwrap();
-    let resp = srv
-        .http
-        .post(srv.url(&format!("/v1/sessions/{id}/stream")))
-        .header("content-type", "application/x-ndjson")
-        .body(body)
-        .send()
-        .await
-        .unwrap();
+    let resp = srv.post_ndjson(&id, body).await;
     assert_eq!(resp.status(), 200);
     assert_eq!(resp.headers()["content-type"], "application/x-ndjson");
     let mut lines = Lines::new(resp);

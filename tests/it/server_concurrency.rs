@@ -22,14 +22,7 @@ fn session_frames(s: u32) -> Vec<Frame> {
 /// Streams all frames in one NDJSON upload; returns the answer lines.
 async fn stream_all(srv: &TestServer, id: &str, frames: &[Frame]) -> Vec<Value> {
     let body: String = frames.iter().map(|f| format!("{}\n", f.to_json())).collect();
-    let r = srv
-        .http
-        .post(srv.url(&format!("/v1/sessions/{id}/stream")))
-        .header("content-type", "application/x-ndjson")
-        .body(body)
-        .send()
-        .await
-        .expect("stream");
+    let r = srv.post_ndjson(id, body).await;
     assert_eq!(r.status(), 200);
     r.text().await.unwrap().lines().map(|l| serde_json::from_str(l).expect("NDJSON")).collect()
 }

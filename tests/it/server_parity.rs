@@ -100,14 +100,7 @@ async fn session_reproduces_the_published_graph() {
         assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
     }
     let body: String = frames[half..].iter().map(|f| format!("{}\n", f.to_json())).collect();
-    let r = srv
-        .http
-        .post(srv.url(&format!("/v1/sessions/{id}/stream")))
-        .header("content-type", "application/x-ndjson")
-        .body(body)
-        .send()
-        .await
-        .unwrap();
+    let r = srv.post_ndjson(&id, body).await;
     let lines = r.text().await.unwrap();
     for (line, f) in lines.lines().zip(&frames[half..]) {
         let v: Value = serde_json::from_str(line).unwrap();

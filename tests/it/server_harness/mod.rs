@@ -130,6 +130,17 @@ impl TestServer {
         r.json::<Value>().await.expect("json")["id"].as_str().expect("id").to_string()
     }
 
+    /// `POST /v1/sessions/{session}/stream` with an NDJSON body (a string, or a stream).
+    pub async fn post_ndjson(&self, session: &str, body: impl Into<reqwest::Body>) -> reqwest::Response {
+        self.http
+            .post(self.url(&format!("/v1/sessions/{session}/stream")))
+            .header("content-type", "application/x-ndjson")
+            .body(body)
+            .send()
+            .await
+            .expect("post NDJSON")
+    }
+
     pub async fn post_frames_json(&self, session: &str, frames: &[Frame]) -> reqwest::Response {
         let body = json!({ "frames": frames.iter().map(Frame::to_json).collect::<Vec<_>>() });
         self.http
