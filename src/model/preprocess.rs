@@ -44,16 +44,30 @@ impl RgbFrame {
 /// Decodes PNG or JPEG bytes to RGB, refusing images over `max_pixels` before any pixel
 /// buffer is allocated (decompression bombs are stopped at the header).
 pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<RgbFrame, PreprocessError> {
+    let (decoder, (width, height)) = checked_decoder(bytes, max_pixels)?;
+    let img = image::DynamicImage::from_decoder(decoder).map_err(|e| PreprocessError::Decode(e.to_string()))?;
+    let rgb = img.into_rgb8();
+    Ok(RgbFrame::new(width as usize, height as usize, rgb.into_raw()))
+}
+
+/// The size `decode_image` would give, read from the header alone (no pixel buffer), with
+/// the same refusals: how a request is admitted before any of its images is decoded.
+pub fn probe_image(bytes: &[u8], max_pixels: u64) -> Result<(u32, u32), PreprocessError> {
+    checked_decoder(bytes, max_pixels).map(|(_, size)| size)
+}
+
+/// A decoder past every check that needs only the header: known format, non-zero size,
+/// at most `max_pixels`, and an allocation cap for the decode itself.
+fn checked_decoder(bytes: &[u8], max_pixels: u64) -> Result<(impl ImageDecoder + '_, (u32, u32)), PreprocessError> {
     if bytes.is_empty() {
         return Err(PreprocessError::Empty);
     }
-    let reader = ImageReader::new(Cursor::new(bytes))
+    let mut reader = ImageReader::new(Cursor::new(bytes))
         .with_guessed_format()
         .map_err(|e| PreprocessError::Decode(e.to_string()))?;
     if reader.format().is_none() {
         return Err(PreprocessError::UnknownFormat);
     }
-    let mut reader = reader;
     let mut limits = Limits::default();
     limits.max_alloc = Some(max_pixels.saturating_mul(8).max(1 << 20));
     reader.limits(limits);
@@ -66,9 +80,7 @@ pub fn decode_image(bytes: &[u8], max_pixels: u64) -> Result<RgbFrame, Preproces
     if pixels > max_pixels {
         return Err(PreprocessError::TooManyPixels { width, height, pixels, limit: max_pixels });
     }
-    let img = image::DynamicImage::from_decoder(decoder).map_err(|e| PreprocessError::Decode(e.to_string()))?;
-    let rgb = img.into_rgb8();
-    Ok(RgbFrame::new(width as usize, height as usize, rgb.into_raw()))
+    Ok((decoder, (width, height)))
 }
 
 /// Per-output-pixel taps of one axis of an antialiased bilinear resize.
@@ -254,5 +266,18 @@ mod tests {
         image::RgbImage::new(64, 64).write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
         assert!(matches!(decode_image(&png, 100), Err(PreprocessError::TooManyPixels { .. })));
         assert_eq!(decode_image(&png, 64 * 64).unwrap().width, 64);
+    }
+
+    #[test]
+    fn probe_reads_the_size_and_refuses_what_decode_refuses() {
+        let mut png = Vec::new();
+        image::RgbImage::new(40, 30).write_to(&mut Cursor::new(&mut png), image::ImageFormat::Png).unwrap();
+        assert_eq!(probe_image(&png, 40 * 30).unwrap(), (40, 30));
+        assert!(matches!(probe_image(&png, 40 * 30 - 1), Err(PreprocessError::TooManyPixels { .. })));
+        assert!(matches!(probe_image(&[], 100), Err(PreprocessError::Empty)));
+        assert!(matches!(
+            probe_image(b"GIF89a-or-anything", 100),
+            Err(PreprocessError::UnknownFormat | PreprocessError::Decode(_))
+        ));
     }
 }

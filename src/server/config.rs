@@ -8,6 +8,7 @@ use std::time::Duration;
 use crate::model::hub::DEFAULT_DETECTOR;
 use crate::model::spec::{ModelArgs, PromptArgs};
 use crate::server::state::DEFAULT_MAX_BODY_BYTES;
+use crate::service::admission::DEFAULT_MAX_REQUEST_FRAMES;
 use crate::service::limits::{DEFAULT_EVENT_BUFFER, DEFAULT_MAX_BOXES, DEFAULT_MAX_PIXELS, DEFAULT_MAX_SESSIONS};
 use crate::service::Limits;
 use crate::store::duration::parse_ttl;
@@ -43,6 +44,10 @@ pub struct ServeArgs {
     /// Largest image, in pixels (checked from the header, before decoding).
     #[arg(long, env = "MSG_MAX_PIXELS", default_value_t = DEFAULT_MAX_PIXELS)]
     pub max_pixels: u64,
+    /// Most frames in one request (multipart or JSON), refused with 413 before any image is
+    /// decoded; never more than --queue-capacity.
+    #[arg(long, env = "MSG_MAX_REQUEST_FRAMES", default_value_t = DEFAULT_MAX_REQUEST_FRAMES)]
+    pub max_request_frames: usize,
     /// Most detections per frame.
     #[arg(long, env = "MSG_MAX_BOXES", default_value_t = DEFAULT_MAX_BOXES)]
     pub max_boxes: usize,
@@ -96,6 +101,7 @@ impl ServeArgs {
             object_threshold: self.object_threshold.unwrap_or(obj),
             max_pixels: self.max_pixels,
             max_boxes: self.max_boxes,
+            max_request_frames: self.max_request_frames,
             max_sessions: self.max_sessions,
             event_buffer: self.event_buffer.max(1),
             detector: self.prompt.settings(),

@@ -52,7 +52,7 @@ async fn accept(
         ingest::shed_when_full(&state.service, 1)?;
         let raw = frame.into_raw()?;
         let boxes = entry.lock().session.config.boxes();
-        let checked = ingest::check_frames(&state.service.limits, boxes, vec![raw]).await?;
+        let checked = ingest::check_frames(&state.service, boxes, vec![raw]).await?;
         Ok(ingest::submit(&state.service, entry, checked, Some(cancel.clone()))?)
     }
     .await;

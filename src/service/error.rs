@@ -35,7 +35,7 @@ pub enum ServiceError {
     /// A frame of a model-boxes session carries its own boxes.
     #[error("frame {0:?}: this session's boxes come from the detector; send the frame without detections")]
     BoxesFromDetector(String),
-    #[error("too many frames in one request: {frames}, the queue holds {capacity}")]
+    #[error("too many frames in one request: {frames}, at most {capacity} (--max-request-frames, and never more than --queue-capacity)")]
     TooManyFrames { frames: usize, capacity: usize },
     #[error("server overloaded: {0}")]
     Overloaded(String),

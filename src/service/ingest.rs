@@ -1,7 +1,8 @@
 //! From uploaded frames to applied graph deltas, shared by every upload route:
-//! 1. `check_frames`: decode every image and validate every box of the request (on the
-//!    blocking pool, off the async workers) before anything is queued, so one bad frame
-//!    leaves the session unchanged;
+//! 1. `check_frames`: admit the request from its frame count and image headers, then
+//!    decode every image (a few at a time across all requests, off the async workers) and
+//!    validate every box before anything is queued, so one bad frame leaves the session
+//!    unchanged;
 //! 2. `submit`: reserve the frame ids (duplicates -> 409) and queue the frames as one
 //!    engine job;
 //! 3. the job's completion, on the engine thread in queue order, applies the frames to the
@@ -18,8 +19,9 @@ use crate::graph::frame_id::check_frame_id;
 use crate::graph::mapper::{FrameInput, MapperError};
 use crate::model::aomsg::FrameVectors;
 use crate::model::embedder::PreparedFrame;
-use crate::model::preprocess::{box_to_model_space, decode_image, BoxSource, PreprocessError};
+use crate::model::preprocess::{box_to_model_space, decode_image, probe_image, BoxSource, PreprocessError};
 use crate::pipeline::{mapper_input, validate_detections, Detection, FrameSubmission};
+use crate::service::admission;
 use crate::service::delta::{DetectionOut, FrameDelta};
 use crate::service::error::ServiceError;
 use crate::service::limits::Limits;
@@ -63,8 +65,14 @@ fn check_jpeg_complete(bytes: &[u8]) -> Result<(), PreprocessError> {
     }
 }
 
-fn check_one(raw: RawFrame, limits: &Limits, boxes: &FrameBoxes) -> Result<CheckedFrame, ServiceError> {
+/// What can be refused from the encoded bytes alone: truncation, format, size.
+fn admit_image(raw: &RawFrame, limits: &Limits) -> Result<(), ServiceError> {
     check_jpeg_complete(&raw.image).map_err(|e| ServiceError::from_image(&raw.frame_id, e))?;
+    probe_image(&raw.image, limits.max_pixels).map_err(|e| ServiceError::from_image(&raw.frame_id, e))?;
+    Ok(())
+}
+
+fn check_one(raw: RawFrame, limits: &Limits, boxes: &FrameBoxes) -> Result<CheckedFrame, ServiceError> {
     let image = decode_image(&raw.image, limits.max_pixels).map_err(|e| ServiceError::from_image(&raw.frame_id, e))?;
     validate_detections(&raw.detections, image.width, image.height, limits.max_boxes)
         .map_err(|e| ServiceError::from_detections(&raw.frame_id, e))?;
@@ -120,20 +128,33 @@ pub fn shed_when_full(state: &Service, frames: usize) -> Result<(), ServiceError
     Ok(())
 }
 
-/// Decodes and validates every frame of a request (all or nothing), off the async runtime.
+/// The most frames one request may carry (413 beyond, before anything is decoded).
+pub fn request_frame_limit(state: &Service) -> usize {
+    admission::request_frame_limit(state.limits.max_request_frames, state.engine.config().queue_capacity)
+}
+
+/// Admits a request (frame count, ids, every image header), then decodes and validates
+/// its frames one at a time on the service's decoder threads (all or nothing).
 pub async fn check_frames(
-    limits: &Limits,
+    state: &Service,
     boxes: FrameBoxes,
     frames: Vec<RawFrame>,
 ) -> Result<Vec<CheckedFrame>, ServiceError> {
     if frames.is_empty() {
         return Err(ServiceError::InvalidRequest("no frames in the request".into()));
     }
+    admission::admit_count(frames.len(), request_frame_limit(state))?;
     check_ids(&frames)?;
-    let limits = limits.clone();
-    tokio::task::spawn_blocking(move || frames.into_iter().map(|f| check_one(f, &limits, &boxes)).collect())
-        .await
-        .map_err(|e| ServiceError::Internal(format!("frame validation task failed: {e}")))?
+    let limits = &state.limits;
+    for f in &frames {
+        admit_image(f, limits)?;
+    }
+    let mut checked = Vec::with_capacity(frames.len());
+    for f in frames {
+        let (limits, boxes) = (limits.clone(), boxes.clone());
+        checked.push(state.admission.decode(move || check_one(f, &limits, &boxes)).await??);
+    }
+    Ok(checked)
 }
 
 /// What a submitted job resolves to.
@@ -322,7 +343,7 @@ pub async fn embed_query(
 ) -> Result<FrameVectors, ServiceError> {
     let boxes = entry.lock().session.config.boxes();
     let raw = RawFrame { frame_id: QUERY_FRAME_ID.to_string(), image, detections };
-    let checked = check_frames(&state.limits, boxes, vec![raw])
+    let checked = check_frames(state, boxes, vec![raw])
         .await?
         .pop()
         .ok_or_else(|| ServiceError::Internal("the query frame vanished".into()))?;

@@ -18,6 +18,8 @@ pub struct Limits {
     /// Largest image, in pixels (checked from the header, before decoding).
     pub max_pixels: u64,
     pub max_boxes: usize,
+    /// Most frames in one request (counted before any is decoded).
+    pub max_request_frames: usize,
     pub max_sessions: usize,
     /// Graph deltas kept per session for `/events` resumption.
     pub event_buffer: usize,
@@ -35,6 +37,7 @@ impl Limits {
             object_threshold,
             max_pixels: DEFAULT_MAX_PIXELS,
             max_boxes: DEFAULT_MAX_BOXES,
+            max_request_frames: crate::service::admission::DEFAULT_MAX_REQUEST_FRAMES,
             max_sessions: DEFAULT_MAX_SESSIONS,
             event_buffer: DEFAULT_EVENT_BUFFER,
             detector: DetectorSettings::default(),

@@ -10,6 +10,7 @@
 //! - [`session`]: one session's settings and graph; [`delta`]: what a frame changed;
 //!   [`events`]: the per-session delta log; [`thumbnail`]: frame previews.
 
+pub mod admission;
 pub mod delta;
 pub mod error;
 pub mod events;

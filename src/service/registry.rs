@@ -13,6 +13,7 @@ use crate::engine::{DetectorStatus, Engine};
 use crate::model::detector::DetectorSettings;
 use crate::model::embedder::Mode;
 use crate::model::preprocess::BoxSource;
+use crate::service::admission::Admission;
 use crate::service::error::ServiceError;
 use crate::service::events::EventLog;
 use crate::service::limits::Limits;
@@ -103,6 +104,8 @@ pub struct Service {
     pub thumbnails: Arc<ThumbnailStore>,
     /// Frames applied since start, all sessions.
     pub frames_applied: AtomicU64,
+    /// Bounds on decoding uploads (frames per request, decodes at once).
+    pub admission: Admission,
     sessions: RwLock<HashMap<String, Arc<SessionEntry>>>,
     /// Set when shutdown begins, so endless responses (SSE, open uploads) wind down and
     /// graceful shutdown can complete.
@@ -121,6 +124,7 @@ impl Service {
             session_ttl,
             thumbnails: Arc::new(ThumbnailStore::new()),
             frames_applied: AtomicU64::new(0),
+            admission: Admission::per_core(),
             sessions: RwLock::new(HashMap::new()),
             closing,
         })

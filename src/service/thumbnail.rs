@@ -7,7 +7,7 @@ use std::sync::{Arc, RwLock};
 
 use image::codecs::jpeg::JpegEncoder;
 use image::imageops::FilterType;
-use image::RgbImage;
+use image::{ExtendedColorType, ImageBuffer, Rgb, RgbImage};
 use thiserror::Error;
 
 use crate::model::preprocess::RgbFrame;
@@ -35,14 +35,20 @@ pub fn make_thumbnail(frame: &RgbFrame, max_side: u32) -> Result<Vec<u8>, Thumbn
         return Err(ThumbnailError::ZeroSize);
     }
     let (w, h) = (frame.width as u32, frame.height as u32);
-    let image = RgbImage::from_raw(w, h, frame.data.clone())
+    // A view of the frame, not a copy: at 4096x4096 a copy is 48 MiB per decode slot.
+    let image = ImageBuffer::<Rgb<u8>, &[u8]>::from_raw(w, h, &frame.data[..])
         .ok_or(ThumbnailError::BadBuffer { width: frame.width, height: frame.height })?;
     let scale = (f64::from(max_side) / f64::from(w.max(h))).min(1.0);
     let (tw, th) = (((f64::from(w) * scale).round() as u32).max(1), ((f64::from(h) * scale).round() as u32).max(1));
-    let small = if (tw, th) == (w, h) { image } else { image::imageops::resize(&image, tw, th, FilterType::Triangle) };
-    let mut out = Vec::new();
-    JpegEncoder::new_with_quality(&mut Cursor::new(&mut out), JPEG_QUALITY).encode_image(&small)?;
-    Ok(out)
+    let mut out = Cursor::new(Vec::new());
+    let mut jpeg = JpegEncoder::new_with_quality(&mut out, JPEG_QUALITY);
+    if (tw, th) == (w, h) {
+        jpeg.encode(&frame.data, w, h, ExtendedColorType::Rgb8)?;
+    } else {
+        let small: RgbImage = image::imageops::resize(&image, tw, th, FilterType::Triangle);
+        jpeg.encode_image(&small)?;
+    }
+    Ok(out.into_inner())
 }
 
 /// JPEG bytes by frame id, for one session.

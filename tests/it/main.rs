@@ -6,6 +6,7 @@
 mod common;
 mod server_harness;
 
+mod admission;
 mod bf16_agreement;
 mod cli_bench;
 mod cli_calibrate;

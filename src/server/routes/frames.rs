@@ -14,6 +14,7 @@ use crate::server::dto::{DetectionIn, ErrorBody, FrameIn, FramesRequest, FramesR
 use crate::server::error::ApiError;
 use crate::server::routes::body_bytes;
 use crate::server::state::SharedState;
+use crate::service::admission;
 use crate::service::ingest::{self, RawFrame};
 use crate::service::ServiceError;
 
@@ -40,7 +41,9 @@ fn multipart_error(limit: usize) -> impl Fn(axum::extract::multipart::MultipartE
     }
 }
 
-async fn read_multipart(mut mp: Multipart, limit: usize) -> Result<Vec<RawFrame>, ApiError> {
+/// Reads the parts, refusing the request as soon as it carries more than `max_frames`
+/// image parts (the rest of the body is never buffered).
+async fn read_multipart(mut mp: Multipart, limit: usize, max_frames: usize) -> Result<Vec<RawFrame>, ApiError> {
     let err = multipart_error(limit);
     let mut images: Vec<(String, Vec<u8>)> = Vec::new();
     let mut detections: Option<HashMap<String, Vec<DetectionIn>>> = None;
@@ -57,6 +60,11 @@ async fn read_multipart(mut mp: Multipart, limit: usize) -> Result<Vec<RawFrame>
             detections = Some(serde_json::from_slice(&data).map_err(ApiError::from_json)?);
         } else {
             images.push((name, data.to_vec()));
+            if let Err(e) = admission::admit_count(images.len(), max_frames) {
+                drop(images);
+                drain(mp).await;
+                return Err(e.into());
+            }
         }
     }
     let mut detections = detections.unwrap_or_default();
@@ -73,6 +81,15 @@ async fn read_multipart(mut mp: Multipart, limit: usize) -> Result<Vec<RawFrame>
         )));
     }
     Ok(frames)
+}
+
+/// Reads the rest of a refused body without keeping it (it is bounded by the body limit):
+/// a client still sending when the server answers and closes would get a broken pipe
+/// instead of the 413 and its reason.
+async fn drain(mut mp: Multipart) {
+    while let Ok(Some(mut field)) = mp.next_field().await {
+        while let Ok(Some(_)) = field.chunk().await {}
+    }
 }
 
 fn is_json(content_type: &str) -> bool {
@@ -96,7 +113,7 @@ fn is_json(content_type: &str) -> bool {
         (status = 400, description = "Malformed JSON/multipart, undecodable image, bad base64", body = ErrorBody),
         (status = 404, description = "Unknown session", body = ErrorBody),
         (status = 409, description = "Frame id already in the session or repeated", body = ErrorBody),
-        (status = 413, description = "Body over --max-body-bytes, image over --max-pixels, more frames than the queue", body = ErrorBody),
+        (status = 413, description = "Body over --max-body-bytes, image over --max-pixels (from its header), more frames than --max-request-frames or the queue", body = ErrorBody),
         (status = 415, description = "Neither JSON nor multipart", body = ErrorBody),
         (status = 422, description = "Bad boxes (non-finite, inverted, outside the image, over --max-boxes)", body = ErrorBody),
         (status = 429, description = "Queue full", body = ErrorBody),
@@ -114,19 +131,21 @@ pub async fn post_frames(
     ingest::shed_when_full(&state.service, 1)?;
     let limit = state.http.max_body_bytes;
     let content_type = req.headers().get(CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_string();
+    let max_frames = ingest::request_frame_limit(&state.service);
     let raw = if is_json(&content_type) {
         let bytes = body_bytes(axum::body::Bytes::from_request(req, &()).await, limit)?;
         let body: FramesRequest = serde_json::from_slice(&bytes).map_err(ApiError::from_json)?;
+        admission::admit_count(body.frames.len(), max_frames)?;
         body.frames.into_iter().map(FrameIn::into_raw).collect::<Result<Vec<_>, _>>()?
     } else if content_type.to_ascii_lowercase().starts_with("multipart/form-data") {
         let mp = Multipart::from_request(req, &()).await.map_err(|e| ApiError::MalformedMultipart(e.body_text()))?;
-        read_multipart(mp, limit).await?
+        read_multipart(mp, limit, max_frames).await?
     } else {
         return Err(ApiError::UnsupportedMediaType(content_type));
     };
     ingest::shed_when_full(&state.service, raw.len())?;
     let boxes = entry.lock().session.config.boxes();
-    let checked = ingest::check_frames(&state.service.limits, boxes, raw).await?;
+    let checked = ingest::check_frames(&state.service, boxes, raw).await?;
     let n = checked.len();
     // If this request is dropped (client gone) before the model runs, dropping `rx`
     // abandons the job and nothing is applied.

@@ -17,6 +17,8 @@ use tokio::sync::oneshot;
 
 use crate::common::tiny_weights::{write_tiny_weights, TinyWeights};
 
+pub mod process;
+
 /// Tiny random weights, written once per test binary.
 pub fn tiny_weights() -> &'static TinyWeights {
     static W: OnceLock<(tempfile::TempDir, TinyWeights)> = OnceLock::new();
