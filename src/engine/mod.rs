@@ -85,6 +85,8 @@ pub struct ModelInfo {
     pub mode: Mode,
     /// Length of place and object vectors.
     pub output_dim: usize,
+    /// Weights digest, mode and vector size: what sessions record and check.
+    pub identity: crate::model::embedder::ModelIdentity,
     pub backbone_hidden_size: usize,
     pub backbone_layers: usize,
     pub backbone_heads: usize,

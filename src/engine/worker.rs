@@ -31,6 +31,7 @@ fn model_info(embedder: &Embedder, load_ms: u64, warmup_ms: u64) -> ModelInfo {
     ModelInfo {
         mode: embedder.mode(),
         output_dim: embedder.output_dim(),
+        identity: embedder.identity(),
         backbone_hidden_size: cfg.hidden_size,
         backbone_layers: cfg.num_hidden_layers,
         backbone_heads: cfg.num_attention_heads,

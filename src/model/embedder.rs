@@ -11,6 +11,38 @@ use super::roi_align::{roi_align, FeatureMap, RoiAlignParams};
 /// Box enlargement before RoIAlign, as the published code uses.
 pub const BOX_ENLARGE: f32 = 1.1;
 
+/// What a session's vectors were made with: the weights (a digest of the files), the mode
+/// and the vector size. Vectors of two models are not comparable, so a session keeps the
+/// identity of the model that made its first vectors and refuses frames from another.
+#[derive(Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub struct ModelIdentity {
+    /// SHA-256 over the digests of the weight and config files (None for a model built in
+    /// memory, which only tests do).
+    pub weights: Option<String>,
+    pub mode: Mode,
+    /// Length of the place and object vectors.
+    pub output_dim: usize,
+}
+
+impl ModelIdentity {
+    /// Why `self` (a session's) cannot take frames from `server`, if it cannot.
+    pub fn mismatch(&self, server: &ModelIdentity) -> Option<String> {
+        let mut why = Vec::new();
+        if self.mode != server.mode {
+            why.push(format!("mode {} vs {}", self.mode, server.mode));
+        }
+        if self.output_dim != server.output_dim {
+            why.push(format!("{}-d vectors vs {}-d", self.output_dim, server.output_dim));
+        }
+        if self.weights != server.weights {
+            let short =
+                |w: &Option<String>| w.as_deref().map_or("in-memory".to_string(), |d| d[..12.min(d.len())].to_string());
+            why.push(format!("weights {} vs {}", short(&self.weights), short(&server.weights)));
+        }
+        (!why.is_empty()).then(|| why.join(", "))
+    }
+}
+
 /// How object and place vectors are made.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -61,6 +93,8 @@ pub enum Head {
 pub struct Embedder {
     backbone: Dinov2,
     head: Head,
+    /// Digest of the files it was loaded from (None when built in memory).
+    weights_digest: Option<String>,
 }
 
 /// Box crops per backbone call in direct mode: bounds the activation memory of a frame
@@ -92,7 +126,12 @@ impl Embedder {
                 ));
             }
         }
-        Ok(Self { backbone, head })
+        Ok(Self { backbone, head, weights_digest: None })
+    }
+
+    /// What its vectors are made with: sessions keep it and refuse another's frames.
+    pub fn identity(&self) -> ModelIdentity {
+        ModelIdentity { weights: self.weights_digest.clone(), mode: self.mode(), output_dim: self.output_dim() }
     }
 
     pub fn backbone(&self) -> &Dinov2 {
@@ -214,9 +253,12 @@ impl Embedder {
         device: &Device,
         numerics: impl Into<super::gemm::Numerics>,
     ) -> std::result::Result<Self, super::weights::WeightsError> {
-        use super::weights::{load_aomsg, load_dinov2, WeightsError};
+        use super::weights::{dinov2_weights_file, load_aomsg, load_dinov2, WeightsError};
         let numerics = numerics.into();
         let backbone = load_dinov2(dinov2_dir, device, numerics)?;
+        let (config, weights) = (dinov2_dir.join("config.json"), dinov2_weights_file(dinov2_dir)?);
+        let aomsg_sidecar = aomsg_file.and_then(|f| f.parent()).map(|d| d.join("config.json"));
+        let mut files = vec![("dinov2-config", config.as_path()), ("dinov2", weights.as_path())];
         let (head, head_path) = match mode {
             Mode::Direct => (Head::Direct, dinov2_dir),
             Mode::Aomsg => {
@@ -224,13 +266,21 @@ impl Embedder {
                     path: dinov2_dir.to_path_buf(),
                     msg: "mode aomsg needs an AoMSG checkpoint (--aomsg)".into(),
                 })?;
+                files.push(("aomsg", file));
+                // Its sidecar config (head count) is part of the model too.
+                if let Some(sidecar) = aomsg_sidecar.as_deref().filter(|p| p.is_file()) {
+                    files.push(("aomsg-config", sidecar));
+                }
                 (Head::Aomsg(load_aomsg(file, device, numerics.dtype)?), file)
             }
         };
-        Self::assemble(backbone, head).map_err(|msg| WeightsError::Config {
+        let digest = super::weights::weights_digest(&files)?;
+        let mut embedder = Self::assemble(backbone, head).map_err(|msg| WeightsError::Config {
             path: head_path.to_path_buf(),
             msg: format!("{msg} (DINOv2 from {})", dinov2_dir.display()),
-        })
+        })?;
+        embedder.weights_digest = Some(digest);
+        Ok(embedder)
     }
 }
 
@@ -242,5 +292,24 @@ impl Mode {
             Mode::Aomsg => (0.3, 0.2),
             Mode::Direct => (0.5, 0.3),
         }
+    }
+}
+
+#[cfg(test)]
+mod identity_tests {
+    use super::*;
+
+    fn id(weights: Option<&str>, mode: Mode, dim: usize) -> ModelIdentity {
+        ModelIdentity { weights: weights.map(str::to_string), mode, output_dim: dim }
+    }
+
+    #[test]
+    fn every_difference_is_named() {
+        let a = id(Some("aaaaaaaaaaaaaaaa"), Mode::Aomsg, 1024);
+        assert_eq!(a.mismatch(&a.clone()), None);
+        let why = a.mismatch(&id(Some("bbbbbbbbbbbbbbbb"), Mode::Direct, 768)).unwrap();
+        assert!(why.contains("mode aomsg vs direct") && why.contains("1024-d vectors vs 768-d"), "{why}");
+        assert!(why.contains("weights aaaaaaaaaaaa vs bbbbbbbbbbbb"), "{why}");
+        assert!(a.mismatch(&id(None, Mode::Aomsg, 1024)).unwrap().contains("in-memory"));
     }
 }

@@ -10,6 +10,8 @@ use sha2::{Digest, Sha256};
 use std::collections::HashMap;
 use std::io::Read;
 use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::SystemTime;
 
 use super::aomsg::{self, Aomsg, AomsgConfig};
 use super::dinov2::{self, Dinov2, Dinov2Config};
@@ -126,6 +128,32 @@ pub fn sha256_file(path: &Path) -> Result<String, WeightsError> {
     Ok(hex::encode(hasher.finalize()))
 }
 
+/// The digest of a set of model files, labelled by role (e.g. `dinov2`, `aomsg`): files of
+/// the same content give the same digest wherever they are.
+pub fn weights_digest(files: &[(&str, &Path)]) -> Result<String, WeightsError> {
+    let mut hasher = Sha256::new();
+    for (role, path) in files {
+        hasher.update(format!("{role} {}\n", file_digest(path)?));
+    }
+    Ok(hex::encode(hasher.finalize()))
+}
+
+/// SHA-256 of a file, remembered by path, size and modification time: the published
+/// files are already hashed once when they are verified, and a second full read of a
+/// 350 MB file at start would cost a second.
+pub fn file_digest(path: &Path) -> Result<String, WeightsError> {
+    type Key = (PathBuf, u64, Option<SystemTime>);
+    static CACHE: Mutex<Option<HashMap<Key, String>>> = Mutex::new(None);
+    let meta = std::fs::metadata(path).map_err(|e| WeightsError::Io { path: path.into(), source: e })?;
+    let key = (path.to_path_buf(), meta.len(), meta.modified().ok());
+    if let Some(d) = CACHE.lock().unwrap_or_else(|e| e.into_inner()).get_or_insert_with(HashMap::new).get(&key) {
+        return Ok(d.clone());
+    }
+    let digest = sha256_file(path)?;
+    CACHE.lock().unwrap_or_else(|e| e.into_inner()).get_or_insert_with(HashMap::new).insert(key, digest.clone());
+    Ok(digest)
+}
+
 /// Verifies `path` against its manifest entry when it is a published file.
 pub fn verify_if_published(path: &Path) -> Result<(), WeightsError> {
     let Some(entry) = Manifest::published().entry_for(path) else { return Ok(()) };
@@ -141,7 +169,7 @@ pub fn verify_if_published(path: &Path) -> Result<(), WeightsError> {
         }
     }
     let started = std::time::Instant::now();
-    let actual = sha256_file(path)?;
+    let actual = file_digest(path)?;
     tracing::info!(file = %path.display(), name = %entry.name, elapsed_ms = started.elapsed().as_millis() as u64, "verified sha256");
     if actual != entry.sha256 {
         return Err(WeightsError::Checksum {
@@ -411,4 +439,23 @@ pub fn load_dinov2(dir: &Path, device: &Device, numerics: impl Into<Numerics>) -
 pub fn save_safetensors(path: &Path, tensors: &HashMap<String, Tensor>) -> Result<(), WeightsError> {
     candle_core::safetensors::save(tensors, path)
         .map_err(|e| WeightsError::Model { path: path.into(), msg: e.to_string() })
+}
+
+#[cfg(test)]
+mod digest_tests {
+    use super::*;
+
+    #[test]
+    fn the_digest_follows_content_and_role_not_place() {
+        let dir = tempfile::tempdir().unwrap();
+        let (a, b, c) = (dir.path().join("a"), dir.path().join("b"), dir.path().join("c"));
+        std::fs::write(&a, b"weights one").unwrap();
+        std::fs::write(&b, b"weights one").unwrap();
+        std::fs::write(&c, b"weights two").unwrap();
+        let d = |files: &[(&str, &Path)]| weights_digest(files).unwrap();
+        assert_eq!(d(&[("dinov2", &a)]), d(&[("dinov2", &b)]));
+        assert_ne!(d(&[("dinov2", &a)]), d(&[("dinov2", &c)]));
+        assert_ne!(d(&[("dinov2", &a)]), d(&[("aomsg", &a)]));
+        assert_eq!(file_digest(&a).unwrap(), sha256_file(&a).unwrap());
+    }
 }

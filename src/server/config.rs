@@ -72,6 +72,10 @@ pub struct ServeArgs {
     /// Require `Authorization: Bearer <key>` (or `x-api-key: <key>`) on every route but /health.
     #[arg(long, env = "MSG_API_KEY", hide_env_values = true)]
     pub api_key: Option<String>,
+    /// How long a viewer token from `POST /v1/viewer-token` opens the web viewer (with
+    /// `--api-key`): seconds, or e.g. `30m`, `8h`.
+    #[arg(long, env = "MSG_VIEWER_TOKEN_TTL", default_value = "1h", value_parser = parse_token_ttl)]
+    pub viewer_token_ttl: Duration,
     /// GroundingDINO for sessions that ask for model boxes: a local folder (config.json,
     /// model.safetensors, tokenizer.json) or a Hugging Face id, loaded in the background at
     /// start (downloaded once into the cache); `off` runs without one.
@@ -85,6 +89,10 @@ pub struct ServeArgs {
 /// `--session-ttl`: None keeps sessions forever.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct SessionTtl(pub Option<Duration>);
+
+fn parse_token_ttl(text: &str) -> Result<Duration, String> {
+    parse_ttl(text)?.ok_or_else(|| "a viewer token must expire: give a duration such as 30m or 8h".to_string())
+}
 
 fn parse_session_ttl(text: &str) -> Result<SessionTtl, String> {
     parse_ttl(text).map(SessionTtl)

@@ -117,6 +117,19 @@ pub struct SessionConfigOut {
     pub box_source: BoxSourceName,
     /// Present when the session's boxes come from the server's detector.
     pub model_boxes: Option<ModelBoxesOut>,
+    /// The model the session's vectors come from (absent until known: a session created
+    /// while the model loads records it with its first frame). Frames from a server with
+    /// another model are refused with 409 `model_mismatch`.
+    pub model: Option<SessionModelOut>,
+}
+
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+pub struct SessionModelOut {
+    /// SHA-256 over the weight and config files' digests.
+    pub weights_digest: Option<String>,
+    pub mode: ModeName,
+    /// Length of the place and object vectors.
+    pub output_dim: usize,
 }
 
 #[derive(Debug, Serialize, Deserialize, ToSchema)]

@@ -42,6 +42,9 @@ pub enum ApiError {
     PayloadTooLarge { limit: usize },
     #[error("missing or wrong API key: send `Authorization: Bearer <key>` or `x-api-key: <key>`")]
     Unauthorized,
+    /// A viewer token (query or cookie) that is malformed, forged or expired.
+    #[error("{0}")]
+    ViewerToken(#[from] crate::server::viewer_token::TokenError),
     #[error("internal error: {0}")]
     Internal(String),
     #[error(transparent)]
@@ -68,7 +71,7 @@ fn service_status(e: &ServiceError) -> StatusCode {
         | InvalidConfig(_)
         | DetectorUnavailable(_)
         | BoxesFromDetector(_) => StatusCode::UNPROCESSABLE_ENTITY,
-        DuplicateFrame(_) => StatusCode::CONFLICT,
+        DuplicateFrame(_) | ModelMismatch { .. } => StatusCode::CONFLICT,
         Overloaded(_) | SessionLimit(_) => StatusCode::TOO_MANY_REQUESTS,
         NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
         // 499 is nginx's "client closed request"; nobody reads it, but logs do.
@@ -92,6 +95,7 @@ fn service_error_type(e: &ServiceError) -> &'static str {
         TooManyBoxes { .. } => "too_many_boxes",
         DuplicateFrame(_) => "duplicate_frame",
         ModeMismatch { .. } => "mode_mismatch",
+        ModelMismatch { .. } => "model_mismatch",
         InvalidConfig(_) => "invalid_config",
         DetectorUnavailable(_) => "detector_unavailable",
         BoxesFromDetector(_) => "invalid_detections",
@@ -141,7 +145,7 @@ impl ApiError {
             MalformedJson(_) | MalformedMultipart(_) | InvalidRequest(_) => StatusCode::BAD_REQUEST,
             UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
-            Unauthorized => StatusCode::UNAUTHORIZED,
+            Unauthorized | ViewerToken(_) => StatusCode::UNAUTHORIZED,
             Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
             Service(e) => service_status(e),
             Viewer(e) => viewer_status(e),
@@ -159,7 +163,7 @@ impl ApiError {
             MalformedMultipart(_) => "malformed_multipart",
             UnsupportedMediaType(_) => "unsupported_media_type",
             PayloadTooLarge { .. } => "payload_too_large",
-            Unauthorized => "unauthorized",
+            Unauthorized | ViewerToken(_) => "unauthorized",
             Internal(_) => "internal",
             Service(e) => service_error_type(e),
             Viewer(e) => viewer_error_type(e),
@@ -183,7 +187,7 @@ impl ApiError {
 impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let status = self.status();
-        let unauthorized = matches!(self, ApiError::Unauthorized);
+        let unauthorized = matches!(self, ApiError::Unauthorized | ApiError::ViewerToken(_));
         if status.is_server_error() {
             tracing::error!(error = %self, error_type = self.error_type(), "request failed");
         } else {

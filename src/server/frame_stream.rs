@@ -51,8 +51,7 @@ async fn accept(
     let queued: Result<_, ApiError> = async {
         ingest::shed_when_full(&state.service, 1)?;
         let raw = frame.into_raw()?;
-        let boxes = entry.lock().session.config.boxes();
-        let checked = ingest::check_frames(&state.service, boxes, vec![raw]).await?;
+        let checked = ingest::check_frames(&state.service, entry, vec![raw]).await?;
         Ok(ingest::submit(&state.service, entry, checked, Some(cancel.clone()))?)
     }
     .await;

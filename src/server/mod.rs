@@ -12,6 +12,7 @@ pub mod routes;
 pub mod state;
 pub mod viewer_backend;
 pub mod viewer_openapi;
+pub mod viewer_token;
 
 use std::future::Future;
 use std::sync::Arc;
@@ -70,7 +71,7 @@ pub fn server_options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
     let api_key = match args.api_key.as_deref() {
         // An empty key would be a typo that opens everything; refuse it.
         Some("") => anyhow::bail!("--api-key / MSG_API_KEY is set but empty"),
-        Some(k) => Some(auth::ApiKey::new(k)),
+        Some(k) => Some(auth::ApiKey::new(k).with_token_ttl(args.viewer_token_ttl)),
         None => None,
     };
     Ok(ServerOptions {
@@ -156,10 +157,14 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     let addr = args.addr()?;
     let listener = TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
     tracing::info!(addr = %listener.local_addr()?, mode = %args.model.mode, max_batch = args.max_batch, queue_capacity = args.queue_capacity, "listening; loading the model");
+    let state_for_report = state.clone();
     let mut server = tokio::spawn(serve_on(listener, state, shutdown_signal()));
     tokio::select! {
         ready = engine.wait_ready() => match ready {
-            Ok(info) => tracing::info!(mode = %info.mode, output_dim = info.output_dim, load_ms = info.load_ms, warmup_ms = info.warmup_ms, "ready"),
+            Ok(info) => {
+                tracing::info!(mode = %info.mode, output_dim = info.output_dim, weights = info.identity.weights.as_deref().unwrap_or("in-memory"), load_ms = info.load_ms, warmup_ms = info.warmup_ms, "ready");
+                state_for_report.service.report_model_mismatches(&info.identity);
+            }
             Err(e) => {
                 server.abort();
                 anyhow::bail!("the model could not be loaded: {e}");

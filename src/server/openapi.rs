@@ -35,6 +35,7 @@ use crate::server::routes::{events, frames, graph, sessions, stream, system};
         crate::server::viewer_openapi::thumbnail,
         crate::server::viewer_openapi::subgraph,
         crate::server::viewer_openapi::localize,
+        crate::server::routes::viewer_token::mint,
     ),
     components(schemas(
         ErrorBody, ModeName, BoxSourceName, CreateSession, SessionCreated, SessionConfigOut, SessionCounts,

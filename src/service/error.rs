@@ -26,6 +26,10 @@ pub enum ServiceError {
     DuplicateFrame(String),
     #[error("this server runs the {server} model; a session cannot use {requested} (start the server with --mode {requested})")]
     ModeMismatch { server: String, requested: String },
+    /// The session's vectors come from another model than the server's: its graph stays
+    /// readable, new frames would mix two models' vectors.
+    #[error("session {session:?} was made with another model ({detail}); its graph is readable, but frames need a server with its model")]
+    ModelMismatch { session: String, detail: String },
     #[error("invalid session config: {0}")]
     InvalidConfig(String),
     /// The session asks for model boxes and the server has no detector (`--detector off`,

@@ -133,13 +133,20 @@ pub fn request_frame_limit(state: &Service) -> usize {
     admission::request_frame_limit(state.limits.max_request_frames, state.engine.config().queue_capacity)
 }
 
-/// Admits a request (frame count, ids, every image header), then decodes and validates
-/// its frames one at a time on the service's decoder threads (all or nothing).
+/// Admits a request (the session's model is the server's, frame count, ids, every image
+/// header), then decodes and validates its frames one at a time on the service's decoder
+/// threads (all or nothing).
 pub async fn check_frames(
     state: &Service,
-    boxes: FrameBoxes,
+    entry: &SessionEntry,
     frames: Vec<RawFrame>,
 ) -> Result<Vec<CheckedFrame>, ServiceError> {
+    let server = state.engine.model_info().ok_or(ServiceError::from(SubmitError::NotReady))?;
+    let boxes = {
+        let live = entry.lock();
+        live.session.config.check_model(&entry.id, &server.identity)?;
+        live.session.config.boxes()
+    };
     if frames.is_empty() {
         return Err(ServiceError::InvalidRequest("no frames in the request".into()));
     }
@@ -251,6 +258,7 @@ fn apply(
     // leaves the graph untouched, so the session stays served, unchanged, while the store
     // recovers; nothing has to be rebuilt from a store that may be unreadable just then.
     live.session.mapper().check(&inputs).map_err(to_service)?;
+    record_model(state, &entry.id, &mut live.session)?;
     persist(state, &entry.id, first_seq, &inputs)?;
     let deltas = match live.session.apply(inputs) {
         Ok(deltas) => deltas,
@@ -287,6 +295,21 @@ fn apply(
             entry.events.push(|seq| FrameDelta::new(seq, d, dets, out.queued_ms, out.model_ms, out.batch_frames))
         })
         .collect())
+}
+
+/// A session created while the model was loading records it with its first frame, in
+/// the store before the frame, so no restart can pair its vectors with another model.
+fn record_model(state: &Service, id: &str, session: &mut Session) -> Result<(), ServiceError> {
+    if session.config.model.is_some() || !session.mapper().places().is_empty() {
+        return Ok(());
+    }
+    let Some(info) = state.engine.model_info() else { return Ok(()) };
+    session.config.model = Some(info.identity.clone());
+    state.store.update_meta(&session.store_meta()).map_err(|e| {
+        session.config.model = None;
+        tracing::error!(session = id, error = %e, "recording the session's model failed; nothing was applied");
+        ServiceError::Store(e)
+    })
 }
 
 /// Makes the frames durable before they are applied and anyone is told.
@@ -341,9 +364,8 @@ pub async fn embed_query(
     image: Vec<u8>,
     detections: Vec<Detection>,
 ) -> Result<FrameVectors, ServiceError> {
-    let boxes = entry.lock().session.config.boxes();
     let raw = RawFrame { frame_id: QUERY_FRAME_ID.to_string(), image, detections };
-    let checked = check_frames(state, boxes, vec![raw])
+    let checked = check_frames(state, entry, vec![raw])
         .await?
         .pop()
         .ok_or_else(|| ServiceError::Internal("the query frame vanished".into()))?;

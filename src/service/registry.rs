@@ -12,6 +12,7 @@ use std::time::Duration;
 use crate::engine::{DetectorStatus, Engine};
 use crate::model::detector::DetectorSettings;
 use crate::model::embedder::Mode;
+use crate::model::embedder::ModelIdentity;
 use crate::model::preprocess::BoxSource;
 use crate::service::admission::Admission;
 use crate::service::error::ServiceError;
@@ -183,6 +184,8 @@ impl Service {
             )?,
             box_source: req.box_source.unwrap_or(BoxSource::Detector),
             detector: req.detector.map(|d| self.detector_settings(d)).transpose()?,
+            // While the model loads, the first frame records it.
+            model: self.engine.model_info().map(|m| m.identity.clone()),
         })
     }
 
@@ -336,6 +339,24 @@ impl Service {
             self.sessions.read().unwrap_or_else(|e| e.into_inner()).values().cloned().collect();
         all.sort_by_key(|e| (e.lock().session.created_at_ms, e.id.clone()));
         all
+    }
+
+    /// Logs each session whose vectors come from another model than `server` (once the
+    /// model is loaded; sessions are restored before). Returns their ids.
+    pub fn report_model_mismatches(&self, server: &ModelIdentity) -> Vec<String> {
+        let sessions = self.sessions.read().unwrap_or_else(|e| e.into_inner());
+        let mut ids: Vec<String> = sessions
+            .values()
+            .filter_map(|entry| match entry.lock().session.config.check_model(&entry.id, server) {
+                Ok(()) => None,
+                Err(e) => {
+                    tracing::warn!(session = %entry.id, error = %e, "session made with another model: its graph is served read-only, its frames get 409 model_mismatch");
+                    Some(entry.id.clone())
+                }
+            })
+            .collect();
+        ids.sort();
+        ids
     }
 
     pub fn session_count(&self) -> usize {

@@ -8,7 +8,9 @@ use std::sync::Arc;
 
 use crate::model::detector::DetectorSettings;
 use crate::model::embedder::Mode;
+use crate::model::embedder::ModelIdentity;
 use crate::model::preprocess::BoxSource;
+use crate::service::error::ServiceError;
 use crate::store::{RestoredSession, SessionMeta, StoreError};
 
 #[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
@@ -23,6 +25,11 @@ pub struct SessionConfig {
     /// Absent in sessions stored before the detector existed.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub detector: Option<DetectorSettings>,
+    /// The model its vectors come from: recorded at creation, or with its first frame
+    /// when it was created while the model was loading. Absent in sessions stored before
+    /// identities were recorded.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub model: Option<ModelIdentity>,
 }
 
 /// Where a session's boxes come from.
@@ -35,6 +42,19 @@ pub enum FrameBoxes {
 }
 
 impl SessionConfig {
+    /// Refuses frames when the session's vectors come from another model than `server`.
+    /// A session that recorded no model is checked by mode alone.
+    pub fn check_model(&self, session: &str, server: &ModelIdentity) -> Result<(), ServiceError> {
+        let detail = match &self.model {
+            Some(own) => own.mismatch(server),
+            None => (self.mode != server.mode).then(|| format!("mode {} vs {}", self.mode, server.mode)),
+        };
+        match detail {
+            Some(detail) => Err(ServiceError::ModelMismatch { session: session.to_string(), detail }),
+            None => Ok(()),
+        }
+    }
+
     pub fn boxes(&self) -> FrameBoxes {
         match &self.detector {
             Some(d) => FrameBoxes::Detector(Arc::new(d.clone())),

@@ -42,6 +42,13 @@ impl SessionStore for MemoryStore {
         Ok(())
     }
 
+    fn update_meta(&self, meta: &SessionMeta) -> Result<(), StoreError> {
+        let mut sessions = self.sessions();
+        let entry = sessions.get_mut(&meta.id).ok_or_else(|| StoreError::SessionNotFound(meta.id.clone()))?;
+        entry.meta = meta.clone();
+        Ok(())
+    }
+
     fn append(&self, id: &str, first_seq: u64, frames: &[FrameInput], now_ms: u64) -> Result<(), StoreError> {
         let mut sessions = self.sessions();
         let entry = sessions.get_mut(id).ok_or_else(|| StoreError::SessionNotFound(id.to_string()))?;

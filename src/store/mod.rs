@@ -147,6 +147,10 @@ pub trait SessionStore: Send + Sync + 'static {
     /// the session active at `now_ms`. `first_seq` must equal the stored frame count.
     fn append(&self, id: &str, first_seq: u64, frames: &[FrameInput], now_ms: u64) -> Result<(), StoreError>;
 
+    /// Replaces the session's meta (its id must stay): settings recorded after creation,
+    /// such as the model identity of a session created while the model was loading.
+    fn update_meta(&self, meta: &SessionMeta) -> Result<(), StoreError>;
+
     /// Stores `mapper` as the session's snapshot: it must be the state after the first
     /// `mapper.places().len()` stored frames (more than are stored is refused). A snapshot
     /// not newer than the current one is ignored, so snapshots may be written in the

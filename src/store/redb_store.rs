@@ -351,6 +351,18 @@ impl SessionStore for RedbStore {
         })
     }
 
+    fn update_meta(&self, meta: &SessionMeta) -> Result<(), StoreError> {
+        self.write(|txn| {
+            let mut sessions = txn.open_table(SESSIONS)?;
+            let mut row =
+                Self::row(&sessions, &meta.id)?.ok_or_else(|| StoreError::SessionNotFound(meta.id.clone()))?;
+            row.meta = meta.clone();
+            let bytes = encode("session row", &row)?;
+            sessions.insert(meta.id.as_str(), bytes.as_slice())?;
+            Ok(())
+        })
+    }
+
     fn append(&self, id: &str, first_seq: u64, frames: &[FrameInput], now_ms: u64) -> Result<(), StoreError> {
         // Encode outside the transaction: the single writer is held only for the writes.
         let records = frames.iter().map(|f| encode("frame", f)).collect::<Result<Vec<_>, _>>()?;

@@ -156,6 +156,9 @@ impl SessionStore for FlakyStore {
         }
         self.inner.append(id, first_seq, frames, now_ms)
     }
+    fn update_meta(&self, meta: &SessionMeta) -> Result<(), StoreError> {
+        self.inner.update_meta(meta)
+    }
     fn save_snapshot(&self, id: &str, mapper: &Mapper) -> Result<(), StoreError> {
         self.inner.save_snapshot(id, mapper)
     }

@@ -144,8 +144,7 @@ pub async fn post_frames(
         return Err(ApiError::UnsupportedMediaType(content_type));
     };
     ingest::shed_when_full(&state.service, raw.len())?;
-    let boxes = entry.lock().session.config.boxes();
-    let checked = ingest::check_frames(&state.service, boxes, raw).await?;
+    let checked = ingest::check_frames(&state.service, &entry, raw).await?;
     let n = checked.len();
     // If this request is dropped (client gone) before the model runs, dropping `rx`
     // abandons the job and nothing is applied.

@@ -6,6 +6,7 @@ pub mod graph;
 pub mod sessions;
 pub mod stream;
 pub mod system;
+pub mod viewer_token;
 
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
@@ -59,6 +60,7 @@ pub fn router(state: SharedState) -> Router {
         .route("/v1/sessions/{id}/events", get(events::events))
         .route("/v1/sessions/{id}/ws", get(stream::websocket))
         .route("/v1/sessions/{id}/graph", get(graph::get_graph))
+        .route("/v1/viewer-token", post(viewer_token::mint))
         // The web viewer, thumbnails, localize and subgraph (src/viewer).
         .merge(crate::viewer::routes::viewer_router(Arc::new(ServiceGraphs::new(state.service.clone()))))
         // route_layer: runs after routing, so the metric is labelled with the route template.

@@ -9,7 +9,7 @@ use crate::model::embedder::Mode;
 use crate::model::preprocess::BoxSource;
 use crate::server::dto::{
     CreateSession, ErrorBody, ModelBoxesOut, SessionConfigOut, SessionCounts, SessionCreated, SessionInfo, SessionList,
-    SessionTimings, UnreadableSession,
+    SessionModelOut, SessionTimings, UnreadableSession,
 };
 use crate::server::error::ApiError;
 use crate::server::routes::body_bytes;
@@ -47,6 +47,11 @@ pub fn session_info(entry: &SessionEntry) -> SessionInfo {
                 prompt: d.prompt.clone(),
                 box_threshold: d.box_threshold,
                 text_threshold: d.text_threshold,
+            }),
+            model: s.config.model.as_ref().map(|m| SessionModelOut {
+                weights_digest: m.weights.clone(),
+                mode: m.mode.into(),
+                output_dim: m.output_dim,
             }),
         },
         counts: SessionCounts {

@@ -8,6 +8,7 @@ use std::sync::mpsc;
 use std::time::{Duration, Instant};
 
 use super::tiny_weights;
+use crate::common::tiny_weights::TinyWeights;
 
 pub struct ServerProcess {
     pub child: Child,
@@ -44,13 +45,12 @@ impl ServerProcess {
     /// `serve` on 127.0.0.1 (a free port) with the tiny weights and `extra` flags, waiting
     /// until `/ready` answers 200.
     pub fn start(extra: &[&str]) -> ServerProcess {
-        Self::start_with(Command::new(env!("CARGO_BIN_EXE_msg-server")), extra)
+        Self::start_with(Command::new(env!("CARGO_BIN_EXE_msg-server")), tiny_weights(), extra)
     }
 
     /// [`ServerProcess::start`] from a prepared command (e.g. a shell that lowers a limit
-    /// and `exec`s the binary given as its last arguments).
-    pub fn start_with(mut cmd: Command, extra: &[&str]) -> ServerProcess {
-        let w = tiny_weights();
+    /// and `exec`s the binary given as its last arguments) and other weights.
+    pub fn start_with(mut cmd: Command, w: &TinyWeights, extra: &[&str]) -> ServerProcess {
         cmd.args(["serve", "--host", "127.0.0.1", "--port", "0", "--detector", "off", "--dinov2"])
             .arg(&w.dinov2_dir)
             .arg("--aomsg")
