@@ -16,6 +16,7 @@ mod cli_infer;
 mod detector;
 mod detector_service;
 mod eval_metrics;
+mod expiry_memory;
 mod graph_mapper;
 mod hardening;
 mod layering;
