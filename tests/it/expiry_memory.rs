@@ -37,7 +37,6 @@ async fn an_expired_session_leaves_nothing_behind() {
     ] {
         assert_eq!(srv.http.get(srv.url(&path)).send().await.unwrap().status(), 404, "{path}");
     }
-    use msg_server::store::SessionStore;
     assert!(srv.state.service.store.load(&id).unwrap().is_none(), "the store let it go");
     srv.stop().await;
 }
