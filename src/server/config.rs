@@ -7,7 +7,10 @@ use std::time::Duration;
 
 use crate::model::hub::DEFAULT_DETECTOR;
 use crate::model::spec::{ModelArgs, PromptArgs};
-use crate::server::state::DEFAULT_MAX_BODY_BYTES;
+use crate::server::state::{
+    HttpLimits, DEFAULT_BODY_MIN_RATE, DEFAULT_BODY_TIMEOUT, DEFAULT_HEADER_TIMEOUT, DEFAULT_IDLE_TIMEOUT,
+    DEFAULT_MAX_BODY_BYTES, DEFAULT_MAX_CONNECTIONS,
+};
 use crate::service::limits::{DEFAULT_EVENT_BUFFER, DEFAULT_MAX_BOXES, DEFAULT_MAX_PIXELS, DEFAULT_MAX_SESSIONS};
 use crate::service::Limits;
 use crate::store::duration::parse_ttl;
@@ -40,6 +43,25 @@ pub struct ServeArgs {
     /// Largest request body (multipart / JSON frames) and largest NDJSON or WebSocket message.
     #[arg(long, env = "MSG_MAX_BODY_BYTES", default_value_t = DEFAULT_MAX_BODY_BYTES)]
     pub max_body_bytes: usize,
+    /// Time for a request's header to arrive (from accept for a connection's first request,
+    /// from its first byte for a later one); slower clients are disconnected. `off`: no limit.
+    #[arg(long, env = "MSG_HEADER_TIMEOUT", default_value = DEFAULT_HEADER_TIMEOUT, value_parser = parse_timeout)]
+    pub header_timeout: Timeout,
+    /// Longest a request body may go without data; answered 408 `request_timeout`. `off`:
+    /// no limit (nor a rate check).
+    #[arg(long, env = "MSG_BODY_TIMEOUT", default_value = DEFAULT_BODY_TIMEOUT, value_parser = parse_timeout)]
+    pub body_timeout: Timeout,
+    /// Least rate of a request body, bytes per second of waiting for it, after a first
+    /// `--body-timeout` of grace (0: no rate check); slower is 408 `request_timeout`.
+    #[arg(long, env = "MSG_BODY_MIN_RATE", default_value_t = DEFAULT_BODY_MIN_RATE)]
+    pub body_min_rate: u64,
+    /// Longest a kept-alive connection may wait for its next request. `off`: no limit.
+    #[arg(long, env = "MSG_IDLE_TIMEOUT", default_value = DEFAULT_IDLE_TIMEOUT, value_parser = parse_timeout)]
+    pub idle_timeout: Timeout,
+    /// Most open connections (lowered to fit the open-file limit, with room for the store and
+    /// weights); when all are taken a new client takes the longest-idle one's place.
+    #[arg(long, env = "MSG_MAX_CONNECTIONS", default_value_t = DEFAULT_MAX_CONNECTIONS)]
+    pub max_connections: usize,
     /// Largest image, in pixels (checked from the header, before decoding).
     #[arg(long, env = "MSG_MAX_PIXELS", default_value_t = DEFAULT_MAX_PIXELS)]
     pub max_pixels: u64,
@@ -85,7 +107,27 @@ fn parse_session_ttl(text: &str) -> Result<SessionTtl, String> {
     parse_ttl(text).map(SessionTtl)
 }
 
+/// A connection or body timeout: a duration like `--session-ttl`'s; None (`off`, `0`) for none.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct Timeout(pub Option<Duration>);
+
+fn parse_timeout(text: &str) -> Result<Timeout, String> {
+    parse_ttl(text).map(Timeout)
+}
+
 impl ServeArgs {
+    /// The HTTP layer's limits, from the flags.
+    pub fn http_limits(&self) -> HttpLimits {
+        HttpLimits {
+            max_body_bytes: self.max_body_bytes,
+            header_timeout: self.header_timeout.0,
+            body_timeout: self.body_timeout.0,
+            body_min_rate: self.body_min_rate,
+            idle_timeout: self.idle_timeout.0,
+            max_connections: self.max_connections,
+        }
+    }
+
     /// What the service enforces, from the flags.
     pub fn limits(&self) -> Limits {
         let mode = self.model.mode;
@@ -148,6 +190,40 @@ mod tests {
             SessionTtl(Some(Duration::from_secs(3600)))
         );
         let err = Cli::try_parse_from(["serve", "--session-ttl", "soon"]).err().expect("a bad TTL is refused");
+        assert!(err.to_string().contains("not a duration"), "{err}");
+    }
+
+    #[test]
+    fn connection_flags_and_their_defaults() {
+        let cli = Cli::try_parse_from([
+            "serve",
+            "--header-timeout",
+            "300ms",
+            "--body-timeout",
+            "2s",
+            "--body-min-rate",
+            "0",
+            "--idle-timeout",
+            "off",
+            "--max-connections",
+            "50",
+        ])
+        .unwrap();
+        let http = cli.serve.http_limits();
+        assert_eq!(http.header_timeout, Some(Duration::from_millis(300)));
+        assert_eq!(http.body_timeout, Some(Duration::from_secs(2)));
+        assert_eq!(http.body_min_rate, 0);
+        assert_eq!(http.idle_timeout, None);
+        assert_eq!(http.max_connections, 50);
+        let defaults = Cli::try_parse_from(["serve"]).unwrap().serve.http_limits();
+        let expected = HttpLimits::default();
+        assert_eq!(defaults.header_timeout, expected.header_timeout);
+        assert_eq!(defaults.header_timeout, Some(Duration::from_secs(10)));
+        assert_eq!(defaults.body_timeout, expected.body_timeout);
+        assert_eq!(defaults.body_min_rate, expected.body_min_rate);
+        assert_eq!(defaults.idle_timeout, Some(Duration::from_secs(60)));
+        assert_eq!(defaults.max_connections, 512);
+        let err = Cli::try_parse_from(["serve", "--idle-timeout", "a while"]).err().expect("refused");
         assert!(err.to_string().contains("not a duration"), "{err}");
     }
 }

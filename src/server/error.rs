@@ -23,6 +23,15 @@ pub struct ErrorBody {
     pub error_type: String,
 }
 
+/// A request body the client sent too slowly (kept by `listener::body`).
+#[derive(Clone, Debug, PartialEq, Eq, thiserror::Error)]
+pub enum BodyTimeout {
+    #[error("the request body sent no data for {0:?} (--body-timeout)")]
+    Stalled(std::time::Duration),
+    #[error("the request body arrived slower than {0} bytes/s (--body-min-rate)")]
+    TooSlow(u64),
+}
+
 /// Failures of the HTTP layer itself, and the layers below it carried whole.
 #[derive(Debug, thiserror::Error)]
 pub enum ApiError {
@@ -40,6 +49,9 @@ pub enum ApiError {
     UnsupportedMediaType(String),
     #[error("request body is larger than the limit of {limit} bytes")]
     PayloadTooLarge { limit: usize },
+    /// The client sent its body too slowly (`--body-timeout`, `--body-min-rate`).
+    #[error(transparent)]
+    BodyTimeout(#[from] BodyTimeout),
     #[error("missing or wrong API key: send `Authorization: Bearer <key>` or `x-api-key: <key>`")]
     Unauthorized,
     #[error("internal error: {0}")]
@@ -141,6 +153,7 @@ impl ApiError {
             MalformedJson(_) | MalformedMultipart(_) | InvalidRequest(_) => StatusCode::BAD_REQUEST,
             UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
             PayloadTooLarge { .. } => StatusCode::PAYLOAD_TOO_LARGE,
+            BodyTimeout(_) => StatusCode::REQUEST_TIMEOUT,
             Unauthorized => StatusCode::UNAUTHORIZED,
             Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
             Service(e) => service_status(e),
@@ -159,6 +172,7 @@ impl ApiError {
             MalformedMultipart(_) => "malformed_multipart",
             UnsupportedMediaType(_) => "unsupported_media_type",
             PayloadTooLarge { .. } => "payload_too_large",
+            BodyTimeout(_) => "request_timeout",
             Unauthorized => "unauthorized",
             Internal(_) => "internal",
             Service(e) => service_error_type(e),

@@ -6,6 +6,7 @@ pub mod config;
 pub mod dto;
 pub mod error;
 pub mod frame_stream;
+pub mod listener;
 pub mod metrics;
 pub mod openapi;
 pub mod routes;
@@ -79,25 +80,25 @@ pub fn server_options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
             snapshots: SnapshotPolicy { every: args.snapshot_every },
             session_ttl: args.session_ttl.0,
         },
-        http: HttpLimits { max_body_bytes: args.max_body_bytes },
+        http: args.http_limits(),
         api_key,
     })
 }
 
 /// Serves `router(state)` on an already bound listener until `shutdown` resolves, then
-/// lets open requests finish.
+/// lets open requests finish; with the timeouts and connection cap of `state.http`.
 pub async fn serve_on(
     listener: TcpListener,
     state: SharedState,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> std::io::Result<()> {
     let app = router(state.clone());
-    axum::serve(listener, app)
-        .with_graceful_shutdown(async move {
-            shutdown.await;
-            state.service.begin_shutdown();
-        })
-        .await
+    let limits = state.http;
+    listener::serve(listener, app, limits, async move {
+        shutdown.await;
+        state.service.begin_shutdown();
+    })
+    .await
 }
 
 /// Resolves on Ctrl-C or SIGTERM.
