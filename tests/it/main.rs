@@ -28,6 +28,7 @@ mod server_errors;
 mod server_openapi;
 mod server_parity;
 mod server_store;
+mod slow_clients;
 mod store_durability;
 mod viewer_chromium;
 mod viewer_routes;
