@@ -7,7 +7,7 @@ use std::path::PathBuf;
 use super::video::{read_detections_file, run_video, DetectionSource};
 use crate::eval::dataset::{video_dirs, GtVideo};
 use crate::graph::mapper::MapperConfig;
-use crate::graph::scene_graph::results_json;
+use crate::graph::scene_graph::ResultsExport;
 use crate::model::detector::{Detector, DetectorSettings};
 use crate::model::embedder::Mode;
 use crate::model::spec::{load_detector, ModelArgs, PromptArgs};
@@ -97,9 +97,8 @@ pub fn run(args: InferArgs) -> Result<()> {
             (None, None) => DetectionSource::GroundTruth,
         };
         let run = run_video(&embedder, &gt, &|f| gt.frame_path(f), &source, config, args.batch)?;
-        let results = results_json(&run.mapper, &gt.video_id, true);
         let path = out.join("results.json");
-        std::fs::write(&path, serde_json::to_vec(&results)?)
+        write_results(&ResultsExport::of(&run.mapper, &gt.video_id, true), &path)
             .with_context(|| format!("{}: cannot write", path.display()))?;
         run.embeddings.save(&out.join("embeddings.safetensors"), embedder.output_dim())?;
         tracing::info!(
@@ -115,6 +114,14 @@ pub fn run(args: InferArgs) -> Result<()> {
         anyhow::bail!("{}: no video has a frames folder (<vid>_frames/lowres_wide)", args.dataset.display());
     }
     Ok(())
+}
+
+/// Row by row: a long video's N x N matrices never sit in memory whole.
+fn write_results(results: &ResultsExport, path: &std::path::Path) -> std::io::Result<()> {
+    use std::io::Write as _;
+    let mut w = std::io::BufWriter::new(std::fs::File::create(path)?);
+    results.write(&mut w)?;
+    w.flush()
 }
 
 /// GroundingDINO boxes for every frame of a video (each frame alone), as the mapper's

@@ -514,14 +514,14 @@ pub(crate) fn clamped_norm(v: &[f32]) -> f32 {
 }
 
 /// `v / norm` element by element, in f32: the factor of [`normalized_dot`].
-fn unit(v: &[f32], norm: f32) -> Vec<f32> {
+pub(crate) fn unit(v: &[f32], norm: f32) -> Vec<f32> {
     v.iter().map(|&x| x / norm).collect()
 }
 
 /// [`normalized_dot`] of two vectors already divided by their norms: the same products in
 /// the same lanes and the same final sum, so bit for bit the same similarity.
 #[inline]
-fn unit_dot(a: &[f32], b: &[f32]) -> f32 {
+pub(crate) fn unit_dot(a: &[f32], b: &[f32]) -> f32 {
     const LANES: usize = 16;
     let mut acc = [0f32; LANES];
     let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));

@@ -1,20 +1,34 @@
 //! Exports of a [`Mapper`] state, and the published `results.json` types.
 //!
-//! - [`node_link_json`]: networkx-style node-link graph (places, objects, typed links).
-//! - [`results_json`]: the published mapper output read by the published evaluator. It is
-//!   the only export with N x N matrices, because that evaluator expects them.
-//! - [`graphml`]: the same graph as GraphML.
-//! - [`pairs_txt`]: hloc / COLMAP image pairs, one line per place-place edge.
+//! Every export is written incrementally into an `io::Write` from a copy of the mapper's
+//! state ([`GraphExport`], [`ResultsExport`]; `snapshot`), so a server can stream it
+//! without the session lock and without the document in memory:
+//! - [`GraphExport::write_node_link`]: networkx-style node-link graph (places, objects,
+//!   typed links); [`GraphExport::write_viewer_graph`] adds place image sizes.
+//! - [`ResultsExport::write`]: the published mapper output read by the published
+//!   evaluator, row by row. It is the only export with N x N matrices, because that
+//!   evaluator expects them. [`results_json`] builds the same document as a value.
+//! - [`GraphExport::write_graphml`]: the same graph as GraphML.
+//! - [`GraphExport::write_pairs`]: hloc / COLMAP image pairs, one line per place-place edge.
+
+#[cfg(test)]
+mod equivalence;
+mod graphml;
+mod node_link;
+mod off_heap;
+mod pairs;
+mod results;
+mod snapshot;
+
+pub use snapshot::{GraphExport, ResultsExport};
 
 use std::collections::HashMap;
-use std::fmt::{self, Write as _};
+use std::fmt;
 use std::marker::PhantomData;
 
 use serde::de::{Deserialize, Deserializer, MapAccess, Visitor};
 use serde::ser::{Serialize, SerializeMap, Serializer};
-use serde_json::{json, Value};
 
-use crate::graph::frame_id::pairs_token;
 use crate::graph::mapper::{Appearance, Mapper};
 
 /// Class vocabulary of the published ARKitScenes configuration: `label` ints index it.
@@ -171,6 +185,22 @@ fn detection_record(app: &Appearance) -> ResultsDetection {
     ResultsDetection { bbox: app.bbox, label, score: app.score.map_or(1.0, f64::from), uniq }
 }
 
+/// Each row's detections, `{object_id: detection}`, for places in `order`.
+fn detections_by_row(mapper: &Mapper, order: &[usize]) -> Vec<OrderedMap<ResultsDetection>> {
+    let mut per_row: Vec<OrderedMap<ResultsDetection>> = (0..order.len()).map(|_| OrderedMap::new()).collect();
+    let mut row_of = vec![0; order.len()];
+    for (row, &p) in order.iter().enumerate() {
+        row_of[p] = row;
+    }
+    // Objects in id order, so each frame's keys come out ascending like the published dict.
+    for obj in mapper.objects() {
+        for app in &obj.appearances {
+            per_row[row_of[app.place]].push(obj.id.to_string(), detection_record(app));
+        }
+    }
+    per_row
+}
+
 /// The published `results.json`. `with_pp_sim` adds the similarity matrix, as the
 /// published inference does (`save_pp_sim=True`). O(N² · D): export only.
 pub fn results_json(mapper: &Mapper, video_id: &str, with_pp_sim: bool) -> ResultsJson {
@@ -186,182 +216,21 @@ pub fn results_json(mapper: &Mapper, video_id: &str, with_pp_sim: bool) -> Resul
         }
     }
 
-    let mut per_place: Vec<Vec<(usize, ResultsDetection)>> = vec![Vec::new(); order.len()];
-    let mut row_of = vec![0; order.len()];
-    for (row, &p) in order.iter().enumerate() {
-        row_of[p] = row;
-    }
-    // Objects in id order, so each frame's keys come out ascending like the published dict.
-    for obj in mapper.objects() {
-        for app in &obj.appearances {
-            per_place[row_of[app.place]].push((obj.id, detection_record(app)));
-        }
-    }
     let detections = OrderedMap(
         order
             .iter()
-            .zip(per_place)
-            .map(|(&p, dets)| {
-                let frame = dets.into_iter().map(|(id, d)| (id.to_string(), d)).collect();
-                (mapper.places()[p].frame_id.clone(), OrderedMap(frame))
-            })
+            .zip(detections_by_row(mapper, &order))
+            .map(|(&p, dets)| (mapper.places()[p].frame_id.clone(), dets))
             .collect(),
     );
     ResultsJson { video_id: video_id.to_string(), pp, detections, pp_sim: with_pp_sim.then_some(sims) }
 }
 
-fn place_node_id(index: usize) -> String {
-    format!("place:{index}")
-}
-
-fn object_node_id(id: usize) -> String {
-    format!("object:{id}")
-}
-
-/// Node-link JSON (networkx `node_link_data` layout, undirected).
-pub fn node_link_json(mapper: &Mapper) -> Value {
-    let places = mapper.places();
-    let mut nodes = Vec::new();
-    let mut links = Vec::new();
-    for (i, place) in places.iter().enumerate() {
-        nodes.push(json!({
-            "id": place_node_id(i), "type": "place", "index": i, "frame_id": place.frame_id,
-        }));
-        for edge in place.edges.iter().filter(|e| e.other > i) {
-            links.push(json!({
-                "source": place_node_id(i), "target": place_node_id(edge.other),
-                "type": "place-place", "similarity": edge.similarity,
-            }));
-        }
-    }
-    for obj in mapper.objects() {
-        let first = detection_record(&obj.appearances[0]);
-        let appearances: Vec<Value> = obj
-            .appearances
-            .iter()
-            .map(|a| json!({"frame_id": places[a.place].frame_id, "place_index": a.place, "bbox": a.bbox}))
-            .collect();
-        nodes.push(json!({
-            "id": object_node_id(obj.id), "type": "object", "object_id": obj.id,
-            "label": obj.label().unwrap_or(UNKNOWN_LABEL), "uniq": first.uniq, "appearances": appearances,
-        }));
-        for a in &obj.appearances {
-            let d = detection_record(a);
-            links.push(json!({
-                "source": place_node_id(a.place), "target": object_node_id(obj.id),
-                "type": "place-object", "bbox": d.bbox, "label": d.label, "score": d.score,
-            }));
-        }
-    }
-    json!({"directed": false, "multigraph": false, "graph": {}, "nodes": nodes, "links": links})
-}
-
-/// `s` as XML 1.0 character data or attribute text. XML 1.0 cannot carry C0 controls
-/// other than tab/newline/CR, U+FFFE or U+FFFF at all, even as character references, so
-/// they become U+FFFD; tab, newline and CR are written as references so a parser does not
-/// normalise them away (attribute values turn them into spaces, CR+LF into LF).
-fn xml_escape(s: &str) -> String {
-    let mut out = String::with_capacity(s.len());
-    for c in s.chars() {
-        match c {
-            '&' => out.push_str("&amp;"),
-            '<' => out.push_str("&lt;"),
-            '>' => out.push_str("&gt;"),
-            '"' => out.push_str("&quot;"),
-            '\'' => out.push_str("&apos;"),
-            '\t' => out.push_str("&#9;"),
-            '\n' => out.push_str("&#10;"),
-            '\r' => out.push_str("&#13;"),
-            c if (c as u32) < 0x20 || c == '\u{FFFE}' || c == '\u{FFFF}' => out.push('\u{FFFD}'),
-            c => out.push(c),
-        }
-    }
-    out
-}
-
-/// GraphML with typed nodes and edges; every string is XML-escaped.
-pub fn graphml(mapper: &Mapper) -> String {
-    let mut out = String::new();
-    out.push_str("<?xml version=\"1.0\" encoding=\"UTF-8\"?>\n");
-    out.push_str("<graphml xmlns=\"http://graphml.graphdrawing.org/xmlns\">\n");
-    for (id, domain, name, ty) in [
-        ("d_type", "node", "type", "string"),
-        ("d_frame", "node", "frame_id", "string"),
-        ("d_label", "node", "label", "long"),
-        ("d_uniq", "node", "uniq", "string"),
-        ("d_etype", "edge", "type", "string"),
-        ("d_sim", "edge", "similarity", "double"),
-        ("d_bbox", "edge", "bbox", "string"),
-        ("d_elabel", "edge", "label", "long"),
-        ("d_score", "edge", "score", "double"),
-    ] {
-        let _ = writeln!(out, "  <key id=\"{id}\" for=\"{domain}\" attr.name=\"{name}\" attr.type=\"{ty}\"/>");
-    }
-    out.push_str("  <graph id=\"G\" edgedefault=\"undirected\">\n");
-    let places = mapper.places();
-    for (i, place) in places.iter().enumerate() {
-        let _ = writeln!(
-            out,
-            "    <node id=\"{}\"><data key=\"d_type\">place</data><data key=\"d_frame\">{}</data></node>",
-            place_node_id(i),
-            xml_escape(&place.frame_id)
-        );
-    }
-    for obj in mapper.objects() {
-        let first = detection_record(&obj.appearances[0]);
-        let _ = writeln!(
-            out,
-            "    <node id=\"{}\"><data key=\"d_type\">object</data><data key=\"d_label\">{}</data><data key=\"d_uniq\">{}</data></node>",
-            object_node_id(obj.id),
-            obj.label().unwrap_or(UNKNOWN_LABEL),
-            xml_escape(&first.uniq)
-        );
-    }
-    for (i, place) in places.iter().enumerate() {
-        for edge in place.edges.iter().filter(|e| e.other > i) {
-            let _ = writeln!(
-                out,
-                "    <edge source=\"{}\" target=\"{}\"><data key=\"d_etype\">place-place</data><data key=\"d_sim\">{}</data></edge>",
-                place_node_id(i),
-                place_node_id(edge.other),
-                edge.similarity
-            );
-        }
-    }
-    for obj in mapper.objects() {
-        for a in &obj.appearances {
-            let d = detection_record(a);
-            let b = d.bbox;
-            let _ = writeln!(
-                out,
-                "    <edge source=\"{}\" target=\"{}\"><data key=\"d_etype\">place-object</data><data key=\"d_bbox\">{} {} {} {}</data><data key=\"d_elabel\">{}</data><data key=\"d_score\">{}</data></edge>",
-                place_node_id(a.place),
-                object_node_id(obj.id),
-                b[0], b[1], b[2], b[3], d.label, d.score
-            );
-        }
-    }
-    out.push_str("  </graph>\n</graphml>\n");
-    out
-}
-
-/// hloc / COLMAP image pairs: `"name_a name_b"` per place-place edge, each pair once with
-/// the earlier place first. Names come from `image_names` (frame id -> file name), falling
-/// back to the frame id.
+/// [`GraphExport::write_pairs`] as a string, for graphs known to be small.
 pub fn pairs_txt(mapper: &Mapper, image_names: &HashMap<String, String>) -> String {
-    let places = mapper.places();
-    // One token per name, so one edge is one `a b` line whatever was stored.
-    let name = |i: usize| {
-        let id = &places[i].frame_id;
-        pairs_token(image_names.get(id).map_or(id.as_str(), String::as_str)).into_owned()
-    };
-    let mut out = String::new();
-    for (i, place) in places.iter().enumerate() {
-        for edge in place.edges.iter().filter(|e| e.other > i) {
-            let _ = writeln!(out, "{} {}", name(i), name(edge.other));
-        }
-    }
-    out
+    let mut out = Vec::new();
+    GraphExport::of(mapper).write_pairs(image_names, &mut out).expect("writing into memory");
+    String::from_utf8(out).expect("pairs are UTF-8")
 }
 
 #[cfg(test)]
@@ -432,10 +301,15 @@ mod tests {
         let m = small_graph();
         let names = HashMap::from([("a".to_string(), "img_a.png".to_string())]);
         assert_eq!(pairs_txt(&m, &names), "b<&> img_a.png\n");
-        let g = graphml(&m);
+        let export = GraphExport::of(&m);
+        let mut g = Vec::new();
+        export.write_graphml(&mut g).unwrap();
+        let g = String::from_utf8(g).unwrap();
         assert!(g.contains("b&lt;&amp;&gt;") && g.contains("cab&quot;inet:0"));
         assert!(!g.contains("b<&>"));
-        let nl = node_link_json(&m);
+        let mut nl = Vec::new();
+        export.write_node_link(&mut nl).unwrap();
+        let nl: serde_json::Value = serde_json::from_slice(&nl).unwrap();
         let links = nl["links"].as_array().unwrap();
         assert_eq!(links.iter().filter(|l| l["type"] == "place-place").count(), 1);
         assert_eq!(links.iter().filter(|l| l["type"] == "place-object").count(), 3);

@@ -17,10 +17,12 @@ use thiserror::Error;
 
 use crate::graph::localize::{localize, Localization, LocalizeError};
 use crate::graph::mapper::Mapper;
+use crate::graph::scene_graph::GraphExport;
 use crate::graph::subgraph::{subgraph, SubgraphError, SubgraphSeed};
 use crate::pipeline::Detection;
 use crate::service::ServiceError;
-use crate::viewer::{viewer_graph_json, viewer_html, APP_JS};
+use crate::viewer::streamed::streamed_response;
+use crate::viewer::{viewer_html, APP_JS};
 
 pub const APP_JS_PATH: &str = "/v1/viewer/app.js";
 /// Localisation answers at most this many places, whatever `k` asks.
@@ -94,12 +96,19 @@ pub async fn app_js() -> Response {
     ([(CONTENT_TYPE, "text/javascript; charset=utf-8"), (CACHE_CONTROL, "no-cache")], APP_JS).into_response()
 }
 
-/// `GET /v1/sessions/{id}/view/graph.json`: node-link JSON plus place image sizes.
+/// `GET /v1/sessions/{id}/view/graph.json`: node-link JSON plus place image sizes,
+/// streamed from a copy of the graph like `/graph` (the copy is taken on a blocking thread,
+/// under the session lock only while copying).
 pub async fn view_graph<G: SessionGraphs>(
     State(graphs): State<Arc<G>>,
     Path(id): Path<String>,
-) -> Result<Json<serde_json::Value>, ViewerError> {
-    Ok(Json(mapper_of(&*graphs, &id, viewer_graph_json)?))
+) -> Result<Response, ViewerError> {
+    let session = id.clone();
+    let export = tokio::task::spawn_blocking(move || graphs.with_mapper(&session, GraphExport::of))
+        .await
+        .map_err(|e| ServiceError::Internal(format!("copying the graph for the viewer: {e}")))?
+        .ok_or(ViewerError::SessionNotFound(id))?;
+    Ok(streamed_response("application/json", move |w| export.write_viewer_graph(w)))
 }
 
 /// `GET /v1/sessions/{id}/frames/{frame_id}/thumbnail`: the frame's JPEG preview.

@@ -1,16 +1,20 @@
-//! `GET /v1/sessions/{id}/graph`: the session's graph in one of the export formats.
+//! `GET /v1/sessions/{id}/graph`: the session's graph in one of the export formats,
+//! streamed: the graph is copied under the session lock (milliseconds), then written from
+//! the copy as fast as the client reads, in bounded memory (`viewer/streamed.rs`).
 
 use std::collections::HashMap;
+use std::sync::Arc;
 
 use axum::extract::{Path, Query, State};
-use axum::http::header::CONTENT_TYPE;
-use axum::response::{IntoResponse, Response};
-use axum::Json;
+use axum::response::Response;
 
-use crate::graph::scene_graph::{graphml, node_link_json, pairs_txt, results_json};
+use crate::graph::mapper::Mapper;
+use crate::graph::scene_graph::{GraphExport, ResultsExport};
 use crate::server::dto::ErrorBody;
 use crate::server::error::ApiError;
 use crate::server::state::SharedState;
+use crate::service::SessionEntry;
+use crate::viewer::streamed::streamed_response;
 
 #[derive(Clone, Copy, Debug, Default, serde::Deserialize, utoipa::ToSchema)]
 #[serde(rename_all = "kebab-case")]
@@ -59,17 +63,35 @@ pub async fn get_graph(
     let Query(q) = query.map_err(|e| {
         ApiError::InvalidRequest(format!("{} (format: node-link, results, graphml or pairs)", e.body_text()))
     })?;
-    // Exports are O(N^2) for `results`; the lock is held only while building the text.
-    let live = entry.lock();
-    let mapper = live.session.mapper();
+    const JSON: &str = "application/json";
     Ok(match q.format.unwrap_or_default() {
-        GraphFormat::NodeLink => Json(node_link_json(mapper)).into_response(),
         GraphFormat::Results => {
-            Json(results_json(mapper, q.video_id.as_deref().unwrap_or(&id), q.pp_sim)).into_response()
+            let video_id = q.video_id.unwrap_or(id);
+            let export = copy_graph(entry, move |m| ResultsExport::of(m, &video_id, q.pp_sim)).await?;
+            streamed_response(JSON, move |w| export.write(w))
         }
-        GraphFormat::Graphml => ([(CONTENT_TYPE, "application/graphml+xml")], graphml(mapper)).into_response(),
+        GraphFormat::NodeLink => {
+            let export = copy_graph(entry, GraphExport::of).await?;
+            streamed_response(JSON, move |w| export.write_node_link(w))
+        }
+        GraphFormat::Graphml => {
+            let export = copy_graph(entry, GraphExport::of).await?;
+            streamed_response("application/graphml+xml", move |w| export.write_graphml(w))
+        }
         GraphFormat::Pairs => {
-            ([(CONTENT_TYPE, "text/plain; charset=utf-8")], pairs_txt(mapper, &HashMap::new())).into_response()
+            let export = copy_graph(entry, GraphExport::of).await?;
+            streamed_response("text/plain; charset=utf-8", move |w| export.write_pairs(&HashMap::new(), w))
         }
     })
+}
+
+/// `copy(mapper)` under the session lock, on a blocking thread: copying a big graph takes
+/// milliseconds that an async worker should not spend.
+async fn copy_graph<R: Send + 'static>(
+    entry: Arc<SessionEntry>,
+    copy: impl FnOnce(&Mapper) -> R + Send + 'static,
+) -> Result<R, ApiError> {
+    tokio::task::spawn_blocking(move || copy(entry.lock().session.mapper()))
+        .await
+        .map_err(|e| ApiError::Internal(format!("copying the graph for export: {e}")))
 }
