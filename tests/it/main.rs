@@ -7,6 +7,7 @@ mod common;
 mod server_harness;
 
 mod bf16_agreement;
+mod big_exports;
 mod cli_bench;
 mod cli_calibrate;
 mod cli_detect;
