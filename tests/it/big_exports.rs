@@ -363,7 +363,7 @@ async fn every_export_of_a_big_session_runs_in_bounded_memory() {
 /// An export holds the session only while copying the graph, and a client that stops
 /// reading holds neither the session nor memory: a frame posted while a node-link export
 /// is under way is applied at once, RSS stays bounded while the reader stalls, and once
-/// it hangs up the server stops producing (it goes idle).
+/// it hangs up the server stops producing (it goes idle and frees the copy).
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_stalled_reader_blocks_neither_frames_nor_memory() {
     let srv = Server::start().await;
@@ -405,11 +405,14 @@ async fn a_stalled_reader_blocks_neither_frames_nor_memory() {
     let cpu = cpu_seconds(srv.pid());
     tokio::time::sleep(Duration::from_secs(1)).await;
     let idle_cpu = cpu_seconds(srv.pid()) - cpu;
+    // The copy of the graph is released only when the producer returns.
+    let after = rss_mb(srv.pid());
     println!(
-        "stalled reader: frame applied in {applied_in:.2} s; RSS {before:.0} MB, peak {stalled_peak:.0} MB (+{:.0}); \
-         CPU after hang-up {idle_cpu:.2} s/s",
+        "stalled reader: frame applied in {applied_in:.2} s; RSS {before:.0} MB, peak {stalled_peak:.0} MB (+{:.0}), \
+         {after:.0} MB after it hung up; CPU after hang-up {idle_cpu:.2} s/s",
         stalled_peak - before
     );
+    assert!(after - before <= MAX_AFTER_MB, "RSS stayed {:.0} MB up after the reader hung up", after - before);
     assert!(applied_in < 5.0, "a frame waited {applied_in:.1} s behind an export");
     assert!(
         stalled_peak - before <= MAX_GROWTH_MB,
