@@ -45,6 +45,8 @@ fn big_session() -> (SessionMeta, Vec<FrameInput>) {
         object_threshold: mapper.object_threshold,
         box_source: msg_server::model::preprocess::BoxSource::GroundTruth,
         detector: None,
+        // Recorded before identities (as an old store would be): checked by mode alone.
+        model: None,
     };
     let meta = SessionMeta {
         id: SESSION.into(),
