@@ -4,9 +4,8 @@
 //! export is downloaded in full. `cargo test --test it big_exports:: -- --nocapture`;
 //! `MSG_SERVER_BIN=<path>` measures another build of the server (e.g. a release one).
 
-use std::io::BufRead;
 use std::path::Path;
-use std::process::{Child, Command, Stdio};
+
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
@@ -17,6 +16,7 @@ use msg_server::store::{RedbStore, SessionMeta, SessionStore};
 use serde::Deserialize;
 
 use crate::server_harness;
+use crate::server_harness::process::{self, ServerProcess};
 
 const SESSION: &str = "big";
 const FRAMES: usize = 2010;
@@ -134,7 +134,7 @@ impl PeakRss {
 }
 
 struct Server {
-    child: Child,
+    process: ServerProcess,
     base: String,
     _dir: tempfile::TempDir,
 }
@@ -146,49 +146,21 @@ impl Server {
         let t = Instant::now();
         write_store(dir.path());
         println!("store written in {:.1} s", t.elapsed().as_secs_f64());
-        let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-        let w = server_harness::tiny_weights();
-        let bin = std::env::var_os("MSG_SERVER_BIN").unwrap_or_else(|| env!("CARGO_BIN_EXE_msg-server").into());
-        let mut child = Command::new(bin)
-            .args(["serve", "--host", "127.0.0.1", "--port", &port.to_string(), "--detector", "off", "--data-dir"])
-            .arg(dir.path())
-            .arg("--dinov2")
-            .arg(&w.dinov2_dir)
-            .arg("--aomsg")
-            .arg(&w.aomsg_file)
-            .env("HF_HUB_OFFLINE", "1")
-            .env("RUST_LOG", "warn")
-            .env_remove("MSG_IN_MEMORY")
-            .stdout(Stdio::null())
-            .stderr(Stdio::piped())
-            .spawn()
-            .unwrap();
-        // Forwarded, so a failing server says why in the test output.
-        let stderr = child.stderr.take().unwrap();
-        std::thread::spawn(move || {
-            for line in std::io::BufReader::new(stderr).lines().map_while(Result::ok) {
-                eprintln!("server: {line}");
-            }
-        });
-        let base = format!("http://127.0.0.1:{port}");
-        let http = reqwest::Client::new();
-        let deadline = Instant::now() + Duration::from_secs(120);
-        loop {
-            assert!(child.try_wait().unwrap().is_none(), "the server exited");
-            if let Ok(r) = http.get(format!("{base}/ready")).send().await {
-                if r.status() == 200 {
-                    break;
-                }
-            }
-            assert!(Instant::now() < deadline, "the server did not get ready");
-            tokio::time::sleep(Duration::from_millis(50)).await;
-        }
+        let data_dir = dir.path().to_str().unwrap().to_string();
+        let process = tokio::task::spawn_blocking(move || {
+            let mut cmd = process::binary();
+            cmd.env_remove("MSG_IN_MEMORY");
+            ServerProcess::start_with(cmd, server_harness::tiny_weights(), &["--data-dir", &data_dir])
+        })
+        .await
+        .unwrap();
         println!("server restored and ready in {:.1} s", t.elapsed().as_secs_f64());
-        Server { child, base, _dir: dir }
+        let base = process.base.clone();
+        Server { process, base, _dir: dir }
     }
 
     fn pid(&self) -> u32 {
-        self.child.id()
+        self.process.child.id()
     }
 
     fn url(&self, path: &str) -> String {
@@ -199,13 +171,6 @@ impl Server {
     async fn settled_rss(&self) -> f64 {
         tokio::time::sleep(Duration::from_millis(500)).await;
         rss_mb(self.pid())
-    }
-}
-
-impl Drop for Server {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
     }
 }
 

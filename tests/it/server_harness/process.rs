@@ -41,11 +41,17 @@ fn strip_ansi(s: &str) -> String {
     out
 }
 
+/// The server binary: this build's, or `MSG_SERVER_BIN` (to measure another build, e.g.
+/// the previous commit's, with the same test).
+pub fn binary() -> Command {
+    Command::new(std::env::var_os("MSG_SERVER_BIN").unwrap_or_else(|| env!("CARGO_BIN_EXE_msg-server").into()))
+}
+
 impl ServerProcess {
     /// `serve` on 127.0.0.1 (a free port) with the tiny weights and `extra` flags, waiting
     /// until `/ready` answers 200.
     pub fn start(extra: &[&str]) -> ServerProcess {
-        Self::start_with(Command::new(env!("CARGO_BIN_EXE_msg-server")), tiny_weights(), extra)
+        Self::start_with(binary(), tiny_weights(), extra)
     }
 
     /// [`ServerProcess::start`] from a prepared command (e.g. a shell that lowers a limit
@@ -82,7 +88,8 @@ impl ServerProcess {
             }
         };
         let server = ServerProcess { child, base: format!("http://{addr}"), log };
-        server.wait_ready(Duration::from_secs(60));
+        // Restoring a big stored session takes a while in the test profile.
+        server.wait_ready(Duration::from_secs(120));
         server
     }
 
