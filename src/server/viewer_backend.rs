@@ -1,11 +1,13 @@
 //! The server's implementation of the viewer's [`SessionGraphs`]: sessions from the
-//! service's registry, thumbnails from its store, query embeddings through the engine
+//! service's registry, thumbnails from its session store (read on demand, so a restart
+//! keeps them and nothing is loaded at restore), query embeddings through the engine
 //! queue (so a localisation waits its turn with the frames and obeys the same limits).
 
 use std::sync::Arc;
 
 use crate::graph::mapper::Mapper;
-use crate::service::{ingest, Service};
+use crate::service::{ingest, Service, ServiceError};
+use crate::store::StoreError;
 use crate::viewer::routes::{QueryImage, QueryVectors, SessionGraphs, ViewerError};
 
 #[derive(Clone)]
@@ -26,8 +28,21 @@ impl SessionGraphs for ServiceGraphs {
         Some(f(live.session.mapper()))
     }
 
-    fn thumbnail(&self, session: &str, frame_id: &str) -> Option<Arc<[u8]>> {
-        self.service.thumbnails.get(session, frame_id)
+    async fn thumbnail(&self, session: &str, frame_id: &str) -> Result<Option<Vec<u8>>, ViewerError> {
+        let Some(seq) = self.with_mapper(session, |m| m.place_index(frame_id)).flatten() else { return Ok(None) };
+        let (store, id) = (self.service.store.clone(), session.to_string());
+        let read = tokio::task::spawn_blocking(move || store.thumbnail(&id, seq as u64))
+            .await
+            .map_err(|e| ServiceError::Internal(format!("thumbnail read task failed: {e}")))?;
+        match read {
+            Ok(jpeg) => Ok(jpeg),
+            // A damaged preview costs the viewer a placeholder, like a missing one.
+            Err(e @ (StoreError::Corrupt { .. } | StoreError::Encode { .. })) => {
+                tracing::warn!(session, frame_id, error = %e, "unreadable thumbnail; answered as missing");
+                Ok(None)
+            }
+            Err(e) => Err(ServiceError::Store(e).into()),
+        }
     }
 
     async fn embed_query(&self, session: &str, query: QueryImage) -> Result<QueryVectors, ViewerError> {

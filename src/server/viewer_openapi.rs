@@ -25,7 +25,7 @@ pub fn app_js() {}
               (status = 404, description = "Unknown session", body = crate::server::dto::ErrorBody)))]
 pub fn view_graph() {}
 
-/// A frame's JPEG thumbnail (kept in memory for applied frames).
+/// A frame's JPEG thumbnail (stored with the frame, so it survives a restart).
 #[utoipa::path(get, path = "/v1/sessions/{id}/frames/{frame_id}/thumbnail", tag = "viewer",
     params(("id" = String, Path, description = "Session id"), ("frame_id" = String, Path, description = "Frame id")),
     responses((status = 200, description = "JPEG", content_type = "image/jpeg"),

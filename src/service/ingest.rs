@@ -41,7 +41,7 @@ pub struct CheckedFrame {
     pub image_size: (u32, u32),
     pub detections: Vec<Detection>,
     pub prepared: PreparedFrame,
-    /// Small JPEG for the web viewer, stored once the frame is applied.
+    /// Small JPEG for the web viewer, stored with the frame.
     pub thumbnail: Option<Vec<u8>>,
     /// The decoded image and what to look for, when the detector finds the boxes.
     pub detect: Option<DetectRequest>,
@@ -230,7 +230,8 @@ fn apply(
     // leaves the graph untouched, so the session stays served, unchanged, while the store
     // recovers; nothing has to be rebuilt from a store that may be unreadable just then.
     live.session.mapper().check(&inputs).map_err(to_service)?;
-    persist(state, &entry.id, first_seq, &inputs)?;
+    let thumbnails: Vec<Option<&[u8]>> = metas.iter().map(|(.., t)| t.as_deref()).collect();
+    persist(state, &entry.id, first_seq, &inputs, &thumbnails)?;
     let deltas = match live.session.apply(inputs) {
         Ok(deltas) => deltas,
         Err(e) => {
@@ -250,11 +251,6 @@ fn apply(
     if state.snapshots.due(first_seq, first_seq + deltas.len() as u64) {
         snapshot_in_background(state, entry, &live);
     }
-    for (frame_id, .., thumbnail) in metas {
-        if let Some(jpeg) = thumbnail {
-            state.thumbnails.insert(&entry.id, &frame_id, jpeg);
-        }
-    }
     let n = deltas.len() as f64;
     live.session.stats.model_ms_total += out.model_ms * n;
     live.session.stats.queued_ms_total += out.queued_ms * n;
@@ -268,9 +264,15 @@ fn apply(
         .collect())
 }
 
-/// Makes the frames durable before they are applied and anyone is told.
-fn persist(state: &Service, id: &str, first_seq: u64, frames: &[FrameInput]) -> Result<(), ServiceError> {
-    state.store.append(id, first_seq, frames, now_ms()).map_err(|e| {
+/// Makes the frames (with their previews) durable before they are applied and anyone is told.
+fn persist(
+    state: &Service,
+    id: &str,
+    first_seq: u64,
+    frames: &[FrameInput],
+    thumbnails: &[Option<&[u8]>],
+) -> Result<(), ServiceError> {
+    state.store.append_with_thumbnails(id, first_seq, frames, thumbnails, now_ms()).map_err(|e| {
         tracing::error!(session = id, error = %e, "storing frames failed; nothing was applied");
         ServiceError::Store(e)
     })

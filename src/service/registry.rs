@@ -17,7 +17,6 @@ use crate::service::error::ServiceError;
 use crate::service::events::EventLog;
 use crate::service::limits::Limits;
 use crate::service::session::{now_ms, Session, SessionConfig};
-use crate::service::thumbnail::ThumbnailStore;
 use crate::store::{MemoryStore, SessionStore, SnapshotPolicy, StoreError};
 
 /// The mutable part of a session: its graph and the frame ids accepted but not yet applied
@@ -99,8 +98,6 @@ pub struct Service {
     pub store: Arc<dyn SessionStore>,
     pub snapshots: SnapshotPolicy,
     pub session_ttl: Option<Duration>,
-    /// Frame thumbnails for the web viewer (memory only).
-    pub thumbnails: Arc<ThumbnailStore>,
     /// Frames applied since start, all sessions.
     pub frames_applied: AtomicU64,
     sessions: RwLock<HashMap<String, Arc<SessionEntry>>>,
@@ -119,7 +116,6 @@ impl Service {
             store,
             snapshots,
             session_ttl,
-            thumbnails: Arc::new(ThumbnailStore::new()),
             frames_applied: AtomicU64::new(0),
             sessions: RwLock::new(HashMap::new()),
             closing,
@@ -237,10 +233,9 @@ impl Service {
         Ok(())
     }
 
-    /// Drops the in-memory copy and the thumbnails (the store has already let the session
-    /// go, or still holds it); false if there was no copy.
+    /// Drops the in-memory copy (the store has already let the session go, or still holds
+    /// it); false if there was no copy.
     pub fn forget(&self, id: &str) -> bool {
-        self.thumbnails.remove_session(id);
         let entry = self.sessions.write().unwrap_or_else(|e| e.into_inner()).remove(id);
         entry.map(|e| e.events.close()).is_some()
     }

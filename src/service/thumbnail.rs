@@ -1,9 +1,8 @@
-//! Small JPEG previews of the frames, for the viewer's place nodes and hover panel, and the
-//! per-session store the server fills as frames are accepted.
+//! Small JPEG previews of the frames, for the viewer's place nodes and hover panel. The
+//! store keeps them with the frames (`SessionStore::append_with_thumbnails`), so they
+//! survive a restart and go with the session.
 
-use std::collections::HashMap;
 use std::io::Cursor;
-use std::sync::{Arc, RwLock};
 
 use image::codecs::jpeg::JpegEncoder;
 use image::imageops::FilterType;
@@ -45,37 +44,6 @@ pub fn make_thumbnail(frame: &RgbFrame, max_side: u32) -> Result<Vec<u8>, Thumbn
     Ok(out)
 }
 
-/// JPEG bytes by frame id, for one session.
-type FrameThumbnails = HashMap<String, Arc<[u8]>>;
-
-/// Thumbnails by session and frame id. Shared between the ingest path (writes once per
-/// accepted frame) and the viewer routes (reads); the bytes are shared, not copied, on read.
-#[derive(Default)]
-pub struct ThumbnailStore {
-    sessions: RwLock<HashMap<String, FrameThumbnails>>,
-}
-
-impl ThumbnailStore {
-    pub fn new() -> ThumbnailStore {
-        ThumbnailStore::default()
-    }
-
-    pub fn insert(&self, session: &str, frame_id: &str, jpeg: Vec<u8>) {
-        let mut sessions = self.sessions.write().unwrap_or_else(|e| e.into_inner());
-        sessions.entry(session.to_string()).or_default().insert(frame_id.to_string(), jpeg.into());
-    }
-
-    pub fn get(&self, session: &str, frame_id: &str) -> Option<Arc<[u8]>> {
-        let sessions = self.sessions.read().unwrap_or_else(|e| e.into_inner());
-        sessions.get(session)?.get(frame_id).cloned()
-    }
-
-    /// Forgets a deleted session's thumbnails.
-    pub fn remove_session(&self, session: &str) {
-        self.sessions.write().unwrap_or_else(|e| e.into_inner()).remove(session);
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -99,16 +67,5 @@ mod tests {
     #[test]
     fn zero_size_is_an_error() {
         assert!(matches!(make_thumbnail(&gradient(4, 4), 0), Err(ThumbnailError::ZeroSize)));
-    }
-
-    #[test]
-    fn store_is_per_session() {
-        let store = ThumbnailStore::new();
-        store.insert("s1", "f", vec![1, 2]);
-        store.insert("s2", "f", vec![3]);
-        assert_eq!(store.get("s1", "f").as_deref(), Some(&[1u8, 2][..]));
-        store.remove_session("s1");
-        assert!(store.get("s1", "f").is_none());
-        assert_eq!(store.get("s2", "f").as_deref(), Some(&[3u8][..]));
     }
 }

@@ -12,6 +12,8 @@ struct Entry {
     last_active_ms: u64,
     log: Vec<FrameInput>,
     snapshot: Option<Snapshot>,
+    /// JPEG previews by place index.
+    thumbnails: HashMap<u64, Vec<u8>>,
 }
 
 #[derive(Default)]
@@ -37,7 +39,13 @@ impl SessionStore for MemoryStore {
         }
         sessions.insert(
             meta.id.clone(),
-            Entry { meta: meta.clone(), last_active_ms: meta.created_at_ms, log: Vec::new(), snapshot: None },
+            Entry {
+                meta: meta.clone(),
+                last_active_ms: meta.created_at_ms,
+                log: Vec::new(),
+                snapshot: None,
+                thumbnails: HashMap::new(),
+            },
         );
         Ok(())
     }
@@ -52,6 +60,21 @@ impl SessionStore for MemoryStore {
         entry.log.extend_from_slice(frames);
         entry.last_active_ms = entry.last_active_ms.max(now_ms);
         Ok(())
+    }
+
+    fn put_thumbnails(&self, id: &str, thumbnails: &[(u64, &[u8])]) -> Result<(), StoreError> {
+        let mut sessions = self.sessions();
+        let entry = sessions.get_mut(id).ok_or_else(|| StoreError::SessionNotFound(id.to_string()))?;
+        let stored = entry.log.len() as u64;
+        if let Some(&(seq, _)) = thumbnails.iter().find(|(seq, _)| *seq >= stored) {
+            return Err(StoreError::OutOfOrder { session: id.to_string(), stored, first_seq: seq });
+        }
+        entry.thumbnails.extend(thumbnails.iter().map(|&(seq, jpeg)| (seq, jpeg.to_vec())));
+        Ok(())
+    }
+
+    fn thumbnail(&self, id: &str, seq: u64) -> Result<Option<Vec<u8>>, StoreError> {
+        Ok(self.sessions().get(id).and_then(|e| e.thumbnails.get(&seq).cloned()))
     }
 
     fn save_snapshot(&self, id: &str, mapper: &Mapper) -> Result<(), StoreError> {

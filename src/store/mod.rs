@@ -15,6 +15,9 @@
 //!   log exactly is refused, so a frame can never be stored twice or out of order.
 //! - the log is kept whole; snapshots only shorten the replay, so a snapshot that cannot be
 //!   read (e.g. after a mapper layout change) costs time, not data.
+//! - each frame's JPEG preview (for the web viewer) is kept beside the log by place index,
+//!   read one at a time and deleted with the session; it is an extra, so a preview that
+//!   cannot be kept never fails its frame (the viewer draws a placeholder).
 
 pub mod codec;
 pub mod duration;
@@ -171,6 +174,40 @@ pub trait SessionStore: Send + Sync + 'static {
             }
         }
         Ok(gone)
+    }
+
+    /// [`SessionStore::append`] plus each frame's JPEG preview for the web viewer
+    /// (`thumbnails[k]` is `frames[k]`'s; None: it has none). A preview is an extra: the
+    /// default appends, then stores the previews separately and only logs if that fails;
+    /// stores that can write both in the append's transaction do so.
+    fn append_with_thumbnails(
+        &self,
+        id: &str,
+        first_seq: u64,
+        frames: &[FrameInput],
+        thumbnails: &[Option<&[u8]>],
+        now_ms: u64,
+    ) -> Result<(), StoreError> {
+        self.append(id, first_seq, frames, now_ms)?;
+        let previews: Vec<(u64, &[u8])> =
+            (first_seq..).zip(thumbnails).filter_map(|(seq, t)| t.map(|jpeg| (seq, jpeg))).collect();
+        if let Err(e) = self.put_thumbnails(id, &previews) {
+            tracing::warn!(session = id, error = %e, "storing frame thumbnails failed; the viewer shows placeholders");
+        }
+        Ok(())
+    }
+
+    /// Stores JPEG previews of stored frames by place index (deleted with the session).
+    /// The default keeps none.
+    fn put_thumbnails(&self, id: &str, thumbnails: &[(u64, &[u8])]) -> Result<(), StoreError> {
+        let _ = (id, thumbnails);
+        Ok(())
+    }
+
+    /// The stored preview of the session's place `seq`, if it has one.
+    fn thumbnail(&self, id: &str, seq: u64) -> Result<Option<Vec<u8>>, StoreError> {
+        let _ = (id, seq);
+        Ok(None)
     }
 
     /// Sessions whose stored row cannot be read at all (ids with why); [`SessionStore::list`]

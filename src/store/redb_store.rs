@@ -11,6 +11,9 @@
 //!   snapshot would need one contiguous region of the file per size, and a growing session
 //!   would leave a trail of freed regions too small for the next one (measured: 2 GiB for
 //!   one hour-long session); small chunks reuse the freed space.
+//! - `thumbnails`: (id, place index) -> the frame's JPEG preview (a `codec` record, a few
+//!   kB), written in the transaction that appends the frame and deleted with the session;
+//!   read one at a time by the viewer, never at restore.
 //!
 //! Faults: an existing file is only ever opened, never initialised (a zero-length or
 //! foreign file is an error, not an empty store). After a failed write (a full disk, an
@@ -39,6 +42,7 @@ const SESSIONS: TableDefinition<&str, &[u8]> = TableDefinition::new("sessions");
 const FRAMES: TableDefinition<(&str, u64), &[u8]> = TableDefinition::new("frames");
 const SNAPSHOTS: TableDefinition<&str, &[u8]> = TableDefinition::new("snapshots");
 const SNAPSHOT_CHUNKS: TableDefinition<(&str, u32), &[u8]> = TableDefinition::new("snapshot_chunks");
+const THUMBNAILS: TableDefinition<(&str, u64), &[u8]> = TableDefinition::new("thumbnails");
 
 /// Snapshot chunk size.
 pub const CHUNK: usize = 1 << 20;
@@ -135,6 +139,7 @@ impl RedbStore {
             txn.open_table(FRAMES)?;
             txn.open_table(SNAPSHOTS)?;
             txn.open_table(SNAPSHOT_CHUNKS)?;
+            txn.open_table(THUMBNAILS)?;
             Ok(())
         })?;
         Ok(store)
@@ -352,8 +357,22 @@ impl SessionStore for RedbStore {
     }
 
     fn append(&self, id: &str, first_seq: u64, frames: &[FrameInput], now_ms: u64) -> Result<(), StoreError> {
+        self.append_with_thumbnails(id, first_seq, frames, &[], now_ms)
+    }
+
+    /// One transaction for the frames and their previews: no second commit (fsync) per
+    /// append, and no preview without its frame.
+    fn append_with_thumbnails(
+        &self,
+        id: &str,
+        first_seq: u64,
+        frames: &[FrameInput],
+        thumbnails: &[Option<&[u8]>],
+        now_ms: u64,
+    ) -> Result<(), StoreError> {
         // Encode outside the transaction: the single writer is held only for the writes.
         let records = frames.iter().map(|f| encode("frame", f)).collect::<Result<Vec<_>, _>>()?;
+        let previews = thumbnail_records(id, (first_seq..).zip(thumbnails).filter_map(|(seq, t)| Some((seq, (*t)?))));
         self.write(|txn| {
             let mut sessions = txn.open_table(SESSIONS)?;
             let mut row = Self::row(&sessions, id)?.ok_or_else(|| StoreError::SessionNotFound(id.to_string()))?;
@@ -364,10 +383,38 @@ impl SessionStore for RedbStore {
             for (seq, record) in (first_seq..).zip(&records) {
                 log.insert((id, seq), record.as_slice())?;
             }
+            let mut table = txn.open_table(THUMBNAILS)?;
+            for (seq, record) in previews.iter().filter(|(seq, _)| *seq < first_seq + records.len() as u64) {
+                table.insert((id, *seq), record.as_slice())?;
+            }
             row.frames += records.len() as u64;
             row.last_active_ms = row.last_active_ms.max(now_ms);
             sessions.insert(id, encode("session row", &row)?.as_slice())?;
             Ok(())
+        })
+    }
+
+    fn put_thumbnails(&self, id: &str, thumbnails: &[(u64, &[u8])]) -> Result<(), StoreError> {
+        let previews = thumbnail_records(id, thumbnails.iter().copied());
+        self.write(|txn| {
+            let row = Self::row(&txn.open_table(SESSIONS)?, id)?
+                .ok_or_else(|| StoreError::SessionNotFound(id.to_string()))?;
+            if let Some(&(seq, _)) = previews.iter().find(|(seq, _)| *seq >= row.frames) {
+                return Err(StoreError::OutOfOrder { session: id.to_string(), stored: row.frames, first_seq: seq });
+            }
+            let mut table = txn.open_table(THUMBNAILS)?;
+            for (seq, record) in &previews {
+                table.insert((id, *seq), record.as_slice())?;
+            }
+            Ok(())
+        })
+    }
+
+    fn thumbnail(&self, id: &str, seq: u64) -> Result<Option<Vec<u8>>, StoreError> {
+        self.read(|txn| {
+            let table = txn.open_table(THUMBNAILS)?;
+            let record = table.get((id, seq))?;
+            record.map(|v| decode::<Vec<u8>>("thumbnail", v.value())).transpose()
         })
     }
 
@@ -525,7 +572,22 @@ fn delete_in(txn: &redb::WriteTransaction, id: &str) -> Result<bool, StoreError>
     txn.open_table(SNAPSHOTS)?.remove(id)?;
     txn.open_table(SNAPSHOT_CHUNKS)?.retain_in((id, 0)..=(id, u32::MAX), |_, _| false)?;
     txn.open_table(FRAMES)?.retain_in((id, 0)..=(id, u64::MAX), |_, _| false)?;
+    txn.open_table(THUMBNAILS)?.retain_in((id, 0)..=(id, u64::MAX), |_, _| false)?;
     Ok(existed)
+}
+
+/// Previews as store records. One that cannot be encoded is left out (the viewer shows a
+/// placeholder): a preview must never cost its frame.
+fn thumbnail_records<'a>(id: &str, previews: impl Iterator<Item = (u64, &'a [u8])>) -> Vec<(u64, Vec<u8>)> {
+    previews
+        .filter_map(|(seq, jpeg)| match encode("thumbnail", &jpeg) {
+            Ok(record) => Some((seq, record)),
+            Err(e) => {
+                tracing::warn!(session = id, seq, error = %e, "thumbnail not stored");
+                None
+            }
+        })
+        .collect()
 }
 
 /// [`Snapshot`]'s layout, borrowing the mapper so saving does not clone it.

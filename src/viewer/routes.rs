@@ -47,8 +47,13 @@ pub trait SessionGraphs: Send + Sync + 'static {
     /// Implementations hold their session lock only for the call.
     fn with_mapper<R>(&self, session: &str, f: impl FnOnce(&Mapper) -> R) -> Option<R>;
 
-    /// The stored JPEG preview of a frame of the session.
-    fn thumbnail(&self, session: &str, frame_id: &str) -> Option<Arc<[u8]>>;
+    /// The stored JPEG preview of a frame of the session; None when the session has no such
+    /// frame or the frame has no preview. May read the store.
+    fn thumbnail(
+        &self,
+        session: &str,
+        frame_id: &str,
+    ) -> impl Future<Output = Result<Option<Vec<u8>>, ViewerError>> + Send;
 
     /// Runs the session's model on a query image without adding it to the graph.
     fn embed_query(
@@ -108,11 +113,12 @@ pub async fn thumbnail<G: SessionGraphs>(
     Path((id, frame_id)): Path<(String, String)>,
 ) -> Result<Response, ViewerError> {
     mapper_of(&*graphs, &id, |_| ())?;
-    let jpeg = graphs.thumbnail(&id, &frame_id).ok_or(ViewerError::ThumbnailNotFound { session: id, frame_id })?;
+    let jpeg =
+        graphs.thumbnail(&id, &frame_id).await?.ok_or(ViewerError::ThumbnailNotFound { session: id, frame_id })?;
     // A frame's image never changes once accepted.
     Ok((
         [(CONTENT_TYPE, "image/jpeg"), (CACHE_CONTROL, "private, max-age=86400, immutable")],
-        axum::body::Bytes::from_owner(jpeg),
+        axum::body::Bytes::from(jpeg),
     )
         .into_response())
 }

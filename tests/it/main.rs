@@ -31,3 +31,4 @@ mod server_store;
 mod store_durability;
 mod viewer_chromium;
 mod viewer_routes;
+mod viewer_scale;

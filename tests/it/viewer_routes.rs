@@ -23,8 +23,8 @@ impl SessionGraphs for FakeGraphs {
         (session == SESSION).then(|| f(&self.mapper.lock().unwrap()))
     }
 
-    fn thumbnail(&self, session: &str, frame_id: &str) -> Option<Arc<[u8]>> {
-        (session == SESSION).then(|| self.thumbnails.get(frame_id).map(|b| b.as_slice().into())).flatten()
+    async fn thumbnail(&self, session: &str, frame_id: &str) -> Result<Option<Vec<u8>>, ViewerError> {
+        Ok((session == SESSION).then(|| self.thumbnails.get(frame_id).cloned()).flatten())
     }
 
     async fn embed_query(&self, _session: &str, query: QueryImage) -> Result<QueryVectors, ViewerError> {
