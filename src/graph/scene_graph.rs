@@ -164,7 +164,9 @@ fn sorted_places(mapper: &Mapper) -> Vec<usize> {
     order
 }
 
-fn detection_record(app: &Appearance) -> ResultsDetection {
+/// A sighting as the exports write it: the label (unknown when it had none), the box in
+/// original pixels, the score (1 when it had none) and the `uniq` (a default from the label).
+pub fn detection_record(app: &Appearance) -> ResultsDetection {
     let label = app.label.unwrap_or(UNKNOWN_LABEL);
     let uniq =
         app.uniq.clone().unwrap_or_else(|| format!("{}:{DETECTOR_SOURCE_ID}", class_name(label).unwrap_or("unknown")));

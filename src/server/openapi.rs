@@ -32,6 +32,7 @@ use crate::server::routes::{events, frames, graph, sessions, stream, system};
         crate::server::viewer_openapi::view_page,
         crate::server::viewer_openapi::app_js,
         crate::server::viewer_openapi::view_graph,
+        crate::server::viewer_openapi::view_lod,
         crate::server::viewer_openapi::thumbnail,
         crate::server::viewer_openapi::subgraph,
         crate::server::viewer_openapi::localize,

@@ -25,6 +25,18 @@ pub fn app_js() {}
               (status = 404, description = "Unknown session", body = crate::server::dto::ErrorBody)))]
 pub fn view_graph() {}
 
+/// Level of detail for large graphs: every node and place-object link, and the place-place
+/// edges a page at a time in one ranked order (each place's strongest edges first, then by
+/// similarity), so a viewer can draw a bounded first picture and add edges after.
+#[utoipa::path(get, path = "/v1/sessions/{id}/view/lod.json", tag = "viewer",
+    params(("id" = String, Path, description = "Session id"),
+           ("offset" = Option<usize>, Query, description = "Place edges to skip in the ranked order; 0 (default) also answers `nodes` and the place-object links"),
+           ("limit" = Option<usize>, Query, description = "Place edges in this page; default 20000, at most 200000")),
+    responses((status = 200, description = "Node-link JSON (`nodes` on the first page only) plus `lod`: `{place_edges, offset, returned, next_offset}` (`next_offset` null after the last page)", content_type = "application/json"),
+              (status = 400, description = "Bad offset or limit", body = crate::server::dto::ErrorBody),
+              (status = 404, description = "Unknown session", body = crate::server::dto::ErrorBody)))]
+pub fn view_lod() {}
+
 /// A frame's JPEG thumbnail (stored with the frame, so it survives a restart).
 #[utoipa::path(get, path = "/v1/sessions/{id}/frames/{frame_id}/thumbnail", tag = "viewer",
     params(("id" = String, Path, description = "Session id"), ("frame_id" = String, Path, description = "Frame id")),

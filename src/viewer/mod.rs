@@ -3,11 +3,13 @@
 //! routes it and other clients use.
 //!
 //! - [`routes`]: axum handlers over any [`routes::SessionGraphs`], and [`routes::viewer_router`].
+//! - [`lod`]: the level-of-detail route for large graphs (place edges ranked, in pages).
 //!
 //! The server implements [`routes::SessionGraphs`] over its sessions
 //! (`server/viewer_backend.rs`) and maps [`routes::ViewerError`] to responses with every
 //! other error (`server/error.rs`); this module imports nothing from the server.
 
+pub mod lod;
 pub mod routes;
 
 use serde_json::{json, Value};

@@ -20,6 +20,7 @@ use crate::graph::mapper::Mapper;
 use crate::graph::subgraph::{subgraph, SubgraphError, SubgraphSeed};
 use crate::pipeline::Detection;
 use crate::service::ServiceError;
+use crate::viewer::lod::{lod_page, LodGraph, LodQuery};
 use crate::viewer::{viewer_graph_json, viewer_html, APP_JS};
 
 pub const APP_JS_PATH: &str = "/v1/viewer/app.js";
@@ -105,6 +106,24 @@ pub async fn view_graph<G: SessionGraphs>(
     Path(id): Path<String>,
 ) -> Result<Json<serde_json::Value>, ViewerError> {
     Ok(Json(mapper_of(&*graphs, &id, viewer_graph_json)?))
+}
+
+/// `GET /v1/sessions/{id}/view/lod.json?offset=&limit=`: the graph a page of ranked place
+/// edges at a time, for drawing large graphs ([`crate::viewer::lod`]).
+pub async fn view_lod<G: SessionGraphs>(
+    State(graphs): State<Arc<G>>,
+    Path(id): Path<String>,
+    query: Result<Query<LodQuery>, QueryRejection>,
+) -> Result<Json<LodGraph>, ViewerError> {
+    let Query(q) = query.map_err(|e| ViewerError::InvalidRequest(e.body_text()))?;
+    let (offset, limit) = q.page().map_err(ViewerError::InvalidRequest)?;
+    // On the blocking pool: a large graph's page takes a while, under the session's lock.
+    let session = id.clone();
+    tokio::task::spawn_blocking(move || graphs.with_mapper(&session, |m| lod_page(m, offset, limit)))
+        .await
+        .map_err(|e| ServiceError::Internal(format!("level-of-detail task failed: {e}")))?
+        .map(Json)
+        .ok_or(ViewerError::SessionNotFound(id))
 }
 
 /// `GET /v1/sessions/{id}/frames/{frame_id}/thumbnail`: the frame's JPEG preview.
@@ -215,6 +234,7 @@ pub fn viewer_router<G: SessionGraphs, S: Clone + Send + Sync + 'static>(graphs:
         .route(APP_JS_PATH, get(app_js))
         .route("/v1/sessions/{id}/view", get(view_page::<G>))
         .route("/v1/sessions/{id}/view/graph.json", get(view_graph::<G>))
+        .route("/v1/sessions/{id}/view/lod.json", get(view_lod::<G>))
         .route("/v1/sessions/{id}/frames/{frame_id}/thumbnail", get(thumbnail::<G>))
         .route("/v1/sessions/{id}/subgraph", get(subgraph_route::<G>))
         .route("/v1/sessions/{id}/localize", post(localize_route::<G>))

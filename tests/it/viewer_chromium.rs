@@ -39,7 +39,7 @@ fn find_chromium() -> Option<PathBuf> {
     })
 }
 
-fn chromium_or_skip() -> Option<PathBuf> {
+pub(crate) fn chromium_or_skip() -> Option<PathBuf> {
     let found = find_chromium();
     if found.is_none() {
         if std::env::var_os("MSG_REQUIRE_CHROMIUM").is_some() {
@@ -52,8 +52,9 @@ fn chromium_or_skip() -> Option<PathBuf> {
     found
 }
 
-/// Runs headless Chromium with `extra` flags on `url`; returns stdout.
-fn run_chromium(chromium: &Path, url: &str, extra: &[String]) -> String {
+/// Runs headless Chromium with `extra` flags (a later `--virtual-time-budget` replaces the
+/// default) on `url`; returns stdout.
+pub(crate) fn run_chromium(chromium: &Path, url: &str, extra: &[String]) -> String {
     let profile = tempfile::tempdir().expect("profile dir");
     let log_path = profile.path().join("chromium.log");
     let log = std::fs::File::create(&log_path).expect("chromium log");
@@ -96,7 +97,7 @@ fn run_chromium(chromium: &Path, url: &str, extra: &[String]) -> String {
 }
 
 /// The value of `data-<name>="..."` on the dumped `<body>`.
-fn body_attr(dom: &str, name: &str) -> String {
+pub(crate) fn body_attr(dom: &str, name: &str) -> String {
     let start = dom.find("<body").unwrap_or_else(|| panic!("no <body> in the dumped DOM:\n{dom}"));
     let tag = &dom[start..start + dom[start..].find('>').expect("end of <body>")];
     let key = format!("data-{name}=\"");
@@ -104,7 +105,7 @@ fn body_attr(dom: &str, name: &str) -> String {
     tag[at..at + tag[at..].find('"').expect("closing quote")].to_string()
 }
 
-fn rendered_counts(dom: &str) -> (usize, usize) {
+pub(crate) fn rendered_counts(dom: &str) -> (usize, usize) {
     assert_eq!(body_attr(dom, "status"), "ready", "the page did not finish rendering");
     (body_attr(dom, "rendered-nodes").parse().unwrap(), body_attr(dom, "rendered-edges").parse().unwrap())
 }

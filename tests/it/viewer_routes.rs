@@ -165,3 +165,82 @@ async fn localize_ranks_places_and_leaves_the_session_alone() {
         "session_not_found"
     );
 }
+
+/// 30 places on an arc (neighbours within ~0.3 rad linked, so a few edges each) and one
+/// object seen in every third place.
+fn arc_graphs() -> Arc<FakeGraphs> {
+    let mut m = Mapper::new(MapperConfig { pp_threshold: 0.95, object_threshold: 0.5 });
+    for i in 0..30 {
+        let t = i as f32 * 0.1;
+        let objects: &[[f32; 2]] = if i % 3 == 0 { &[[1.0, 0.0]] } else { &[] };
+        m.update(frame(&format!("p{i}"), [t.cos(), t.sin()], objects)).unwrap();
+    }
+    Arc::new(FakeGraphs { mapper: Mutex::new(m), thumbnails: HashMap::new() })
+}
+
+fn place_pairs(links: &[Value]) -> Vec<(String, String, f64)> {
+    let mut pairs: Vec<(String, String, f64)> = links
+        .iter()
+        .filter(|l| l["type"] == "place-place")
+        .map(|l| {
+            (
+                l["source"].as_str().unwrap().into(),
+                l["target"].as_str().unwrap().into(),
+                l["similarity"].as_f64().unwrap(),
+            )
+        })
+        .collect();
+    pairs.sort_by(|a, b| (&a.0, &a.1).cmp(&(&b.0, &b.1)));
+    pairs
+}
+
+/// The level-of-detail route: the first page carries the same nodes and place-object links
+/// as `view/graph.json`; pages of place edges, strongest first within each rank, are
+/// disjoint and together are exactly the graph's place edges.
+#[tokio::test]
+async fn lod_pages_hold_every_place_edge_once() {
+    let base = serve(arc_graphs()).await;
+    let lod = |q: &str| get(format!("{base}/v1/sessions/{SESSION}/view/lod.json?{q}"));
+    let full: Value = get(format!("{base}/v1/sessions/{SESSION}/view/graph.json")).await.json().await.unwrap();
+    let full_links = full["links"].as_array().unwrap();
+    let want = place_pairs(full_links);
+    assert!(want.len() > 40, "the arc has enough edges to page: {}", want.len());
+
+    let first: Value = lod("").await.json().await.unwrap();
+    assert_eq!(first["nodes"], full["nodes"]);
+    assert_eq!(
+        first["lod"],
+        json!({"place_edges": want.len(), "offset": 0, "returned": want.len(), "next_offset": null})
+    );
+    let object_links =
+        |links: &Vec<Value>| links.iter().filter(|l| l["type"] == "place-object").cloned().collect::<Vec<_>>();
+    assert_eq!(object_links(first["links"].as_array().unwrap()), object_links(full_links));
+    assert_eq!(place_pairs(first["links"].as_array().unwrap()), want);
+
+    let mut paged = Vec::new();
+    let mut offset = 0;
+    loop {
+        let page: Value = lod(&format!("offset={offset}&limit=7")).await.json().await.unwrap();
+        assert_eq!(page.get("nodes").is_some(), offset == 0, "nodes only on the first page");
+        let links = page["links"].as_array().unwrap();
+        let place: Vec<&Value> = links.iter().filter(|l| l["type"] == "place-place").collect();
+        assert_eq!(page["lod"]["returned"], place.len());
+        assert!(place.len() <= 7);
+        paged.extend(place.into_iter().cloned());
+        match page["lod"]["next_offset"].as_u64() {
+            Some(next) => offset = next as usize,
+            None => break,
+        }
+    }
+    assert_eq!(place_pairs(&paged), want, "the pages are the graph's edges, each once");
+    // Rank 0 (each place's strongest edge) comes first: every place is in the first 30.
+    let head: std::collections::HashSet<&str> =
+        paged[..30].iter().flat_map(|l| [l["source"].as_str().unwrap(), l["target"].as_str().unwrap()]).collect();
+    assert_eq!(head.len(), 30, "every place has an edge among the first page's head");
+
+    let zero: Value = lod("limit=0").await.json().await.unwrap();
+    assert_eq!((zero["lod"]["returned"].clone(), zero["lod"]["next_offset"].clone()), (json!(0), json!(0)));
+    assert_eq!(error_type(lod("limit=200001").await, 400).await, "invalid_request");
+    assert_eq!(error_type(lod("offset=x").await, 400).await, "invalid_request");
+    assert_eq!(error_type(get(format!("{base}/v1/sessions/nope/view/lod.json")).await, 404).await, "session_not_found");
+}

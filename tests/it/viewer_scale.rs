@@ -1,16 +1,20 @@
 //! Issue 12, item 12: the viewer at scale. Thumbnails are kept in the session store, so they
-//! survive a restart and go with the session.
+//! survive a restart and go with the session; a 10,000-place, million-edge session gets its
+//! first picture in headless Chromium within 3 s (level of detail, `src/viewer/lod.rs`).
 //! `cargo test --test it viewer_scale:: -- --nocapture`.
 
 use crate::server_harness;
+use crate::viewer_chromium::{body_attr, chromium_or_skip, rendered_counts, run_chromium};
 
 use std::path::Path;
-use std::sync::Arc;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use msg_server::graph::mapper::{FrameInput, Mapper};
+use msg_server::engine::{Engine, EngineConfig};
+use msg_server::graph::mapper::{DetectionInput, FrameInput, Mapper};
 use msg_server::model::preprocess::BoxSource;
-use msg_server::service::ServiceOptions;
+use msg_server::server::{self, AppState, ModelSpecs, ServerOptions, SharedState};
+use msg_server::service::{NewSession, ServiceOptions};
 use msg_server::store::{MemoryStore, RedbStore, SessionStore, StoreError};
 use serde_json::{json, Value};
 use server_harness::{expect_error, synthetic_frame, Options, TestServer};
@@ -183,4 +187,251 @@ fn default_config() -> msg_server::service::session::SessionConfig {
         box_source: BoxSource::GroundTruth,
         detector: None,
     }
+}
+
+// ---- the big viewer ----
+
+const PLACES: usize = 10_000;
+const CLUSTERS: usize = 50;
+const OBJECTS: usize = 8;
+const PLACE_DIM: usize = 16;
+/// Inside a cluster every pair is linked (similarity above 0.99), across clusters none:
+/// 50 x C(200, 2) = 995,000 place edges.
+const PP_THRESHOLD: f32 = 0.99;
+const PLACE_EDGES: usize = CLUSTERS * (PLACES / CLUSTERS) * (PLACES / CLUSTERS - 1) / 2;
+const FIRST_PAINT_LIMIT: Duration = Duration::from_secs(3);
+/// The page's edges per request and default budget (`EDGE_PAGE`, `EDGE_BUDGET` in
+/// assets/viewer/app.js).
+const EDGE_PAGE: usize = 20_000;
+const EDGE_BUDGET: usize = 100_000;
+
+/// Deterministic values in [-1, 1).
+fn noise(seed: u64) -> impl FnMut() -> f32 {
+    let mut s = seed.wrapping_mul(0x9E37_79B9_7F4A_7C15) | 1;
+    move || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+    }
+}
+
+/// Places interleaved over 50 clusters (as revisits of 50 spots would be), each a random
+/// direction plus a little per-frame noise; one box a frame, over 8 objects.
+fn big_session_frames() -> Vec<FrameInput> {
+    let centres: Vec<Vec<f32>> = (0..CLUSTERS as u64)
+        .map(|c| {
+            let mut r = noise(c + 1);
+            (0..PLACE_DIM).map(|_| r()).collect()
+        })
+        .collect();
+    (0..PLACES)
+        .map(|k| {
+            let mut r = noise(1_000 + k as u64);
+            let place = centres[k % CLUSTERS].iter().map(|v| v + 0.01 * r()).collect();
+            let mut object = vec![0.0; OBJECTS];
+            object[k % OBJECTS] = 1.0;
+            FrameInput {
+                frame_id: format!("{k:05}"),
+                place,
+                detections: vec![DetectionInput {
+                    bbox: [20.0, 20.0, 120.0, 100.0],
+                    vector: object,
+                    label: Some((k % OBJECTS) as i64 + 1),
+                    score: Some(0.9),
+                    uniq: None,
+                }],
+                image_size: (64, 48),
+            }
+        })
+        .collect()
+}
+
+/// Request arrival times the test reads: the page, and the event stream the page opens
+/// right after its first picture.
+#[derive(Default)]
+struct Arrivals {
+    view: Option<Instant>,
+    events: Option<Instant>,
+}
+
+struct Served {
+    base: String,
+    state: SharedState,
+    store: Arc<MemoryStore>,
+    frames: Arc<Vec<FrameInput>>,
+    arrivals: Arc<Mutex<Arrivals>>,
+    stop: tokio::sync::oneshot::Sender<()>,
+    task: tokio::task::JoinHandle<std::io::Result<()>>,
+}
+
+/// A server over a memory store, its router recording [`Arrivals`].
+async fn serve_over_memory() -> Served {
+    let opts = Options::tiny();
+    let engine = Arc::new(
+        Engine::start(server::model_loader(opts.model()).unwrap(), EngineConfig { max_batch: 8, queue_capacity: 64 })
+            .unwrap(),
+    );
+    let specs = ModelSpecs { dinov2: "tiny".into(), aomsg: Some("tiny".into()), device: "cpu".into(), detector: None };
+    let store = Arc::new(MemoryStore::new());
+    let options = ServerOptions {
+        service: ServiceOptions { store: store.clone(), ..ServiceOptions::default() },
+        ..ServerOptions::default()
+    };
+    let state = AppState::with_options(opts.limits.clone(), engine.clone(), specs, options);
+    let arrivals = Arc::new(Mutex::new(Arrivals::default()));
+    let seen = arrivals.clone();
+    let app = server::router(state.clone()).layer(axum::middleware::from_fn(
+        move |req: axum::extract::Request, next: axum::middleware::Next| {
+            let path = req.uri().path();
+            let mut a = seen.lock().unwrap();
+            if path.ends_with("/view") {
+                a.view.get_or_insert_with(Instant::now);
+            } else if path.ends_with("/events") {
+                a.events.get_or_insert_with(Instant::now);
+            }
+            drop(a);
+            next.run(req)
+        },
+    ));
+    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+    let base = format!("http://{}", listener.local_addr().unwrap());
+    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+    let task = tokio::spawn(async move {
+        axum::serve(listener, app)
+            .with_graceful_shutdown(async move {
+                let _ = stopped.await;
+            })
+            .await
+    });
+    // The model loading in the background would compete with the page for the CPU.
+    engine.wait_ready().await.expect("model loads");
+    Served { base, state, store, frames: Arc::new(big_session_frames()), arrivals, stop, task }
+}
+
+/// A new copy of the big session: created as the server creates one, its frames written
+/// to the store, then loaded the way a restart loads sessions (the log replayed through the
+/// mapper). Earlier copies must be deleted first (a restore reloads every stored session).
+async fn add_big_session(served: &Served) -> String {
+    let (state, store, frames) = (served.state.clone(), served.store.clone(), served.frames.clone());
+    tokio::task::spawn_blocking(move || {
+        let started = Instant::now();
+        let config = state
+            .service
+            .session_config(NewSession {
+                pp_threshold: Some(PP_THRESHOLD),
+                object_threshold: Some(0.5),
+                box_source: Some(BoxSource::GroundTruth),
+                ..NewSession::default()
+            })
+            .unwrap();
+        let id = state.service.create_session(config).unwrap().id.clone();
+        store.append(&id, 0, &frames, 1).unwrap();
+        let report = state.service.restore_sessions().unwrap();
+        assert_eq!((report.sessions, report.failed.len()), (1, 0));
+        eprintln!("big session: {PLACES} places written and restored in {:.1} s", started.elapsed().as_secs_f64());
+        id
+    })
+    .await
+    .unwrap()
+}
+
+async fn chromium_async(chromium: &Path, url: String, extra: Vec<String>) -> String {
+    let chromium = chromium.to_path_buf();
+    tokio::task::spawn_blocking(move || run_chromium(&chromium, &url, &extra)).await.unwrap()
+}
+
+/// 10,000 places and 995,000 place edges: the first picture (all nodes, the strongest
+/// place edges) within 3 s of the page being asked for, measured at the server from the
+/// page request to the event-stream request the page makes right after drawing it; left
+/// alone, the page then adds ranked edges a page at a time, up to its budget (100,000).
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_million_edge_session_paints_within_3_s() {
+    let Some(chromium) = chromium_or_skip() else {
+        return;
+    };
+    let test_started = Instant::now();
+    let served = serve_over_memory().await;
+    let http = reqwest::Client::new();
+    let delete = |id: String| {
+        let url = format!("{}/v1/sessions/{id}", served.base);
+        let http = http.clone();
+        async move { assert_eq!(http.delete(url).send().await.unwrap().status(), 204) }
+    };
+
+    let id = add_big_session(&served).await;
+    let (nodes, place_edges) = served
+        .state
+        .service
+        .session(&id)
+        .map(|e| {
+            let live = e.lock();
+            let m = live.session.mapper();
+            (m.places().len() + m.objects().len(), m.places().iter().map(|p| p.edges.len()).sum::<usize>() / 2)
+        })
+        .unwrap();
+    assert_eq!((nodes, place_edges), (PLACES + OBJECTS, PLACE_EDGES), "the session has the intended shape");
+
+    // Left alone (no live updates), the page adds edge pages up to its budget, strongest
+    // first, and draws every node.
+    let view = format!("{}/v1/sessions/{id}/view?live=0", served.base);
+    let dom = chromium_async(&chromium, view, vec!["--dump-dom".into()]).await;
+    // How many pages arrive before the browser's clock runs out depends on the machine's
+    // load; at least one after the first, whole pages, never past the budget.
+    let loaded: usize = body_attr(&dom, "place-edges-loaded").parse().unwrap();
+    assert!(
+        loaded > EDGE_PAGE && loaded <= EDGE_BUDGET && loaded.is_multiple_of(EDGE_PAGE),
+        "{loaded} place edges loaded"
+    );
+    assert_eq!(rendered_counts(&dom), (PLACES + OBJECTS, loaded + PLACES), "drawn (nodes, edges)");
+    eprintln!("without live updates: {loaded} of {PLACE_EDGES} place edges loaded and drawn");
+    assert_eq!(body_attr(&dom, "place-edges-total"), PLACE_EDGES.to_string());
+    delete(id).await;
+
+    // Live: the wall-clock first paint, in a fresh browser on a freshly restored session.
+    // Other tests share the CPU, which can only slow a run down: up to three tries, and
+    // the best must be within the limit.
+    let mut tries = Vec::new();
+    for _ in 0..3 {
+        let id = add_big_session(&served).await;
+        *served.arrivals.lock().unwrap() = Arrivals::default();
+        let view = format!("{}/v1/sessions/{id}/view", served.base);
+        let live = {
+            let chromium = chromium.clone();
+            let flags = ["--dump-dom".to_string(), "--virtual-time-budget=3000".to_string()];
+            tokio::task::spawn_blocking(move || run_chromium(&chromium, &view, &flags))
+        };
+        let deadline = Instant::now() + Duration::from_secs(60);
+        let first_paint = loop {
+            let (view, events) = {
+                let a = served.arrivals.lock().unwrap();
+                (a.view, a.events)
+            };
+            if let (Some(view), Some(events)) = (view, events) {
+                break events - view;
+            }
+            assert!(Instant::now() < deadline, "the page did not draw within 60 s");
+            tokio::time::sleep(Duration::from_millis(10)).await;
+        };
+        // Deleting the session ends the event stream, which lets the browser's clock run out.
+        delete(id).await;
+        let dom = live.await.unwrap();
+        assert_eq!(rendered_counts(&dom).0, PLACES + OBJECTS, "every node is drawn");
+        let in_page: u64 = body_attr(&dom, "first-paint-ms").parse().unwrap();
+        eprintln!(
+            "big viewer ({PLACES} places, {PLACE_EDGES} place edges): first paint {} ms at the server \
+             (page request -> event stream; {in_page} ms by the page's clock)",
+            first_paint.as_millis()
+        );
+        tries.push(first_paint);
+        if first_paint < FIRST_PAINT_LIMIT {
+            break;
+        }
+    }
+    let best = tries.iter().min().unwrap();
+    assert!(*best < FIRST_PAINT_LIMIT, "first paint took {tries:?}");
+
+    let _ = served.stop.send(());
+    served.task.await.unwrap().unwrap();
+    eprintln!("test took {:.1} s", test_started.elapsed().as_secs_f64());
 }
