@@ -21,6 +21,7 @@ use crate::graph::scene_graph::GraphExport;
 use crate::graph::subgraph::{subgraph, SubgraphError, SubgraphSeed};
 use crate::pipeline::Detection;
 use crate::service::ServiceError;
+use crate::viewer::lod::{lod_page, LodGraph, LodQuery};
 use crate::viewer::streamed::streamed_response;
 use crate::viewer::{viewer_html, APP_JS};
 
@@ -49,8 +50,13 @@ pub trait SessionGraphs: Send + Sync + 'static {
     /// Implementations hold their session lock only for the call.
     fn with_mapper<R>(&self, session: &str, f: impl FnOnce(&Mapper) -> R) -> Option<R>;
 
-    /// The stored JPEG preview of a frame of the session.
-    fn thumbnail(&self, session: &str, frame_id: &str) -> Option<Arc<[u8]>>;
+    /// The stored JPEG preview of a frame of the session; None when the session has no such
+    /// frame or the frame has no preview. May read the store.
+    fn thumbnail(
+        &self,
+        session: &str,
+        frame_id: &str,
+    ) -> impl Future<Output = Result<Option<Vec<u8>>, ViewerError>> + Send;
 
     /// Runs the session's model on a query image without adding it to the graph.
     fn embed_query(
@@ -111,17 +117,36 @@ pub async fn view_graph<G: SessionGraphs>(
     Ok(streamed_response("application/json", move |w| export.write_viewer_graph(w)))
 }
 
+/// `GET /v1/sessions/{id}/view/lod.json?offset=&limit=`: the graph a page of ranked place
+/// edges at a time, for drawing large graphs ([`crate::viewer::lod`]).
+pub async fn view_lod<G: SessionGraphs>(
+    State(graphs): State<Arc<G>>,
+    Path(id): Path<String>,
+    query: Result<Query<LodQuery>, QueryRejection>,
+) -> Result<Json<LodGraph>, ViewerError> {
+    let Query(q) = query.map_err(|e| ViewerError::InvalidRequest(e.body_text()))?;
+    let (offset, limit) = q.page().map_err(ViewerError::InvalidRequest)?;
+    // On the blocking pool: a large graph's page takes a while, under the session's lock.
+    let session = id.clone();
+    tokio::task::spawn_blocking(move || graphs.with_mapper(&session, |m| lod_page(m, offset, limit)))
+        .await
+        .map_err(|e| ServiceError::Internal(format!("level-of-detail task failed: {e}")))?
+        .map(Json)
+        .ok_or(ViewerError::SessionNotFound(id))
+}
+
 /// `GET /v1/sessions/{id}/frames/{frame_id}/thumbnail`: the frame's JPEG preview.
 pub async fn thumbnail<G: SessionGraphs>(
     State(graphs): State<Arc<G>>,
     Path((id, frame_id)): Path<(String, String)>,
 ) -> Result<Response, ViewerError> {
     mapper_of(&*graphs, &id, |_| ())?;
-    let jpeg = graphs.thumbnail(&id, &frame_id).ok_or(ViewerError::ThumbnailNotFound { session: id, frame_id })?;
+    let jpeg =
+        graphs.thumbnail(&id, &frame_id).await?.ok_or(ViewerError::ThumbnailNotFound { session: id, frame_id })?;
     // A frame's image never changes once accepted.
     Ok((
         [(CONTENT_TYPE, "image/jpeg"), (CACHE_CONTROL, "private, max-age=86400, immutable")],
-        axum::body::Bytes::from_owner(jpeg),
+        axum::body::Bytes::from(jpeg),
     )
         .into_response())
 }
@@ -218,6 +243,7 @@ pub fn viewer_router<G: SessionGraphs, S: Clone + Send + Sync + 'static>(graphs:
         .route(APP_JS_PATH, get(app_js))
         .route("/v1/sessions/{id}/view", get(view_page::<G>))
         .route("/v1/sessions/{id}/view/graph.json", get(view_graph::<G>))
+        .route("/v1/sessions/{id}/view/lod.json", get(view_lod::<G>))
         .route("/v1/sessions/{id}/frames/{frame_id}/thumbnail", get(thumbnail::<G>))
         .route("/v1/sessions/{id}/subgraph", get(subgraph_route::<G>))
         .route("/v1/sessions/{id}/localize", post(localize_route::<G>))

@@ -23,13 +23,14 @@ async fn an_expired_session_leaves_nothing_behind() {
     tokio::spawn(srv.state.service.clone().expire_idle_sessions());
     let id = srv.create_session(json!({})).await;
     assert_eq!(srv.post_frames_json(&id, &[frame_with_thumbnail("f1", 1)]).await.status(), 200);
-    assert!(srv.state.service.thumbnails.get(&id, "f1").is_some());
+    let stored_thumbnail = || srv.state.service.store.thumbnail(&id, 0).unwrap();
+    assert!(stored_thumbnail().is_some());
     let deadline = Instant::now() + Duration::from_secs(10);
     while srv.state.service.session(&id).is_ok() {
         assert!(Instant::now() < deadline, "the session did not expire");
         tokio::time::sleep(Duration::from_millis(50)).await;
     }
-    assert!(srv.state.service.thumbnails.get(&id, "f1").is_none(), "thumbnails expire with the session");
+    assert!(stored_thumbnail().is_none(), "thumbnails expire with the session");
     for path in [
         format!("/v1/sessions/{id}"),
         format!("/v1/sessions/{id}/frames/f1/thumbnail"),

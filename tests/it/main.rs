@@ -36,4 +36,5 @@ mod slow_clients;
 mod store_durability;
 mod viewer_chromium;
 mod viewer_routes;
+mod viewer_scale;
 mod viewer_token;
