@@ -13,7 +13,9 @@ use crate::model::preprocess::{box_to_model_space, pixel_values, BoxSource, RgbF
 pub struct Detection {
     /// `[x1, y1, x2, y2]` in original-image pixels.
     pub bbox: [f32; 4],
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    /// A 32-bit class index (stored wide): in that range a whole number written as a float
+    /// (`38.0`) is read exactly, which serde_json does not promise past 2^53 / 10.
+    #[serde(default, skip_serializing_if = "Option::is_none", deserialize_with = "whole_number::option_i32")]
     pub label: Option<i64>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub score: Option<f32>,
@@ -131,6 +133,79 @@ pub fn mapper_input(
     }
 }
 
+/// Integers as JSON counts them: `38.0` is the integer 38 (JSON Schema's `integer`, and
+/// clients that write every number as a float), `38.5` is no integer. Plain serde refuses
+/// `38.0` for an integer field, which refused requests their schema allows.
+pub mod whole_number {
+    use std::fmt;
+    use std::marker::PhantomData;
+
+    use serde::de::{self, Deserializer, Visitor};
+
+    struct Whole<T>(PhantomData<T>);
+
+    impl<T: TryFrom<i128>> Visitor<'_> for Whole<T> {
+        type Value = T;
+
+        fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+            write!(f, "an integer in the range of {}", std::any::type_name::<T>())
+        }
+
+        fn visit_i128<E: de::Error>(self, v: i128) -> Result<T, E> {
+            T::try_from(v).map_err(|_| E::invalid_value(de::Unexpected::Other(&v.to_string()), &self))
+        }
+
+        fn visit_i64<E: de::Error>(self, v: i64) -> Result<T, E> {
+            self.visit_i128(v.into())
+        }
+
+        fn visit_u64<E: de::Error>(self, v: u64) -> Result<T, E> {
+            self.visit_i128(v.into())
+        }
+
+        fn visit_f64<E: de::Error>(self, v: f64) -> Result<T, E> {
+            // Below 2^64 in magnitude a whole f64 converts to i128 exactly.
+            if v.fract() == 0.0 && v.abs() < 18_446_744_073_709_551_616.0 {
+                self.visit_i128(v as i128)
+            } else {
+                Err(E::invalid_type(de::Unexpected::Float(v), &self))
+            }
+        }
+    }
+
+    struct Optional<T>(PhantomData<T>);
+
+    impl<'de, T: TryFrom<i128>> Visitor<'de> for Optional<T> {
+        type Value = Option<T>;
+
+        fn expecting(&self, f: &mut fmt::Formatter) -> fmt::Result {
+            f.write_str("an integer or null")
+        }
+
+        fn visit_none<E: de::Error>(self) -> Result<Option<T>, E> {
+            Ok(None)
+        }
+
+        fn visit_unit<E: de::Error>(self) -> Result<Option<T>, E> {
+            Ok(None)
+        }
+
+        fn visit_some<D: Deserializer<'de>>(self, d: D) -> Result<Option<T>, D::Error> {
+            d.deserialize_any(Whole(PhantomData)).map(Some)
+        }
+    }
+
+    /// For `Option<integer>` fields: null, absent (with `#[serde(default)]`) or a whole number.
+    pub fn option<'de, D: Deserializer<'de>, T: TryFrom<i128>>(d: D) -> Result<Option<T>, D::Error> {
+        d.deserialize_option(Optional(PhantomData))
+    }
+
+    /// [`option`] for a 32-bit value kept in an `i64`.
+    pub fn option_i32<'de, D: Deserializer<'de>>(d: D) -> Result<Option<i64>, D::Error> {
+        option::<D, i32>(d).map(|v| v.map(i64::from))
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -163,5 +238,21 @@ mod tests {
         assert_eq!(s.prepare().boxes_224[0], [9.0, 23.0, 87.0, 175.0]);
         s.box_source = BoxSource::Detector;
         assert!((s.prepare().boxes_224[0][0] - 9.1875).abs() < 1e-6);
+    }
+
+    #[test]
+    fn labels_are_integers_as_json_counts_them() {
+        let label = |json: &str| serde_json::from_str::<Detection>(json).map(|d| d.label);
+        assert_eq!(label(r#"{"bbox": [0, 0, 1, 1]}"#).unwrap(), None);
+        assert_eq!(label(r#"{"bbox": [0, 0, 1, 1], "label": null}"#).unwrap(), None);
+        assert_eq!(label(r#"{"bbox": [0, 0, 1, 1], "label": 38}"#).unwrap(), Some(38));
+        assert_eq!(label(r#"{"bbox": [0, 0, 1, 1], "label": 38.0}"#).unwrap(), Some(38));
+        assert_eq!(label(r#"{"bbox": [0, 0, 1, 1], "label": -5e3}"#).unwrap(), Some(-5000));
+        assert_eq!(label(r#"{"bbox": [0, 0, 1, 1], "label": -2147483648.0}"#).unwrap(), Some(i64::from(i32::MIN)));
+        assert_eq!(label(r#"{"bbox": [0, 0, 1, 1], "label": 2147483647}"#).unwrap(), Some(i64::from(i32::MAX)));
+        for bad in ["38.5", "1e300", "2147483648", "-2012111693875951.0", "\"38\"", "true"] {
+            let json = format!(r#"{{"bbox": [0, 0, 1, 1], "label": {bad}}}"#);
+            assert!(label(&json).is_err(), "label {bad} was accepted");
+        }
     }
 }

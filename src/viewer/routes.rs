@@ -176,6 +176,7 @@ pub struct LocalizeRequest {
     #[serde(default)]
     pub detections: Vec<Detection>,
     /// Places to return; default 5, at most [`MAX_LOCALIZE_K`].
+    #[serde(default, deserialize_with = "crate::pipeline::whole_number::option")]
     pub k: Option<usize>,
 }
 
