@@ -4,6 +4,7 @@
 use serde::{Deserialize, Serialize};
 use utoipa::ToSchema;
 
+use crate::graph::frame_id::{check_frame_id, MAX_FRAME_ID_BYTES};
 use crate::model::embedder::Mode;
 use crate::model::preprocess::BoxSource;
 use crate::pipeline::Detection;
@@ -71,8 +72,10 @@ pub struct CreateSession {
     /// Must be the server's mode (`GET /info`); another mode is refused with 422.
     pub mode: Option<ModeName>,
     /// Place-place cosine threshold (strict `>`); default: the server's, else the published one for the mode.
+    #[schema(minimum = -1.0, maximum = 1.0)]
     pub pp_threshold: Option<f32>,
     /// Object association threshold (strict `>`).
+    #[schema(minimum = -1.0, maximum = 1.0)]
     pub object_threshold: Option<f32>,
     /// How the client's boxes are scaled (default `detector`: boxes from a detector, as floats).
     pub box_source: Option<BoxSourceName>,
@@ -86,7 +89,9 @@ pub struct CreateSession {
 #[derive(Debug, Default, Deserialize, Serialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct ModelBoxesIn {
-    /// Class names separated by ` . `, e.g. `"chair . table ."`; at most 256 tokens.
+    /// Class names separated by ` . `, e.g. `"chair . table ."`; at most 256 tokens, and at
+    /// least one name (a character other than dots and white space).
+    #[schema(pattern = r"[^.\s]")]
     pub prompt: Option<String>,
     /// Keep a box when its best token's probability is above this; in (0, 1).
     #[schema(exclusive_minimum = 0.0, exclusive_maximum = 1.0)]
@@ -171,12 +176,15 @@ pub struct UnreadableSession {
 /// A detection in original-image pixels.
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
 pub struct DetectionIn {
-    /// `[x1, y1, x2, y2]`, inside the image, x1 <= x2, y1 <= y2.
+    #[schema(schema_with = bbox_schema)]
     pub bbox: [f32; 4],
-    /// Class index (see the published class list).
-    #[serde(default)]
+    /// Class index (see the published class list), 32-bit.
+    #[serde(default, deserialize_with = "crate::pipeline::whole_number::option_i32")]
+    #[schema(value_type = Option<i32>)]
     pub label: Option<i64>,
+    /// Any finite number.
     #[serde(default)]
+    #[schema(minimum = -3.4028235e38, maximum = 3.4028235e38)]
     pub score: Option<f32>,
     /// `"<class>:<source id>"`, kept through to `results.json`.
     #[serde(default)]
@@ -193,9 +201,9 @@ impl From<DetectionIn> for Detection {
 #[derive(Clone, Debug, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FrameIn {
-    /// Unique within the session.
+    #[schema(schema_with = frame_id_schema)]
     pub frame_id: String,
-    /// PNG or JPEG bytes, standard base64.
+    #[schema(schema_with = image_base64_schema)]
     pub image_base64: String,
     /// Omit (or leave empty) for a place-only frame.
     #[serde(default)]
@@ -221,7 +229,8 @@ impl FrameIn {
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
 #[serde(deny_unknown_fields)]
 pub struct FramesRequest {
-    /// Applied in this order.
+    /// Applied in this order; at least one, at most the server's queue capacity (`/info`).
+    #[schema(min_items = 1)]
     pub frames: Vec<FrameIn>,
 }
 
@@ -240,6 +249,15 @@ pub struct StreamError {
     pub frame_id: Option<String>,
     pub error: String,
     pub error_type: String,
+}
+
+/// One line of the `/stream` reply (one WebSocket message): the frame's delta, or why it
+/// was not applied.
+#[derive(Debug, Serialize, Deserialize, ToSchema)]
+#[serde(untagged)]
+pub enum StreamLine {
+    Delta(FrameDelta),
+    Error(StreamError),
 }
 
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
@@ -328,4 +346,107 @@ pub struct DetectorOut {
     pub default_prompt: String,
     pub default_box_threshold: f32,
     pub default_text_threshold: f32,
+}
+
+/// The largest finite `f32`: JSON numbers above it parse to infinity, which boxes refuse.
+const F32_MAX: f64 = f32::MAX as f64;
+
+/// `[x1, y1, x2, y2]`: exactly four finite, non-negative numbers (the schema cannot say the
+/// rest of the rule: x1 <= x2, y1 <= y2, inside the image; 422 otherwise).
+fn bbox_schema() -> utoipa::openapi::schema::Array {
+    use utoipa::openapi::schema::{ArrayBuilder, ObjectBuilder, SchemaFormat, Type};
+    ArrayBuilder::new()
+        .items(
+            ObjectBuilder::new()
+                .schema_type(Type::Number)
+                .format(Some(SchemaFormat::KnownFormat(utoipa::openapi::KnownFormat::Float)))
+                .minimum(Some(0.0))
+                .maximum(Some(F32_MAX)),
+        )
+        .min_items(Some(4))
+        .max_items(Some(4))
+        .description(Some("`[x1, y1, x2, y2]` in original pixels, inside the image, x1 <= x2, y1 <= y2."))
+        .build()
+}
+
+/// The frame-id rule ([`check_frame_id`]) as a JSON Schema `pattern`, computed from the rule
+/// itself so the two cannot drift: a character class of every Basic Multilingual Plane
+/// character the rule refuses. (Astral noncharacters are refused too but left out: ECMA
+/// patterns without the `u` flag see astral characters as surrogate pairs.)
+pub fn frame_id_pattern() -> String {
+    format!("^[^{}]+$", frame_id_refused_class())
+}
+
+/// The inside of a character class (`\uXXXX` and `\uXXXX-\uXXXX` items) of the BMP
+/// characters [`check_frame_id`] refuses.
+fn frame_id_refused_class() -> String {
+    use std::fmt::Write as _;
+    let mut refused: Vec<(u32, u32)> = Vec::new();
+    for c in (0..=0xFFFFu32).filter_map(char::from_u32) {
+        if check_frame_id(c.encode_utf8(&mut [0; 4])).is_ok() {
+            continue;
+        }
+        let u = c as u32;
+        match refused.last_mut() {
+            Some((_, end)) if *end + 1 == u => *end = u,
+            _ => refused.push((u, u)),
+        }
+    }
+    let mut class = String::new();
+    for (start, end) in refused {
+        let _ = match end - start {
+            0 => write!(class, "\\u{start:04X}"),
+            1 => write!(class, "\\u{start:04X}\\u{end:04X}"),
+            _ => write!(class, "\\u{start:04X}-\\u{end:04X}"),
+        };
+    }
+    class
+}
+
+fn frame_id_schema() -> utoipa::openapi::schema::Object {
+    frame_id_string(frame_id_pattern(), String::new())
+}
+
+/// A frame id as a multipart part name: the frame-id rule, and no `\` at the end, where the
+/// form parser takes `\"` for an escaped quote and reads past the name (the form encoding
+/// browsers use escapes `"` but not `\`).
+pub(crate) fn part_name_schema() -> utoipa::openapi::schema::Object {
+    let class = frame_id_refused_class();
+    frame_id_string(format!(r"^[^{class}]*[^{class}\\]$"), ", not ending in a backslash".into())
+}
+
+fn frame_id_string(pattern: String, more: String) -> utoipa::openapi::schema::Object {
+    use utoipa::openapi::schema::{ObjectBuilder, Type};
+    ObjectBuilder::new()
+        .schema_type(Type::String)
+        .min_length(Some(1))
+        // The rule counts bytes of UTF-8; `maxLength` counts characters, so it is the bound
+        // for ASCII ids and a longer multi-byte id is refused (400) within it.
+        .max_length(Some(MAX_FRAME_ID_BYTES))
+        .pattern(Some(pattern))
+        .description(Some(format!(
+            "Unique within the session; printable characters only, no white space, at most {MAX_FRAME_ID_BYTES} bytes of UTF-8{more}."
+        )))
+        .build()
+}
+
+/// White space Rust's `str::trim` removes (Unicode `White_Space`), spelled out: `\s` means
+/// other sets in other regex dialects.
+const TRIMMED: &str = r"[\t\n\u000B\f\r \u0085\u00A0\u1680\u2000-\u200A\u2028\u2029\u202F\u205F\u3000]*";
+
+/// Standard, padded base64 as the decoder accepts it: canonical (the unused bits of the
+/// last character are zero), white space around it only.
+pub fn base64_pattern() -> String {
+    let b64 = "[A-Za-z0-9+/]";
+    format!("^{TRIMMED}(?:{b64}{{4}})*(?:{b64}[AQgw]==|{b64}{{2}}[AEIMQUYcgkosw048]=)?{TRIMMED}$")
+}
+
+pub(crate) fn image_base64_schema() -> utoipa::openapi::schema::Object {
+    use utoipa::openapi::schema::{ObjectBuilder, Type};
+    ObjectBuilder::new()
+        .schema_type(Type::String)
+        .content_encoding("base64")
+        .pattern(Some(base64_pattern()))
+        .description(Some("PNG or JPEG bytes, standard base64 (400 when they are not an image of either kind)."))
+        .build()
 }

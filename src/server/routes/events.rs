@@ -14,7 +14,7 @@ use axum::response::{IntoResponse, Response};
 use futures_util::Stream;
 use tokio::sync::broadcast::error::RecvError;
 
-use crate::server::dto::{ErrorBody, FrameDelta};
+use crate::server::dto::ErrorBody;
 use crate::server::error::ApiError;
 use crate::server::state::SharedState;
 use crate::service::events::Event;
@@ -24,8 +24,45 @@ use crate::service::SessionEntry;
 #[into_params(parameter_in = Query)]
 pub struct EventsQuery {
     /// Same as the `Last-Event-ID` header (the header wins).
+    #[param(maximum = 18446744073709551615usize)]
     pub last_event_id: Option<u64>,
 }
+
+/// The resume header, described for the document (the handler reads the raw header).
+#[derive(utoipa::IntoParams)]
+#[into_params(parameter_in = Header)]
+#[allow(dead_code)]
+struct EventsHeaders {
+    /// Resume after this event id.
+    #[param(rename = "Last-Event-ID", nullable = false, maximum = 18446744073709551615usize)]
+    last_event_id: Option<u64>,
+}
+
+/// One Server-Sent Event as the stream carries it: `event: delta`, `id: <seq>`, `data:` the
+/// `FrameDelta` as JSON. Described by hand for `contentSchema`, which utoipa lacks.
+pub struct DeltaEvent;
+
+impl utoipa::PartialSchema for DeltaEvent {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        use utoipa::openapi::schema::{ObjectBuilder, Type};
+        let data = ObjectBuilder::new().schema_type(Type::String).content_media_type("application/json").extensions(
+            Some(utoipa::openapi::extensions::Extensions::from_iter([(
+                "contentSchema",
+                serde_json::json!({"$ref": "#/components/schemas/FrameDelta"}),
+            )])),
+        );
+        ObjectBuilder::new()
+            .property("event", ObjectBuilder::new().schema_type(Type::String).enum_values(Some(["delta"])))
+            .property("id", ObjectBuilder::new().schema_type(Type::String).pattern(Some("^[0-9]+$")))
+            .property("data", data)
+            .required("event")
+            .required("id")
+            .required("data")
+            .into()
+    }
+}
+
+impl utoipa::ToSchema for DeltaEvent {}
 
 struct Follow {
     entry: Arc<SessionEntry>,
@@ -73,10 +110,9 @@ fn follow(entry: Arc<SessionEntry>, after: Option<u64>) -> impl Stream<Item = Re
 /// Follow a session's graph deltas (`text/event-stream`, event name `delta`, data a
 /// `FrameDelta`, id its `seq`).
 #[utoipa::path(get, path = "/v1/sessions/{id}/events", tag = "frames",
-    params(("id" = String, Path, description = "Session id"), EventsQuery,
-        ("Last-Event-ID" = Option<u64>, Header, description = "Resume after this event id")),
+    params(("id" = String, Path, description = "Session id"), EventsQuery, EventsHeaders),
     responses(
-        (status = 200, description = "Event stream of deltas", content((FrameDelta = "text/event-stream"))),
+        (status = 200, description = "Event stream of deltas", content((DeltaEvent = "text/event-stream"))),
         (status = 400, body = ErrorBody),
         (status = 404, body = ErrorBody),
     ))]

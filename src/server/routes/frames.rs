@@ -18,17 +18,48 @@ use crate::service::ingest::{self, RawFrame};
 use crate::service::ServiceError;
 
 /// The multipart form: one binary part per frame, named by its frame id (part order is
-/// apply order), and an optional `detections` part.
-#[derive(ToSchema)]
-#[allow(dead_code)]
-pub struct FramesMultipart {
-    /// JSON `{frame_id: [{bbox: [x1, y1, x2, y2], label?, score?, uniq?}]}` in original
-    /// pixels. Frames without an entry build place nodes only.
-    detections: Option<String>,
-    /// Image parts (PNG/JPEG), any other name: the part name is the frame id.
-    #[schema(value_type = String, format = Binary)]
-    frame_id: Vec<u8>,
+/// apply order), and an optional `detections` part. Described by hand: the part names are
+/// frame ids, which utoipa's derive cannot say.
+pub struct FramesMultipart;
+
+impl utoipa::PartialSchema for FramesMultipart {
+    fn schema() -> utoipa::openapi::RefOr<utoipa::openapi::schema::Schema> {
+        use utoipa::openapi::schema::{KnownFormat, ObjectBuilder, SchemaFormat, Type};
+        let image = |description: &str| {
+            ObjectBuilder::new()
+                .schema_type(Type::String)
+                .format(Some(SchemaFormat::KnownFormat(KnownFormat::Binary)))
+                .description(Some(description))
+        };
+        ObjectBuilder::new()
+            .description(Some(
+                "One image part (PNG/JPEG) per frame, named by its frame id (part order is apply order; \
+                 `frame_id` stands for any name), and an optional `detections` part.",
+            ))
+            .property(
+                "detections",
+                ObjectBuilder::new().schema_type(Type::String).content_media_type("application/json").description(
+                    Some(
+                        "JSON `{part name: [{bbox: [x1, y1, x2, y2], label?, score?, uniq?}]}` in original pixels, \
+                     keyed by image part names. Frames without an entry build place nodes only.",
+                    ),
+                ),
+            )
+            .property("frame_id", image("An image part; its name is the frame id."))
+            .additional_properties(Some(image("More image parts, each named by its frame id.")))
+            .property_names(Some(crate::server::dto::part_name_schema()))
+            // At least one image part: two parts, or one that is not `detections`. utoipa has
+            // no `anyOf` keyword on an object; extensions built from pairs are written verbatim.
+            .min_properties(Some(1))
+            .extensions(Some(utoipa::openapi::extensions::Extensions::from_iter([(
+                "anyOf",
+                serde_json::json!([{"minProperties": 2}, {"properties": {"detections": false}}]),
+            )])))
+            .into()
+    }
 }
+
+impl ToSchema for FramesMultipart {}
 
 fn multipart_error(limit: usize) -> impl Fn(axum::extract::multipart::MultipartError) -> ApiError {
     move |e| {
@@ -92,7 +123,10 @@ fn is_json(content_type: &str) -> bool {
         (FramesMultipart = "multipart/form-data"),
     )),
     responses(
-        (status = 200, description = "One delta per frame, in order", body = FramesResponse),
+        (status = 200, description = "One delta per frame, in order", body = FramesResponse, links(
+            ("Thumbnail" = (operation_id = "thumbnail", parameters(("id" = "$request.path.id"), ("frame_id" = "$response.body#/frames/0/frame_id")))),
+            ("GetSession" = (operation_id = "get_session", parameters(("id" = "$request.path.id")))),
+        )),
         (status = 400, description = "Malformed JSON/multipart, undecodable image, bad base64", body = ErrorBody),
         (status = 404, description = "Unknown session", body = ErrorBody),
         (status = 409, description = "Frame id already in the session or repeated", body = ErrorBody),

@@ -79,10 +79,24 @@ async fn blocking<T: Send + 'static>(
 }
 
 /// Create a session. The body is optional; an empty body takes every default.
+// `openapi::OptionalBodies` marks the body optional: utoipa only does that for an
+// `Option<_>` body, whose schema would then admit a JSON `null` (refused).
 #[utoipa::path(post, path = "/v1/sessions", tag = "sessions",
-    request_body(content = CreateSession, description = "Optional settings", content_type = "application/json"),
+    request_body(content = CreateSession, description = "Optional settings (no body: every default)", content_type = "application/json"),
     responses(
-        (status = 201, description = "Created", body = SessionCreated),
+        (status = 201, description = "Created", body = SessionCreated, links(
+            ("GetSession" = (operation_id = "get_session", parameters(("id" = "$response.body#/id")))),
+            ("DeleteSession" = (operation_id = "delete_session", parameters(("id" = "$response.body#/id")))),
+            ("PostFrames" = (operation_id = "post_frames", parameters(("id" = "$response.body#/id")))),
+            ("PostStream" = (operation_id = "post_stream", parameters(("id" = "$response.body#/id")))),
+            ("Events" = (operation_id = "events", parameters(("id" = "$response.body#/id")))),
+            ("WebSocket" = (operation_id = "websocket", parameters(("id" = "$response.body#/id")))),
+            ("GetGraph" = (operation_id = "get_graph", parameters(("id" = "$response.body#/id")))),
+            ("ViewPage" = (operation_id = "view_page", parameters(("id" = "$response.body#/id")))),
+            ("ViewGraph" = (operation_id = "view_graph", parameters(("id" = "$response.body#/id")))),
+            ("Subgraph" = (operation_id = "subgraph", parameters(("id" = "$response.body#/id")))),
+            ("Localize" = (operation_id = "localize", parameters(("id" = "$response.body#/id")))),
+        )),
         (status = 400, description = "Malformed JSON", body = ErrorBody),
         (status = 422, description = "Mode other than the server's, or a bad threshold", body = ErrorBody),
         (status = 429, description = "Session limit reached", body = ErrorBody),
@@ -93,7 +107,9 @@ pub async fn create_session(
     body: Result<Bytes, axum::extract::rejection::BytesRejection>,
 ) -> Result<(StatusCode, Json<SessionCreated>), ApiError> {
     let bytes = body_bytes(body, state.http.max_body_bytes)?;
-    let req: CreateSession = if bytes.iter().all(u8::is_ascii_whitespace) {
+    // No body takes every default; a body must be the JSON object (white space alone is
+    // no JSON, and the document does not allow it).
+    let req: CreateSession = if bytes.is_empty() {
         CreateSession::default()
     } else {
         serde_json::from_slice(&bytes).map_err(ApiError::from_json)?

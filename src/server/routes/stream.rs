@@ -10,7 +10,7 @@ use futures_util::{SinkExt, StreamExt};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 
-use crate::server::dto::{ErrorBody, FrameDelta, FrameIn, StreamError};
+use crate::server::dto::{ErrorBody, FrameIn, StreamError, StreamLine};
 use crate::server::error::ApiError;
 use crate::server::frame_stream;
 use crate::server::state::SharedState;
@@ -26,7 +26,7 @@ const NDJSON: &str = "application/x-ndjson";
     request_body(content = FrameIn, content_type = "application/x-ndjson", description = "One frame per line"),
     responses(
         (status = 200, description = "One line per input line: a FrameDelta, or a StreamError", content(
-            (FrameDelta = "application/x-ndjson"),
+            (StreamLine = "application/x-ndjson"),
         )),
         (status = 404, body = ErrorBody),
         (status = 503, body = ErrorBody),
@@ -63,7 +63,12 @@ pub async fn post_stream(
 /// WebSocket: send one `FrameIn` JSON per text message; each is answered with a
 /// `FrameDelta` (or `StreamError`) message, in order.
 #[utoipa::path(get, path = "/v1/sessions/{id}/ws", tag = "frames",
-    params(("id" = String, Path, description = "Session id")),
+    params(("id" = String, Path, description = "Session id"),
+        // The handshake headers the upgrade needs (RFC 6455), matched as axum matches them.
+        ("Connection" = String, Header, pattern = r"^(?:[^,]*,)*[\t ]*[Uu][Pp][Gg][Rr][Aa][Dd][Ee][\t ]*(?:,[^,]*)*$", description = "A list with the token `upgrade`"),
+        ("Upgrade" = String, Header, pattern = "^[Ww][Ee][Bb][Ss][Oo][Cc][Kk][Ee][Tt]$", description = "`websocket`"),
+        ("Sec-WebSocket-Version" = String, Header, pattern = "^13$", description = "`13`"),
+        ("Sec-WebSocket-Key" = String, Header, description = "The client's nonce")),
     responses(
         (status = 101, description = "Switching to the WebSocket protocol"),
         (status = 400, description = "Not a WebSocket upgrade request", body = ErrorBody),
