@@ -57,6 +57,9 @@ pub enum ApiError {
     /// A viewer token (query or cookie) that is malformed, forged or expired.
     #[error("{0}")]
     ViewerToken(#[from] crate::server::viewer_token::TokenError),
+    /// `POST /v1/viewer-token` on a server without `--api-key`: no tokens exist there.
+    #[error("this server runs without --api-key: the viewer needs no token, and none are minted")]
+    NoViewerTokens,
     #[error("internal error: {0}")]
     Internal(String),
     #[error(transparent)]
@@ -152,7 +155,7 @@ impl ApiError {
     pub fn status(&self) -> StatusCode {
         use ApiError::*;
         match self {
-            RouteNotFound(_) => StatusCode::NOT_FOUND,
+            RouteNotFound(_) | NoViewerTokens => StatusCode::NOT_FOUND,
             MethodNotAllowed => StatusCode::METHOD_NOT_ALLOWED,
             MalformedJson(_) | MalformedMultipart(_) | InvalidRequest(_) => StatusCode::BAD_REQUEST,
             UnsupportedMediaType(_) => StatusCode::UNSUPPORTED_MEDIA_TYPE,
@@ -178,6 +181,7 @@ impl ApiError {
             PayloadTooLarge { .. } => "payload_too_large",
             BodyTimeout(_) => "request_timeout",
             Unauthorized | ViewerToken(_) => "unauthorized",
+            NoViewerTokens => "viewer_tokens_disabled",
             Internal(_) => "internal",
             Service(e) => service_error_type(e),
             Viewer(e) => viewer_error_type(e),

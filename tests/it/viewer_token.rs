@@ -141,7 +141,7 @@ async fn forged_expired_or_foreign_tokens_are_refused_with_the_reason() {
 async fn without_an_api_key_no_token_is_needed_or_minted() {
     let srv = TestServer::start(Options::tiny()).await;
     let id = srv.create_session(json!({})).await;
-    expect_error(srv.http.post(srv.url("/v1/viewer-token")).send().await.unwrap(), 400, "invalid_request").await;
+    expect_error(srv.http.post(srv.url("/v1/viewer-token")).send().await.unwrap(), 404, "viewer_tokens_disabled").await;
     assert_eq!(srv.http.get(srv.url(&format!("/v1/sessions/{id}/view"))).send().await.unwrap().status(), 200);
     srv.stop().await;
 }

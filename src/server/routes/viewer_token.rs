@@ -37,16 +37,16 @@ pub struct ViewerTokenQuery {
 #[utoipa::path(post, path = "/v1/viewer-token", tag = "viewer", params(ViewerTokenQuery),
     responses(
         (status = 201, description = "A token", body = ViewerToken),
-        (status = 400, description = "The server runs without --api-key: the viewer needs no token", body = ErrorBody),
         (status = 401, description = "Missing or wrong API key", body = ErrorBody),
-        (status = 404, description = "Unknown session", body = ErrorBody),
+        (status = 404, description = "Unknown session, or a server without --api-key (no viewer tokens exist there: the viewer needs none)", body = ErrorBody),
     ))]
 pub async fn mint(
     State(state): State<SharedState>,
     Query(q): Query<ViewerTokenQuery>,
 ) -> Result<(StatusCode, Json<ViewerToken>), ApiError> {
     let Some(key) = &state.api_key else {
-        return Err(ApiError::InvalidRequest("this server runs without --api-key: the viewer needs no token".into()));
+        // Not 400: the request is well formed; what it asks for does not exist here.
+        return Err(ApiError::NoViewerTokens);
     };
     if let Some(id) = &q.session {
         state.service.session(id)?;
