@@ -194,24 +194,25 @@ fn ndjson_refuses_non_utf8_and_overlong_lines() {
     assert_eq!(out.last().unwrap().as_ref().unwrap_err().error_type(), "payload_too_large");
 }
 
-/// The splitter is linear in the bytes received: one 24 MB line in 16 kB pieces (1,536
-/// chunks) scanned from the start at every chunk would touch ~18 GB (seconds even in
-/// release); scanned once it is a few ms. The bound is loose on purpose: it separates the
+/// The splitter is linear in the bytes received: one 64 MB line in 16 kB pieces (4,096
+/// chunks) scanned from the start at every chunk would touch ~137 GB (a minute even in
+/// release); scanned once it is milliseconds (printed). The bound is loose on purpose: it separates the
 /// two growth rates, not two machines.
 #[test]
 fn ndjson_splitting_is_linear_in_the_bytes() {
     let piece = axum::body::Bytes::from(vec![b'a'; 16 * 1024]);
-    let pieces = 24 * 64;
+    let pieces = 64 * 64;
     let chunks = (0..pieces)
         .map(|_| Ok::<_, std::io::Error>(piece.clone()))
         .chain([Ok(axum::body::Bytes::from_static(b"\n{}\n"))]);
     let started = std::time::Instant::now();
-    let out = block_on(ndjson_lines(futures_util::stream::iter(chunks), 32 << 20).collect::<Vec<_>>());
+    let out = block_on(ndjson_lines(futures_util::stream::iter(chunks), 80 << 20).collect::<Vec<_>>());
     let elapsed = started.elapsed();
     assert_eq!(out.len(), 2);
     assert_eq!(out[0].as_ref().unwrap().len(), pieces * piece.len());
     assert_eq!(out[1].as_ref().unwrap(), "{}");
-    assert!(elapsed < std::time::Duration::from_secs(2), "24 MB line took {elapsed:?}");
+    eprintln!("one 64 MB NDJSON line in 16 kB pieces split in {:.1} ms", elapsed.as_secs_f64() * 1e3);
+    assert!(elapsed < std::time::Duration::from_secs(4), "64 MB line took {elapsed:?}");
     // A line over the limit is refused once the limit is passed, before the line ends.
     let endless = (0..pieces).map(|_| Ok::<_, std::io::Error>(piece.clone()));
     let out = block_on(ndjson_lines(futures_util::stream::iter(endless), 1 << 20).collect::<Vec<_>>());
