@@ -167,6 +167,15 @@ impl Lcg {
     }
 }
 
+/// This thread's CPU time: on a shared machine the wall time of a frame also counts the
+/// time other processes held the core.
+fn thread_cpu_secs() -> f64 {
+    let mut ts = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+    // SAFETY: `ts` is a valid timespec for the call to fill.
+    unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
 fn bench_mapper(args: &BenchArgs) -> Result<serde_json::Value> {
     let dim = 1024;
     let mut rng = Lcg(42);
@@ -174,7 +183,7 @@ fn bench_mapper(args: &BenchArgs) -> Result<serde_json::Value> {
     let mut mapper = Mapper::new(MapperConfig { pp_threshold: 0.05, object_threshold: 0.08 });
     let rss_start = rss_kib();
     let mut per_frame = Vec::with_capacity(args.frames);
-    let started = Instant::now();
+    let mut per_frame_cpu = Vec::with_capacity(args.frames);
     for i in 0..args.frames {
         let frame = FrameInput {
             frame_id: format!("{i:08}"),
@@ -190,21 +199,24 @@ fn bench_mapper(args: &BenchArgs) -> Result<serde_json::Value> {
                 .collect(),
             image_size: (256, 192),
         };
-        let t = Instant::now();
+        let (t, cpu) = (Instant::now(), thread_cpu_secs());
         mapper.update(frame)?;
         per_frame.push(t.elapsed().as_secs_f64());
+        per_frame_cpu.push(thread_cpu_secs() - cpu);
     }
-    let total = started.elapsed().as_secs_f64();
     let last: Vec<f64> = per_frame[per_frame.len().saturating_sub(1000)..].to_vec();
+    let last_cpu = &per_frame_cpu[per_frame_cpu.len().saturating_sub(1000)..];
     let mut sorted = last.clone();
     sorted.sort_by(|a, b| a.total_cmp(b));
     let edges: usize = mapper.places().iter().map(|p| p.edges.len()).sum();
     Ok(serde_json::json!({
         "target": "mapper", "frames": args.frames, "dim": dim, "detections_per_frame": 4,
         "objects": mapper.objects().len(), "place_edges": edges,
-        "mean_ms_per_frame": total / args.frames as f64 * 1e3,
+        // Updates only: generating the synthetic vectors is not the mapper's time.
+        "mean_ms_per_frame": per_frame.iter().sum::<f64>() / args.frames.max(1) as f64 * 1e3,
         "last_1000_mean_ms": last.iter().sum::<f64>() / last.len().max(1) as f64 * 1e3,
         "last_1000_p99_ms": sorted.get(sorted.len() * 99 / 100).copied().unwrap_or(0.0) * 1e3,
+        "last_1000_cpu_mean_ms": last_cpu.iter().sum::<f64>() / last_cpu.len().max(1) as f64 * 1e3,
         "rss_start_mib": rss_start.map(|k| k as f64 / 1024.0),
         "rss_end_mib": rss_kib().map(|k| k as f64 / 1024.0),
     }))

@@ -18,6 +18,9 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::graph::assignment::{linear_sum_assignment, AssignmentError};
+pub(crate) use crate::graph::dot::unit_dot;
+use crate::graph::dot::unit_dot_queries;
+use crate::graph::place_bank::PlaceBank;
 
 /// torch's `cosine_similarity` default eps; norms are clamped to it.
 const COSINE_EPS: f64 = 1e-8;
@@ -180,10 +183,9 @@ pub struct Mapper {
     #[serde(skip)]
     frame_index: HashMap<String, usize>,
     /// Derived: every place's `vector / norm` (the f32 quotients the similarity multiplies),
-    /// row after row, so a new frame's similarities are one pass of products over
-    /// contiguous memory instead of two divisions per element per stored place.
+    /// with the 8-bit codes that find a new place's edges without reading them all.
     #[serde(skip)]
-    place_units: Vec<f32>,
+    place_bank: PlaceBank,
     /// Derived: each object's `feature / clamped_norm(feature)`, updated when it changes
     /// (the bank's norms were recomputed in f64 for every object at every frame).
     #[serde(skip)]
@@ -235,7 +237,10 @@ impl TryFrom<MapperState> for Mapper {
                 return Err(format!("mapper state: object {id} is inconsistent"));
             }
         }
-        let place_units = s.places.iter().flat_map(|p| unit(&p.vector, p.norm)).collect();
+        let mut place_bank = PlaceBank::default();
+        for p in &s.places {
+            place_bank.push(&unit(&p.vector, p.norm));
+        }
         let object_units = s.objects.iter().map(|o| unit(&o.feature, clamped_norm(&o.feature))).collect();
         Ok(Self {
             config: s.config,
@@ -244,7 +249,7 @@ impl TryFrom<MapperState> for Mapper {
             places: s.places,
             objects: s.objects,
             frame_index,
-            place_units,
+            place_bank,
             object_units,
         })
     }
@@ -259,7 +264,7 @@ impl Mapper {
             places: Vec::new(),
             objects: Vec::new(),
             frame_index: HashMap::new(),
-            place_units: Vec::new(),
+            place_bank: PlaceBank::default(),
             object_units: Vec::new(),
         }
     }
@@ -284,8 +289,7 @@ impl Mapper {
 
     /// Cosine similarity of two stored places, computed exactly as for the edges.
     pub fn place_similarity(&self, a: usize, b: usize) -> f32 {
-        let d = self.place_dim.unwrap_or(0);
-        unit_dot(&self.place_units[a * d..(a + 1) * d], &self.place_units[b * d..(b + 1) * d])
+        unit_dot(self.place_bank.row(a), self.place_bank.row(b))
     }
 
     /// Adds one frame. Validates everything first, so a rejected frame changes nothing.
@@ -374,23 +378,17 @@ impl Mapper {
         let index = self.places.len();
         let norm = clamped_norm(&vector);
         let new_unit = unit(&vector, norm);
-        let mut edges = Vec::new();
-        let mut delta = Vec::new();
-        let rows = self.place_units.chunks_exact(vector.len().max(1));
-        for ((other, existing), existing_unit) in self.places.iter_mut().enumerate().zip(rows) {
-            let similarity = unit_dot(&new_unit, existing_unit);
-            if similarity > self.config.pp_threshold {
-                edges.push(PlaceEdge { other, similarity });
-                existing.edges.push(PlaceEdge { other: index, similarity });
-                delta.push(PlaceEdgeDelta {
-                    other_index: other,
-                    other_frame_id: existing.frame_id.clone(),
-                    similarity,
-                });
-            }
+        let linked = self.place_bank.linked(&new_unit, self.config.pp_threshold);
+        let mut edges = Vec::with_capacity(linked.len());
+        let mut delta = Vec::with_capacity(linked.len());
+        for (other, similarity) in linked {
+            let existing = &mut self.places[other];
+            edges.push(PlaceEdge { other, similarity });
+            existing.edges.push(PlaceEdge { other: index, similarity });
+            delta.push(PlaceEdgeDelta { other_index: other, other_frame_id: existing.frame_id.clone(), similarity });
         }
         self.places.push(PlaceNode { frame_id: frame_id.to_string(), image_size, vector, norm, edges });
-        self.place_units.extend_from_slice(&new_unit);
+        self.place_bank.push(&new_unit);
         self.frame_index.insert(frame_id.to_string(), index);
         delta
     }
@@ -411,13 +409,18 @@ impl Mapper {
 
         // Similarities against the bank as it was before this frame (K x M, f32 like torch).
         let m = self.objects.len();
-        let sims: Vec<f32> = detections
-            .iter()
-            .flat_map(|det| {
-                let det_unit = unit(&det.vector, clamped_norm(&det.vector));
-                self.object_units.iter().map(move |obj_unit| unit_dot(&det_unit, obj_unit)).collect::<Vec<_>>()
-            })
-            .collect();
+        let det_units: Vec<Vec<f32>> =
+            detections.iter().map(|det| unit(&det.vector, clamped_norm(&det.vector))).collect();
+        // Object-major: each bank vector is read once for all K detections.
+        let mut sims = vec![0f32; k * m];
+        let mut column = vec![0f32; k];
+        for (c, obj_unit) in self.object_units.iter().enumerate() {
+            let ahead = self.object_units.get(c + 1).map_or(&[][..], Vec::as_slice);
+            unit_dot_queries(&det_units, obj_unit, ahead, &mut column);
+            for (q, &s) in column.iter().enumerate() {
+                sims[q * m + c] = s;
+            }
+        }
 
         let mut target: Vec<Option<(usize, f32)>> = vec![None; k];
         let mut accepted = vec![false; k];
@@ -518,26 +521,6 @@ pub(crate) fn unit(v: &[f32], norm: f32) -> Vec<f32> {
     v.iter().map(|&x| x / norm).collect()
 }
 
-/// [`normalized_dot`] of two vectors already divided by their norms: the same products in
-/// the same lanes and the same final sum, so bit for bit the same similarity.
-#[inline]
-pub(crate) fn unit_dot(a: &[f32], b: &[f32]) -> f32 {
-    const LANES: usize = 16;
-    let mut acc = [0f32; LANES];
-    let (ca, cb) = (a.chunks_exact(LANES), b.chunks_exact(LANES));
-    let (ra, rb) = (ca.remainder(), cb.remainder());
-    for (xa, xb) in ca.zip(cb) {
-        for l in 0..LANES {
-            acc[l] += xa[l] * xb[l];
-        }
-    }
-    let mut tail = 0f32;
-    for (&x, &y) in ra.iter().zip(rb) {
-        tail += x * y;
-    }
-    (acc.iter().map(|&v| f64::from(v)).sum::<f64>() + f64::from(tail)) as f32
-}
-
 /// torch >= 2: `sum((a / |a|) * (b / |b|))`; the quotients are f32 as in torch. The sum
 /// runs in 16 independent f32 lanes (torch also reduces in vector lanes) so the compiler can
 /// vectorise it: this loop is the O(N·D) cost of every new frame.
@@ -557,6 +540,9 @@ pub(crate) fn normalized_dot(a: &[f32], na: f32, b: &[f32], nb: f32) -> f32 {
     }
     (acc.iter().map(|&v| f64::from(v)).sum::<f64>() + f64::from(tail)) as f32
 }
+
+#[cfg(test)]
+mod parity_tests;
 
 #[cfg(test)]
 mod tests {
