@@ -136,13 +136,18 @@ impl PlaceBank {
 mod tests {
     use super::*;
     use crate::graph::dot::unit_dot;
-    use crate::graph::mapper::{clamped_norm, unit};
     use proptest::prelude::*;
+
+    /// `v / max(|v|, 1e-8)` in f32, as the mapper stores its rows.
+    fn unit_of(v: &[f32]) -> Vec<f32> {
+        let norm = (v.iter().map(|&x| f64::from(x) * f64::from(x)).sum::<f64>().sqrt().max(1e-8)) as f32;
+        v.iter().map(|&x| x / norm).collect()
+    }
 
     fn bank_of(rows: &[Vec<f32>]) -> PlaceBank {
         let mut bank = PlaceBank::default();
         for r in rows {
-            bank.push(&unit(r, clamped_norm(r)));
+            bank.push(&unit_of(r));
         }
         bank
     }
@@ -166,7 +171,7 @@ mod tests {
             threshold in -1f32..1.0,
         ) {
             let bank = bank_of(&rows);
-            let q = unit(&query, clamped_norm(&query));
+            let q = unit_of(&query);
             let fast = bank.linked(&q, threshold);
             let slow = bank.linked_exhaustive(&q, threshold);
             prop_assert_eq!(fast.len(), slow.len());
@@ -197,7 +202,7 @@ mod tests {
         let rows = vec![vec![0.0; 20], vec![1e-30; 20], vec![1e-3; 20], (0..20).map(|k| k as f32).collect()];
         let bank = bank_of(&rows);
         for q in &rows {
-            let u = unit(q, clamped_norm(q));
+            let u = unit_of(q);
             for t in [-1.0, -1e-9, 0.0, 1e-9, 0.5, 0.999_999] {
                 assert_eq!(bank.linked(&u, t), bank.linked_exhaustive(&u, t));
             }
