@@ -83,8 +83,21 @@ pub struct ServeArgs {
     #[arg(long, env = "MSG_DATA_DIR", default_value = "./data")]
     pub data_dir: PathBuf,
     /// Keep sessions in memory only (lost on restart); `--data-dir` is then unused.
-    #[arg(long, env = "MSG_IN_MEMORY")]
+    #[arg(long, env = "MSG_IN_MEMORY", conflicts_with = "store")]
     pub in_memory: bool,
+    /// Keep sessions in a PostgreSQL database shared by several replicas instead of the
+    /// embedded one: `postgres://USER[:PASSWORD]@HOST:PORT/DB` (`--data-dir` is then unused).
+    #[arg(long, env = "MSG_STORE", hide_env_values = true)]
+    pub store: Option<String>,
+    /// With `--store postgres://...`: the base URL other replicas reach this one at, to pass
+    /// it requests for the sessions it holds. Default `http://<--host>:<port>` (127.0.0.1
+    /// for an unspecified --host).
+    #[arg(long, env = "MSG_ADVERTISE_URL")]
+    pub advertise_url: Option<String>,
+    /// With `--store postgres://...`: how long a session's lease lasts unless renewed, and
+    /// so how long a session of a replica that died waits before another takes it over.
+    #[arg(long, env = "MSG_LEASE_TTL", default_value = "10s", value_parser = parse_lease_ttl)]
+    pub lease_ttl: Duration,
     /// Delete sessions idle for longer than this: seconds, or e.g. `90m`, `24h`, `7d`; `off` keeps them.
     #[arg(long, env = "MSG_SESSION_TTL", default_value = "off", value_parser = parse_session_ttl)]
     pub session_ttl: SessionTtl,
@@ -114,6 +127,13 @@ pub struct SessionTtl(pub Option<Duration>);
 
 fn parse_token_ttl(text: &str) -> Result<Duration, String> {
     parse_ttl(text)?.ok_or_else(|| "a viewer token must expire: give a duration such as 30m or 8h".to_string())
+}
+
+fn parse_lease_ttl(text: &str) -> Result<Duration, String> {
+    match parse_ttl(text)? {
+        Some(ttl) if ttl >= Duration::from_millis(300) => Ok(ttl),
+        _ => Err("a lease must expire, after at least 300ms: give a duration such as 10s".to_string()),
+    }
 }
 
 fn parse_session_ttl(text: &str) -> Result<SessionTtl, String> {
@@ -163,6 +183,18 @@ impl ServeArgs {
         (self.detector != "off").then_some(self.detector.as_str())
     }
 
+    /// Where other replicas reach this one, once it listens on `bound`.
+    pub fn advertised_url(&self, bound: SocketAddr) -> String {
+        if let Some(url) = &self.advertise_url {
+            return url.trim_end_matches('/').to_string();
+        }
+        let ip = match bound.ip() {
+            ip if ip.is_unspecified() => std::net::IpAddr::from([127, 0, 0, 1]),
+            ip => ip,
+        };
+        format!("http://{}", SocketAddr::new(ip, bound.port()))
+    }
+
     pub fn addr(&self) -> anyhow::Result<SocketAddr> {
         let host = self.host.trim_start_matches('[').trim_end_matches(']');
         let ip: std::net::IpAddr = host.parse().map_err(|e| anyhow::anyhow!("--host {:?}: {e}", self.host))?;
@@ -205,6 +237,19 @@ mod tests {
         );
         let err = Cli::try_parse_from(["serve", "--session-ttl", "soon"]).err().expect("a bad TTL is refused");
         assert!(err.to_string().contains("not a duration"), "{err}");
+    }
+
+    #[test]
+    fn replica_flags() {
+        let cli = Cli::try_parse_from(["serve", "--store", "postgres://msg@db:5432/msg", "--lease-ttl", "2s"]).unwrap();
+        assert_eq!(cli.serve.store.as_deref(), Some("postgres://msg@db:5432/msg"));
+        assert_eq!(cli.serve.lease_ttl, Duration::from_secs(2));
+        let bound: SocketAddr = "0.0.0.0:8081".parse().unwrap();
+        assert_eq!(cli.serve.advertised_url(bound), "http://127.0.0.1:8081");
+        let named = Cli::try_parse_from(["serve", "--advertise-url", "http://replica-1:8080/"]).unwrap();
+        assert_eq!(named.serve.advertised_url(bound), "http://replica-1:8080");
+        assert!(Cli::try_parse_from(["serve", "--lease-ttl", "off"]).is_err(), "a lease must expire");
+        assert!(Cli::try_parse_from(["serve", "--store", "postgres://x/y", "--in-memory"]).is_err());
     }
 
     #[test]

@@ -85,12 +85,12 @@ fn service_status(e: &ServiceError) -> StatusCode {
         | BoxesFromDetector(_) => StatusCode::UNPROCESSABLE_ENTITY,
         DuplicateFrame(_) | ModelMismatch { .. } => StatusCode::CONFLICT,
         Overloaded(_) | SessionLimit(_) => StatusCode::TOO_MANY_REQUESTS,
-        NotReady(_) => StatusCode::SERVICE_UNAVAILABLE,
+        NotReady(_) | OwnedElsewhere { .. } => StatusCode::SERVICE_UNAVAILABLE,
         // 499 is nginx's "client closed request"; nobody reads it, but logs do.
         Cancelled => StatusCode::from_u16(499).unwrap_or(StatusCode::BAD_REQUEST),
         // The database is down or full: worth retrying later. Anything else stored is
         // broken, which a retry will not fix.
-        Store(StoreError::Database(_)) => StatusCode::SERVICE_UNAVAILABLE,
+        Store(StoreError::Database(_) | StoreError::LeaseLost(_)) => StatusCode::SERVICE_UNAVAILABLE,
         Store(StoreError::SessionNotFound(_)) => StatusCode::NOT_FOUND,
         Store(_) | Model(_) | Internal(_) => StatusCode::INTERNAL_SERVER_ERROR,
     }
@@ -115,9 +115,11 @@ fn service_error_type(e: &ServiceError) -> &'static str {
         Overloaded(_) => "overloaded",
         SessionLimit(_) => "session_limit",
         NotReady(_) => "not_ready",
+        OwnedElsewhere { .. } => "session_owned_elsewhere",
         Model(_) => "model_error",
         Cancelled => "cancelled",
         Store(StoreError::Database(_)) => "store_unavailable",
+        Store(StoreError::LeaseLost(_)) => "session_moved",
         Store(StoreError::SessionNotFound(_)) => "session_not_found",
         Store(_) => "store_error",
         Internal(_) => "internal",
@@ -184,6 +186,20 @@ impl ApiError {
         }
     }
 
+    /// Seconds a client should wait before retrying (`Retry-After`), where that is known:
+    /// a session between two replicas is served again once its lease has been taken over.
+    pub fn retry_after_s(&self) -> Option<u64> {
+        let service = match self {
+            ApiError::Service(s) | ApiError::Viewer(ViewerError::Service(s)) => s,
+            _ => return None,
+        };
+        match service {
+            ServiceError::OwnedElsewhere { retry_after_ms, .. } => Some(retry_after_ms.div_ceil(1000).max(1)),
+            ServiceError::Store(StoreError::LeaseLost(_)) => Some(1),
+            _ => None,
+        }
+    }
+
     pub fn body(&self) -> ErrorBody {
         ErrorBody { error: self.to_string(), error_type: self.error_type().to_string() }
     }
@@ -202,12 +218,16 @@ impl IntoResponse for ApiError {
     fn into_response(self) -> Response {
         let status = self.status();
         let unauthorized = matches!(self, ApiError::Unauthorized | ApiError::ViewerToken(_));
+        let retry_after = self.retry_after_s();
         if status.is_server_error() {
             tracing::error!(error = %self, error_type = self.error_type(), "request failed");
         } else {
             tracing::debug!(error = %self, error_type = self.error_type(), "request rejected");
         }
         let mut response = (status, Json(self.body())).into_response();
+        if let Some(secs) = retry_after {
+            response.headers_mut().insert(axum::http::header::RETRY_AFTER, axum::http::HeaderValue::from(secs));
+        }
         if unauthorized {
             response
                 .headers_mut()

@@ -5,6 +5,7 @@ pub mod auth;
 pub mod config;
 pub mod dto;
 pub mod error;
+pub mod forward;
 pub mod frame_stream;
 pub mod listener;
 pub mod metrics;
@@ -29,7 +30,8 @@ use crate::engine::{DetectorLoader, Engine, EngineConfig, Loader};
 use crate::model::embedder::Mode;
 use crate::model::spec::{load_detector, ModelArgs};
 use crate::service::ServiceOptions;
-use crate::store::{MemoryStore, RedbStore, SessionStore, SnapshotPolicy};
+use crate::store::postgres::LeaseOptions;
+use crate::store::{MemoryStore, PostgresStore, RedbStore, SessionStore, SnapshotPolicy};
 
 /// The engine's loader for a model spec: resolving (local path or Hugging Face id;
 /// downloads happen on the engine thread, while /health already answers) and loading
@@ -60,7 +62,14 @@ pub fn detector_loader(args: &ServeArgs) -> anyhow::Result<Option<DetectorLoader
 /// The store, snapshot policy, TTL, HTTP limits and API key from the flags; opens (and
 /// after a crash, repairs) the database.
 pub fn server_options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
-    let store: Arc<dyn SessionStore> = if args.in_memory {
+    let store: Arc<dyn SessionStore> = if let Some(url) = &args.store {
+        if !(url.starts_with("postgres://") || url.starts_with("postgresql://")) {
+            anyhow::bail!("--store / MSG_STORE: only postgres://USER@HOST:PORT/DB is supported (unset: the embedded database under --data-dir)");
+        }
+        // The owner URL is final once the listener is bound (see `run`).
+        let leases = LeaseOptions { owner_url: args.advertised_url(args.addr()?), ttl: args.lease_ttl };
+        Arc::new(PostgresStore::connect(url, leases).context("--store")?)
+    } else if args.in_memory {
         tracing::warn!("--in-memory: sessions are lost when the server stops");
         Arc::new(MemoryStore::new())
     } else {
@@ -157,8 +166,15 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     tokio::spawn(state.service.clone().expire_idle_sessions());
     let addr = args.addr()?;
     let listener = TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
+    if let Some(leases) = state.service.store.leases() {
+        let url = args.advertised_url(listener.local_addr()?);
+        tracing::info!(url = %url, lease_ttl_ms = leases.ttl().as_millis() as u64, "replica of a shared store");
+        leases.advertise(&url);
+    }
+    tokio::spawn(state.service.clone().renew_leases());
     tracing::info!(addr = %listener.local_addr()?, mode = %args.model.mode, max_batch = args.max_batch, queue_capacity = args.queue_capacity, "listening; loading the model");
     let state_for_report = state.clone();
+    let service = state.service.clone();
     let mut server = tokio::spawn(serve_on(listener, state, shutdown_signal()));
     tokio::select! {
         ready = engine.wait_ready() => match ready {
@@ -179,6 +195,8 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     server.await.context("server task")?.context("serving")?;
     // Let the model thread finish what is queued (callers have gone, so mostly skips).
     tokio::task::spawn_blocking(move || engine.shutdown()).await.context("engine shutdown")?;
+    // After the queue has drained: nothing of this replica writes any more.
+    tokio::task::spawn_blocking(move || service.release_leases()).await.context("releasing leases")?;
     tracing::info!("stopped");
     Ok(())
 }

@@ -51,6 +51,10 @@ pub enum ServiceError {
     Model(String),
     #[error("the request was cancelled before the model ran")]
     Cancelled,
+    /// A shared store: a live replica holds the session's lease and the request could not
+    /// be passed to it; worth retrying (its lease runs out within `retry_after_ms`).
+    #[error("session {session:?} is served by another replica ({owner}), which could not be reached; retry")]
+    OwnedElsewhere { session: String, owner: String, retry_after_ms: u64 },
     /// The session store failed; nothing of the request was acknowledged.
     #[error("{0}")]
     Store(#[from] StoreError),

@@ -258,9 +258,19 @@ fn apply(
     // leaves the graph untouched, so the session stays served, unchanged, while the store
     // recovers; nothing has to be rebuilt from a store that may be unreadable just then.
     live.session.mapper().check(&inputs).map_err(to_service)?;
-    record_model(state, &entry.id, &mut live.session)?;
     let thumbnails: Vec<Option<&[u8]>> = metas.iter().map(|(.., t)| t.as_deref()).collect();
-    persist(state, &entry.id, first_seq, &inputs, &thumbnails)?;
+    if let Err(e) = record_model(state, &entry.id, &mut live.session)
+        .and_then(|()| persist(state, &entry.id, first_seq, &inputs, &thumbnails))
+    {
+        // A shared store: the write may have lost the lease, or failed at a commit whose
+        // outcome is unknown. Either way this copy may now differ from the store, so it is
+        // dropped; the next request restores the session from the store (or finds its new
+        // owner).
+        if state.store.leases().is_some() {
+            state.forget(&entry.id);
+        }
+        return Err(e);
+    }
     let deltas = match live.session.apply(inputs) {
         Ok(deltas) => deltas,
         Err(e) => {

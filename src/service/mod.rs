@@ -22,4 +22,4 @@ pub mod thumbnail;
 
 pub use error::ServiceError;
 pub use limits::Limits;
-pub use registry::{NewSession, RestoreReport, Service, ServiceOptions, SessionEntry};
+pub use registry::{Located, NewSession, RestoreReport, Service, ServiceOptions, SessionEntry};

@@ -19,7 +19,7 @@ use crate::service::error::ServiceError;
 use crate::service::events::EventLog;
 use crate::service::limits::Limits;
 use crate::service::session::{now_ms, Session, SessionConfig};
-use crate::store::{MemoryStore, SessionStore, SnapshotPolicy, StoreError};
+use crate::store::{Claim, MemoryStore, RestoredSession, SessionStore, SnapshotPolicy, StoreError};
 
 /// The mutable part of a session: its graph and the frame ids accepted but not yet applied
 /// (so a duplicate is refused at submission, before any model work).
@@ -67,6 +67,17 @@ pub struct RestoreReport {
     pub failed: Vec<(String, StoreError)>,
 }
 
+/// Where a request for a session is to be served ([`Service::locate`]).
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Located {
+    /// Here: the session is in memory (taken over from the store if it had to be).
+    Local,
+    /// By the replica at `owner_url`, which holds its lease for `expires_in_ms` more.
+    Remote { owner_url: String, expires_in_ms: u64 },
+    /// Nowhere: the route answers as for any unknown session.
+    Missing,
+}
+
 /// A session as a client asks for it; unset fields take the server's defaults.
 #[derive(Clone, Debug, Default)]
 pub struct NewSession {
@@ -105,6 +116,9 @@ pub struct Service {
     /// Bounds on decoding uploads (frames per request, decodes at once).
     pub admission: Admission,
     sessions: RwLock<HashMap<String, Arc<SessionEntry>>>,
+    /// Held while a session is taken over from a shared store, so two requests for it do
+    /// not both restore it.
+    claiming: Mutex<()>,
     /// Set when shutdown begins, so endless responses (SSE, open uploads) wind down and
     /// graceful shutdown can complete.
     closing: tokio::sync::watch::Sender<bool>,
@@ -123,6 +137,7 @@ impl Service {
             frames_applied: AtomicU64::new(0),
             admission: Admission::per_core(),
             sessions: RwLock::new(HashMap::new()),
+            claiming: Mutex::new(()),
             closing,
         })
     }
@@ -245,6 +260,99 @@ impl Service {
     pub fn forget(&self, id: &str) -> bool {
         let entry = self.sessions.write().unwrap_or_else(|e| e.into_inner()).remove(id);
         entry.map(|e| e.events.close()).is_some()
+    }
+
+    /// Where `id` is served. With a shared store, a session not in memory is taken over
+    /// when its lease is free or expired (restored from the store, so it continues exactly
+    /// where its last owner committed), and otherwise belongs to the replica holding it.
+    /// Without one, every session this process has is in memory. Blocks on the store.
+    pub fn locate(&self, id: &str) -> Result<Located, ServiceError> {
+        let known = |svc: &Service| svc.sessions.read().unwrap_or_else(|e| e.into_inner()).contains_key(id);
+        if known(self) {
+            return Ok(Located::Local);
+        }
+        let Some(leases) = self.store.leases() else { return Ok(Located::Missing) };
+        let _one_at_a_time = self.claiming.lock().unwrap_or_else(|e| e.into_inner());
+        if known(self) {
+            return Ok(Located::Local);
+        }
+        match leases.claim(id)? {
+            Claim::Missing => Ok(Located::Missing),
+            Claim::HeldElsewhere { owner_url, expires_in_ms } => Ok(Located::Remote { owner_url, expires_in_ms }),
+            Claim::Acquired => {
+                let started = std::time::Instant::now();
+                let adopted = self.adopt(id);
+                if adopted.is_err() {
+                    // Not served here after all: let another replica (or a retry) take it.
+                    if let Err(e) = leases.release(id) {
+                        tracing::warn!(session = id, error = %e, "releasing a lease failed; it expires by itself");
+                    }
+                }
+                let frames = adopted?;
+                tracing::info!(
+                    session = id,
+                    frames,
+                    ms = started.elapsed().as_millis() as u64,
+                    "session taken over from the store"
+                );
+                Ok(Located::Local)
+            }
+        }
+    }
+
+    /// Restores `id` from the store into memory (this replica holds its lease); its frames.
+    fn adopt(&self, id: &str) -> Result<u64, ServiceError> {
+        let stored = self.store.load(id)?.ok_or_else(|| ServiceError::SessionNotFound(id.to_string()))?;
+        let (meta, last_active_ms) = (stored.meta.clone(), stored.last_active_ms);
+        let session = Session::restored(RestoredSession { meta, last_active_ms, mapper: stored.restore()? })?;
+        let frames = session.stats.frames;
+        let mut sessions = self.sessions.write().unwrap_or_else(|e| e.into_inner());
+        if sessions.len() >= self.limits.max_sessions {
+            return Err(ServiceError::SessionLimit(self.limits.max_sessions));
+        }
+        sessions.insert(id.to_string(), self.entry(session, HashSet::new()));
+        Ok(frames)
+    }
+
+    /// With a shared store: renews this replica's leases every third of their lifetime
+    /// until shutdown, and drops the sessions whose lease was lost (another replica has
+    /// taken them over; this copy may be behind). Returns at once without one.
+    pub async fn renew_leases(self: Arc<Self>) {
+        let Some(ttl) = self.store.leases().map(|l| l.ttl()) else { return };
+        let mut tick = tokio::time::interval((ttl / 3).max(Duration::from_millis(50)));
+        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+        let closed = self.closed();
+        tokio::pin!(closed);
+        loop {
+            tokio::select! {
+                _ = &mut closed => return,
+                _ = tick.tick() => {}
+            }
+            let svc = self.clone();
+            let renewed = tokio::task::spawn_blocking(move || svc.store.leases().map(|l| l.renew())).await;
+            match renewed {
+                Ok(Some(Ok(lost))) => {
+                    for id in lost {
+                        tracing::warn!(session = %id, "lease lost (another replica took the session over); dropped here");
+                        self.forget(&id);
+                    }
+                }
+                Ok(Some(Err(e))) => tracing::error!(error = %e, "renewing session leases failed"),
+                Ok(None) => return,
+                Err(e) => tracing::error!(error = %e, "lease renewal task failed"),
+            }
+        }
+    }
+
+    /// Lets every lease go (graceful shutdown), so other replicas take the sessions over
+    /// at once instead of after the lease expires. Blocks.
+    pub fn release_leases(&self) {
+        if let Some(leases) = self.store.leases() {
+            match leases.release_all() {
+                Ok(()) => tracing::info!("session leases released"),
+                Err(e) => tracing::warn!(error = %e, "releasing session leases failed; they expire by themselves"),
+            }
+        }
     }
 
     /// Loads every stored session into memory (at startup, before serving). Blocks.

@@ -34,6 +34,13 @@ pub fn encode<T: Serialize>(what: &'static str, value: &T) -> Result<Vec<u8>, St
     Ok(out)
 }
 
+/// [`crate::store::Snapshot`]'s layout, borrowing the mapper so saving does not clone it.
+#[derive(Serialize)]
+pub struct SnapshotRef<'a> {
+    pub frames: u64,
+    pub mapper: &'a crate::graph::mapper::Mapper,
+}
+
 pub fn decode<T: DeserializeOwned>(what: &'static str, bytes: &[u8]) -> Result<T, StoreError> {
     let corrupt = |detail: String| StoreError::Corrupt { what, detail };
     match bytes.split_first() {

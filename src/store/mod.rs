@@ -6,6 +6,8 @@
 //! - [`SessionStore`]: the interface (so a shared store can serve several replicas);
 //! - [`redb_store::RedbStore`]: the default, an embedded ACID database file;
 //! - [`memory::MemoryStore`]: the same semantics in memory, for tests and `--data-dir none`;
+//! - [`postgres::PostgresStore`]: one PostgreSQL database shared by several replicas, each
+//!   session written by the one replica holding its [`Leases`] lease;
 //! - [`codec`]: the record layout; [`duration`]: parsing `--session-ttl`.
 //!
 //! Rules every implementation keeps:
@@ -22,6 +24,7 @@
 pub mod codec;
 pub mod duration;
 pub mod memory;
+pub mod postgres;
 pub mod redb_store;
 
 use serde::{Deserialize, Serialize};
@@ -29,6 +32,7 @@ use serde::{Deserialize, Serialize};
 use crate::graph::mapper::{FrameInput, Mapper, MapperConfig};
 
 pub use memory::MemoryStore;
+pub use postgres::PostgresStore;
 pub use redb_store::RedbStore;
 
 #[derive(Debug, thiserror::Error)]
@@ -55,6 +59,12 @@ pub enum StoreError {
         "session store: session {session:?} has {stored} frames stored; an append at {first_seq} does not continue it"
     )]
     OutOfOrder { session: String, stored: u64, first_seq: u64 },
+    /// A shared store: another replica has taken the session's lease over, so this one may
+    /// no longer write it (fencing); nothing of the write was stored.
+    #[error(
+        "session store: this replica no longer holds the lease of session {0:?} (another replica took it over); retry"
+    )]
+    LeaseLost(String),
     /// Replaying the stored frames failed, so the stored session cannot be rebuilt.
     #[error("session store: session {session:?} cannot be replayed at frame {seq}: {detail}")]
     Replay { session: String, seq: u64, detail: String },
@@ -232,6 +242,42 @@ pub trait SessionStore: Send + Sync + 'static {
     fn failed_sessions(&self) -> Vec<(String, String)> {
         Vec::new()
     }
+
+    /// Session ownership, for a store that several replicas share; None for a store that
+    /// one process owns whole (every session it holds is this process's).
+    fn leases(&self) -> Option<&dyn Leases> {
+        None
+    }
+}
+
+/// Who may write a session of a shared store: the replica holding its lease. A lease
+/// expires unless renewed and carries a fencing token that grows with each new holder;
+/// every write checks the writer's token in its own transaction, so a replica that lost
+/// the lease (paused, cut off) can never write again, even if it does not know yet.
+pub trait Leases: Send + Sync {
+    /// Takes the session's lease if it is free, expired or already this replica's.
+    fn claim(&self, id: &str) -> Result<Claim, StoreError>;
+    /// Extends every lease this replica holds; returns the sessions whose lease it lost.
+    fn renew(&self) -> Result<Vec<String>, StoreError>;
+    /// Lets the session's lease go (it expires at once), so another replica may take it.
+    fn release(&self, id: &str) -> Result<(), StoreError>;
+    /// [`Leases::release`] of every lease held: at graceful shutdown.
+    fn release_all(&self) -> Result<(), StoreError>;
+    /// How long a lease lasts unless renewed.
+    fn ttl(&self) -> std::time::Duration;
+    /// Sets the address other replicas forward this one's sessions to (known once bound).
+    fn advertise(&self, url: &str);
+}
+
+/// What [`Leases::claim`] found.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub enum Claim {
+    /// This replica holds the lease now (restore the session from the store).
+    Acquired,
+    /// A live replica holds it: its address, and how long its lease still runs.
+    HeldElsewhere { owner_url: String, expires_in_ms: u64 },
+    /// There is no such session.
+    Missing,
 }
 
 /// [`SessionStore::restore_all`]'s default: each session on its own, so one corrupt record

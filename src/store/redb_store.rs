@@ -32,7 +32,7 @@ use redb::{Database, Durability, ReadableTable, ReadableTableMetadata, StorageBa
 use serde::{Deserialize, Serialize};
 
 use crate::graph::mapper::{FrameInput, Mapper};
-use crate::store::codec::{decode, encode};
+use crate::store::codec::{decode, encode, SnapshotRef};
 use crate::store::{
     restore_each, FailedRestore, RestoredSession, SessionMeta, SessionStore, SessionSummary, Snapshot, StoreError,
     StoredSession,
@@ -600,11 +600,4 @@ fn thumbnail_records<'a>(id: &str, previews: impl Iterator<Item = (u64, &'a [u8]
             }
         })
         .collect()
-}
-
-/// [`Snapshot`]'s layout, borrowing the mapper so saving does not clone it.
-#[derive(Serialize)]
-struct SnapshotRef<'a> {
-    frames: u64,
-    mapper: &'a Mapper,
 }

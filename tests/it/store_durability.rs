@@ -34,7 +34,7 @@ impl Rng {
 /// place vectors are smooth in the position on the loop (so neighbours link, and so does
 /// the same spot on the next lap, a few dozen edges per place as in a real scan), and
 /// detections are noisy copies of object prototypes (so the bank matches and stays small).
-struct Scene {
+pub(crate) struct Scene {
     prototypes: Vec<Vec<f32>>,
     /// Per dimension: (spatial frequency on the loop, phase).
     waves: Vec<(f32, f32)>,
@@ -43,14 +43,14 @@ struct Scene {
 const LAP: f32 = 1800.0;
 
 impl Scene {
-    fn new(dim: usize, objects: usize) -> Scene {
+    pub(crate) fn new(dim: usize, objects: usize) -> Scene {
         let mut rng = Rng(7);
         let prototypes = (0..objects).map(|_| (0..dim).map(|_| rng.unit()).collect()).collect();
         let waves = (0..dim).map(|_| ((1 + rng.next() % 40) as f32, rng.unit() * std::f32::consts::PI)).collect();
         Scene { prototypes, waves }
     }
 
-    fn frame(&self, seq: u64, detections: usize) -> FrameInput {
+    pub(crate) fn frame(&self, seq: u64, detections: usize) -> FrameInput {
         let mut rng = Rng(1_000 + seq);
         let at = std::f32::consts::TAU * (seq as f32 % LAP) / LAP;
         let place = self.waves.iter().map(|&(k, phase)| (k * at + phase).sin() + 0.3 * rng.unit()).collect();
@@ -69,25 +69,25 @@ impl Scene {
         FrameInput { frame_id: format!("{seq:06}"), place, detections, image_size: (640, 480) }
     }
 
-    fn frames(&self, range: std::ops::Range<u64>, detections: usize) -> Vec<FrameInput> {
+    pub(crate) fn frames(&self, range: std::ops::Range<u64>, detections: usize) -> Vec<FrameInput> {
         range.map(|s| self.frame(s, detections)).collect()
     }
 }
 
-fn mapper_config() -> MapperConfig {
+pub(crate) fn mapper_config() -> MapperConfig {
     MapperConfig { pp_threshold: 0.3, object_threshold: 0.2 }
 }
 
-fn meta(id: &str, created_at_ms: u64) -> SessionMeta {
+pub(crate) fn meta(id: &str, created_at_ms: u64) -> SessionMeta {
     SessionMeta { id: id.into(), mapper: mapper_config(), settings: r#"{"mode":"aomsg"}"#.into(), created_at_ms }
 }
 
-fn json(m: &Mapper) -> String {
+pub(crate) fn json(m: &Mapper) -> String {
     serde_json::to_string(m).unwrap()
 }
 
 /// Applies `frames` live and to the store in batches of `batch`, snapshotting per `policy`.
-fn feed(
+pub(crate) fn feed(
     store: &dyn SessionStore,
     live: &mut Mapper,
     id: &str,
@@ -110,7 +110,7 @@ fn feed(
 
 /// The same checks against any store: restore equals the live mapper, with and without a
 /// snapshot, and a refused append changes nothing.
-fn check_semantics(store: &dyn SessionStore) {
+pub(crate) fn check_semantics(store: &dyn SessionStore) {
     let scene = Scene::new(24, 12);
     let frames = scene.frames(0..45, 3);
     store.create(&meta("s", 1)).unwrap();

@@ -68,6 +68,8 @@ pub fn router(state: SharedState) -> Router {
         .fallback(not_found)
         .method_not_allowed_fallback(method_not_allowed)
         .layer(DefaultBodyLimit::max(state.http.max_body_bytes))
+        // Replicas on a shared store: a session held by another replica is served there.
+        .layer(middleware::from_fn_with_state(state.clone(), crate::server::forward::route_to_owner))
         // Outside the routes and the fallback: without the key, an unknown path is 401 too.
         .layer(middleware::from_fn_with_state(state.api_key.clone(), auth::require_key))
         // Failures are logged once, with their reason, by ApiError; a 503 from /ready while

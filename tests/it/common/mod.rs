@@ -1,6 +1,8 @@
 //! Helpers shared by the integration tests.
 #![allow(dead_code)]
 
+#[macro_use]
+pub mod pg;
 pub mod tiny_weights;
 
 use std::path::PathBuf;
