@@ -12,7 +12,7 @@
 //! between owners) is re-sent; 409 `duplicate_frame` means it had been stored.
 //!
 //! Needs ../shared (fixture weights and frames), PostgreSQL and nginx.
-//! `cargo test --release --test it -- --ignored --nocapture replica_figures` prints the
+//! `cargo test --test it -- --ignored --nocapture replica_figures` prints the
 //! figures of the README (throughput and p99 with one and two replicas, takeover time).
 
 use std::path::Path;
@@ -69,6 +69,15 @@ fn cut_dataset(shared: &Path, n: usize) -> tempfile::TempDir {
     gt["p-p"] = cut(&gt["p-p"], Some(n));
     if gt.get("p-o").is_some_and(|v| !v.is_null()) {
         gt["p-o"] = cut(&gt["p-o"], None);
+    }
+    // Every per-frame field keeps the kept frames only.
+    if let Some(annotations) = gt["annotations"].as_object_mut() {
+        annotations.retain(|f, _| sampled.contains(f));
+    }
+    for list in ["noobj_frames", "allsmall_frames"] {
+        if let Some(frames) = gt[list].as_array_mut() {
+            frames.retain(|f| f.as_str().is_some_and(|f| sampled.iter().any(|s| s == f)));
+        }
     }
     std::fs::write(dir.join("refine_topo_gt.json"), serde_json::to_vec(&gt).unwrap()).unwrap();
     out
@@ -343,7 +352,7 @@ async fn load(nginx_bin: &Path, store: &str, n: usize, clients: usize, frames: u
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-#[ignore = "figures: cargo test --release --test it -- --ignored --nocapture replica_figures"]
+#[ignore = "figures: cargo test --test it -- --ignored --nocapture replica_figures"]
 async fn replica_figures() {
     let (pg_bin, nginx_bin) = require_postgres!();
     let pg = Postgres::start(&pg_bin);

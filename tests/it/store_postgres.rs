@@ -3,7 +3,7 @@
 //! with fencing (a paused former owner cannot write), and a database that goes away is a
 //! `Database` error (503), not a hang or an acknowledged frame.
 //!
-//! `cargo test --release --test it -- --ignored --nocapture postgres_restore_benchmark`
+//! `cargo test --test it -- --ignored --nocapture postgres_restore_benchmark`
 //! measures the restore time of a 7,200-frame session from PostgreSQL.
 
 use std::time::{Duration, Instant};
@@ -164,7 +164,7 @@ fn an_unreachable_database_is_a_database_error() {
 /// `restore_benchmark_7200_frames`): 7,200 frames, 1024-d vectors, 4 detections each,
 /// the default snapshot interval. Ignored by default; prints the figures.
 #[test]
-#[ignore = "benchmark: cargo test --release --test it -- --ignored --nocapture postgres_restore_benchmark"]
+#[ignore = "benchmark: cargo test --test it -- --ignored --nocapture postgres_restore_benchmark"]
 fn postgres_restore_benchmark() {
     let (bin, _) = require_postgres!();
     let frames: u64 = std::env::var("MSG_BENCH_FRAMES").ok().and_then(|v| v.parse().ok()).unwrap_or(7_200);

@@ -164,14 +164,24 @@ pub struct Nginx {
 
 /// The reference config's upstream routing with these servers and port.
 pub fn nginx_config(upstreams: &[String], port: u16, prefix: &Path) -> String {
-    let servers: String =
-        upstreams.iter().map(|u| format!("        server {u} max_fails=1 fail_timeout=2s;\n")).collect();
+    // The template's upstream servers (docker-compose service names) become `upstreams`.
     let template = include_str!("../../../deploy/nginx/msg-server.conf");
-    let site = template
-        .replace("        server replica-1:8080 max_fails=1 fail_timeout=2s;\n        server replica-2:8080 max_fails=1 fail_timeout=2s;\n", &servers)
-        .replace("listen 8080;", &format!("listen 127.0.0.1:{port};"));
+    let mut site = String::new();
+    for line in template.lines() {
+        if line.trim_start().starts_with("server replica-") {
+            continue;
+        }
+        let line = line.replace("listen 8080;", &format!("listen 127.0.0.1:{port};"));
+        site.push_str(&line);
+        site.push('\n');
+        if line.trim_start().starts_with("hash $session_key consistent;") {
+            for u in upstreams {
+                site.push_str(&format!("    server {u} max_fails=1 fail_timeout=2s;\n"));
+            }
+        }
+    }
     assert!(
-        site.contains(&format!("127.0.0.1:{port}")) && !site.contains("replica-1"),
+        site.contains(&format!("127.0.0.1:{port}")) && site.contains("hash $session_key"),
         "deploy/nginx/msg-server.conf changed shape"
     );
     let p = prefix.display();
