@@ -13,7 +13,8 @@ struct Cli {
 #[derive(Subcommand)]
 enum Command {
     /// Serve the HTTP API: sessions, frame upload, streaming, incremental graph JSON.
-    Serve(msg_server::server::ServeArgs),
+    /// Boxed: its many flags make it far larger than the other commands' arguments.
+    Serve(Box<msg_server::server::ServeArgs>),
     /// Run the published inference over an MSG dataset folder; writes results.json and
     /// embeddings.safetensors per video.
     Infer(cli::infer::InferArgs),
@@ -40,7 +41,7 @@ fn main() {
             .enable_all()
             .build()
             .map_err(anyhow::Error::from)
-            .and_then(|rt| rt.block_on(msg_server::server::run(a))),
+            .and_then(|rt| rt.block_on(msg_server::server::run(*a))),
         Command::Infer(a) => cli::infer::run(a),
         Command::Eval(a) => cli::eval::run(a),
         Command::Embed(a) => cli::embed::run(a),

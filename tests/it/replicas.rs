@@ -223,7 +223,16 @@ async fn graph(http: &reqwest::Client, base: &str, sid: &str) -> (Value, Vec<Str
 /// request, which a replica never passes on.
 async fn owns(http: &reqwest::Client, replica: &ServerProcess, sid: &str) -> bool {
     let r = http.get(replica.url(&format!("/v1/sessions/{sid}"))).header("x-msg-forwarded", "1").send().await.unwrap();
-    r.status() == 200
+    if r.status() == 200 {
+        return true;
+    }
+    // Elsewhere: a retryable answer naming the owner, never a 404.
+    assert_eq!(r.status(), 503);
+    let retry_after: u64 = r.headers()["retry-after"].to_str().unwrap().parse().unwrap();
+    assert!((1..=2).contains(&retry_after), "Retry-After {retry_after} s with a 2 s lease");
+    let body: Value = r.json().await.unwrap();
+    assert_eq!(body["error_type"], "session_owned_elsewhere", "{body}");
+    false
 }
 
 fn same_graph(got: &Value, expected: &Value, what: &str) {
@@ -364,7 +373,7 @@ async fn replica_figures() {
     }
     // Takeover: kill the owner of an idle session; time until a frame is stored again.
     let store = pg.database("takeover");
-    let mut replicas = vec![replica(tiny_weights(), &store, &[]), replica(tiny_weights(), &store, &[])];
+    let mut replicas = [replica(tiny_weights(), &store, &[]), replica(tiny_weights(), &store, &[])];
     let nginx = Nginx::start(&nginx_bin, &replicas.iter().map(addr).collect::<Vec<_>>());
     let http = reqwest::Client::new();
     let sid = create_session(&http, &nginx.base()).await;
