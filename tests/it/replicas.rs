@@ -202,9 +202,16 @@ async fn graph(http: &reqwest::Client, base: &str, sid: &str) -> (Value, Vec<Str
     let get = |q: &str| {
         let url = format!("{base}/v1/sessions/{sid}/graph?{q}");
         async move {
-            let r = http.get(url).send().await.unwrap();
-            assert_eq!(r.status(), 200);
-            r.json::<Value>().await.unwrap()
+            // Between owners (the last one died, its lease still runs) reads get 502/503 too.
+            let deadline = Instant::now() + Duration::from_secs(60);
+            loop {
+                let r = http.get(&url).send().await.unwrap();
+                match r.status().as_u16() {
+                    200 => return r.json::<Value>().await.unwrap(),
+                    502 | 503 if Instant::now() < deadline => tokio::time::sleep(Duration::from_millis(100)).await,
+                    other => panic!("GET {url}: {other} {}", r.text().await.unwrap_or_default()),
+                }
+            }
         }
     };
     let results = get(&format!("format=results&video_id={VIDEO}")).await;
@@ -271,7 +278,7 @@ async fn a_killed_owner_hands_its_session_over_through_nginx() {
                     .await
                     .map(|r| r.status().as_u16())
             });
-            tokio::time::sleep(Duration::from_millis(20)).await;
+            tokio::time::sleep(Duration::from_millis(5)).await;
             replicas[owner].child.kill().unwrap();
             replicas[owner].child.wait().unwrap();
             let killed = Instant::now();
@@ -282,10 +289,10 @@ async fn a_killed_owner_hands_its_session_over_through_nginx() {
             } else {
                 post_until_stored(&http, &nginx.base(), &sid, frame).await
             };
-            takeover = Some((killed.elapsed(), tries, outcome));
             acked.push(frame.frame_id.clone());
             // The survivor now owns the session and has every acknowledged frame.
             let (_, places) = graph(&http, &nginx.base(), &sid).await;
+            takeover = Some((killed.elapsed(), tries, outcome));
             assert_eq!(places, acked, "acknowledged frames after the takeover");
             assert!(owns(&http, &replicas[1 - owner], &sid).await);
             continue;
@@ -295,7 +302,9 @@ async fn a_killed_owner_hands_its_session_over_through_nginx() {
         acked.push(frame.frame_id.clone());
     }
     let (took, tries, outcome) = takeover.expect("the kill happened");
-    eprintln!("takeover: the frame in flight was stored {took:?} after the kill ({tries} tries, {outcome:?})");
+    eprintln!(
+        "takeover: the session was served by the survivor {took:?} after the kill (frame in flight: {tries} tries, {outcome:?})"
+    );
     let (got, places) = graph(&http, &nginx.base(), &sid).await;
     assert_eq!(places, acked, "every acknowledged frame, in order");
     same_graph(&got, &fx.expected, "after the kill");
