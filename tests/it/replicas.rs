@@ -402,3 +402,38 @@ async fn replica_figures() {
         t.elapsed().as_secs_f64()
     );
 }
+
+/// SIGTERM releases the leases: the other replica takes the session over at the next
+/// request, long before the lease would expire. With the database gone, a frame is 503
+/// `store_unavailable` and not acknowledged.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_stopped_replica_hands_over_at_once_and_a_lost_database_is_503() {
+    let (pg_bin, _) = require_postgres!();
+    let pg = Postgres::start(&pg_bin);
+    let store = pg.database("handover");
+    let long = ["--lease-ttl", "60s"];
+    let mut a =
+        ServerProcess::start_with(binary(), tiny_weights(), &[&["--store", store.as_str()][..], &long].concat());
+    let b = ServerProcess::start_with(binary(), tiny_weights(), &[&["--store", store.as_str()][..], &long].concat());
+    let http = reqwest::Client::new();
+    let sid = create_session(&http, &a.base).await;
+    assert_eq!(post_until_stored(&http, &a.base, &sid, &synthetic_frame("f0", 1, 2)).await, (Outcome::Acked, 1));
+    // SAFETY: signalling our own child by its pid.
+    unsafe { libc::kill(a.child.id() as i32, libc::SIGTERM) };
+    assert!(a.child.wait().unwrap().success(), "graceful stop:\n{}", a.log());
+    let t = Instant::now();
+    assert_eq!(post_until_stored(&http, &b.base, &sid, &synthetic_frame("f1", 2, 2)).await, (Outcome::Acked, 1));
+    assert!(t.elapsed() < Duration::from_secs(10), "taken over at once, not after the 60 s lease");
+    let (_, places) = graph(&http, &b.base, &sid).await;
+    assert_eq!(places, ["f0", "f1"]);
+
+    drop(pg);
+    let r = http
+        .post(b.url(&format!("/v1/sessions/{sid}/frames")))
+        .json(&json!({"frames": [synthetic_frame("f2", 3, 2).to_json()]}))
+        .send()
+        .await
+        .unwrap();
+    assert_eq!(r.status(), 503);
+    assert_eq!(r.json::<Value>().await.unwrap()["error_type"], "store_unavailable");
+}
