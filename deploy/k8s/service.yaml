@@ -1,8 +1,8 @@
 # The replicas behind one address. kube-proxy balances connections, not sessions: a request
 # that reaches a replica not holding its session is passed to the one that does (README:
-# Replicas). For session affinity put deploy/nginx/msg-server.conf in front (an nginx
-# Deployment with `server msg-server-headless...` upstreams) or an ingress that hashes on
-# the path.
+# Replicas). To send each session to its owner directly, put nginx with
+# deploy/nginx/msg-server.conf in front, its upstream servers being the pods (e.g. through a
+# headless Service), or an ingress that hashes on the session id of the path.
 apiVersion: v1
 kind: Service
 metadata:
