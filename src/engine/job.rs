@@ -45,6 +45,8 @@ pub(super) struct Job {
     pub submitted: Instant,
     completion: Option<Box<dyn Completion>>,
     cancel: Option<CancelFlag>,
+    /// Set when the batch that took it found it abandoned: it is completed unrun.
+    skipped: bool,
     // Held until the job is dropped, so queue depth counts running frames too.
     _permit: OwnedSemaphorePermit,
 }
@@ -57,7 +59,7 @@ impl Job {
         permit: OwnedSemaphorePermit,
         submitted: Instant,
     ) -> Job {
-        Job { frames, submitted, completion: Some(completion), cancel, _permit: permit }
+        Job { frames, submitted, completion: Some(completion), cancel, skipped: false, _permit: permit }
     }
 
     /// True when nobody waits for the result any more (or an earlier job of the same
@@ -67,12 +69,17 @@ impl Job {
             || self.completion.as_ref().is_none_or(|c| c.receiver_gone())
     }
 
-    /// Skips the job: marks its connection cancelled and tells the caller.
-    pub fn skip(mut self) {
+    /// Marks the job to be completed unrun, and its connection cancelled, so the
+    /// connection's later jobs are skipped too.
+    pub fn skip(&mut self) {
+        self.skipped = true;
         if let Some(c) = &self.cancel {
             c.store(true, Ordering::Release);
         }
-        self.finish(Err(EngineError::Abandoned));
+    }
+
+    pub fn is_skipped(&self) -> bool {
+        self.skipped
     }
 
     /// Drops the job without running its callback: it was never accepted (the caller got

@@ -1,16 +1,21 @@
-//! The model runs on one dedicated `std::thread`, never on the async runtime.
+//! The model runs on dedicated `std::thread`s, never on the async runtime.
 //!
 //! Requests enter a bounded queue: capacity is counted in frames with a semaphore, and a
 //! full queue refuses at once ([`SubmitError::QueueFull`], answered 429) instead of
-//! building a backlog. The worker takes what is queued, up to `max_batch` frames, runs one
-//! [`Embedder::embed`](crate::model::embedder::Embedder::embed) call over frames of
-//! possibly many sessions, and completes every job on the worker thread in queue order.
+//! building a backlog. A model thread takes what is queued, up to `max_batch` frames, and
+//! runs one [`Embedder::embed`](crate::model::embedder::Embedder::embed) call over frames of
+//! possibly many sessions. With `workers` > 1 several model threads do so at once, sharing
+//! one copy of the weights, each on its share of the cores.
 //!
-//! Ordering: there is exactly one consumer and the queue is FIFO, so jobs complete in the
-//! order they were submitted. A caller that submits a session's frames in arrival order and
-//! applies them to the session in the job's completion callback (which runs on the worker,
-//! see [`Engine::submit`]) therefore applies them in arrival order, however they were
-//! batched with other sessions' frames.
+//! The model threads only run the model. Finished batches go to one completing thread (the
+//! one that loaded the model), which runs the jobs' callbacks in queue order and then the
+//! batch hooks ([`Engine::on_batch_done`]).
+//!
+//! Ordering: batches are formed under one lock and numbered in queue order, and the
+//! completing thread releases them by number, so jobs complete in the order they were
+//! submitted, however many model threads ran them. A caller that submits a session's
+//! frames in arrival order and takes them in completion order therefore applies them in
+//! arrival order, however they were batched with other sessions' frames.
 //!
 //! Abandoned work: a job whose reply receiver is gone (the client disconnected) is not run;
 //! its callback still runs, with [`EngineError::Abandoned`], so the caller can release what
@@ -23,7 +28,7 @@ pub mod stats;
 mod worker;
 
 use std::sync::atomic::AtomicBool;
-use std::sync::Arc;
+use std::sync::{Arc, RwLock};
 use std::time::Instant;
 
 use tokio::sync::{oneshot, watch, Semaphore};
@@ -44,6 +49,36 @@ pub struct EngineConfig {
     pub max_batch: usize,
     /// Most frames queued or running at once.
     pub queue_capacity: usize,
+    /// Model threads running batches at once (one copy of the weights).
+    pub workers: usize,
+}
+
+impl EngineConfig {
+    /// `workers` model threads; [`DEFAULT_WORKERS`] is what the measurement chose.
+    pub fn new(max_batch: usize, queue_capacity: usize) -> EngineConfig {
+        EngineConfig { max_batch, queue_capacity, workers: DEFAULT_WORKERS }
+    }
+}
+
+/// Model threads by default (`--workers`): see the README's Performance section.
+pub const DEFAULT_WORKERS: usize = 1;
+
+type BatchHook = Box<dyn Fn() + Send + Sync>;
+
+/// Callbacks run on the completing thread after each batch's job callbacks.
+#[derive(Clone, Default)]
+pub(crate) struct BatchHooks(Arc<RwLock<Vec<BatchHook>>>);
+
+impl BatchHooks {
+    fn add(&self, hook: BatchHook) {
+        self.0.write().unwrap_or_else(|e| e.into_inner()).push(hook);
+    }
+
+    fn batch_done(&self) {
+        for hook in self.0.read().unwrap_or_else(|e| e.into_inner()).iter() {
+            hook();
+        }
+    }
 }
 
 /// A frame whose boxes come from the detector: the decoded image it runs on and what to look
@@ -173,6 +208,7 @@ pub struct Engine {
     /// prompts against its tokenizer.
     detector: Arc<std::sync::OnceLock<Arc<Detector>>>,
     detector_status: Arc<std::sync::RwLock<DetectorStatus>>,
+    hooks: BatchHooks,
 }
 
 impl Engine {
@@ -188,7 +224,11 @@ impl Engine {
         detector_loader: Option<DetectorLoader>,
         config: EngineConfig,
     ) -> std::io::Result<Engine> {
-        let config = EngineConfig { max_batch: config.max_batch.max(1), queue_capacity: config.queue_capacity.max(1) };
+        let config = EngineConfig {
+            max_batch: config.max_batch.max(1),
+            queue_capacity: config.queue_capacity.max(1),
+            workers: config.workers.max(1),
+        };
         let (tx, rx) = std::sync::mpsc::channel::<Job>();
         let (status_tx, status_rx) = watch::channel(EngineStatus::Loading);
         let stats = Arc::new(EngineStats::default());
@@ -213,10 +253,18 @@ impl Engine {
                 }
             })?;
         }
-        let worker =
-            worker::Worker { rx, max_batch: config.max_batch, stats: stats.clone(), detector: detector.clone() };
-        let thread =
-            std::thread::Builder::new().name("msg-engine".into()).spawn(move || worker.run(loader, status_tx))?;
+        let hooks = BatchHooks::default();
+        let shared = Arc::new(worker::Shared {
+            rx: std::sync::Mutex::new(worker::BatchQueue { rx, next: 0 }),
+            max_batch: config.max_batch,
+            stats: stats.clone(),
+            detector: detector.clone(),
+            hooks: hooks.clone(),
+        });
+        let workers = config.workers;
+        let thread = std::thread::Builder::new()
+            .name("msg-engine".into())
+            .spawn(move || worker::run(shared, workers, loader, status_tx))?;
         Ok(Engine {
             tx: std::sync::Mutex::new(Some(tx)),
             permits: Arc::new(Semaphore::new(config.queue_capacity)),
@@ -226,7 +274,14 @@ impl Engine {
             thread: std::sync::Mutex::new(Some(thread)),
             detector,
             detector_status,
+            hooks,
         })
+    }
+
+    /// Runs `hook` on the completing thread after the callbacks of every batch (jobs of
+    /// one batch complete together, then the hook): for callers that group per batch.
+    pub fn on_batch_done(&self, hook: impl Fn() + Send + Sync + 'static) {
+        self.hooks.add(Box::new(hook));
     }
 
     pub fn config(&self) -> EngineConfig {
@@ -294,7 +349,8 @@ impl Engine {
     }
 
     /// Queues `frames` for one model run. If this returns `Ok`, `complete` runs on the
-    /// engine thread exactly once, in submission order relative to every other job: with the vectors, or with
+    /// completing thread exactly once, in submission order relative to every other job
+    /// (keep it short: it holds up every later job): with the vectors, or with
     /// the reason the job did not run. Its result is sent to the returned receiver; drop
     /// the receiver to abandon the job (it is then skipped if it has not started).
     pub fn submit<T, F>(
@@ -347,7 +403,8 @@ impl Engine {
         Ok(rx)
     }
 
-    /// Stops accepting jobs, lets the worker finish what is queued, and joins it.
+    /// Stops accepting jobs, lets the model threads finish what is queued, completes it,
+    /// and joins them.
     pub fn shutdown(&self) {
         self.tx.lock().unwrap_or_else(|e| e.into_inner()).take();
         if let Some(handle) = self.thread.lock().unwrap_or_else(|e| e.into_inner()).take() {

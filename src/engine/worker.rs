@@ -1,24 +1,45 @@
-//! The model thread: load, warm up, then loop over dynamic batches.
+//! The model threads: the first loads and warms up the model, then `workers` threads share
+//! it (one copy of the weights) and each runs whole batches; the loading thread then
+//! completes the finished batches in the order they were formed (see [`complete_in_order`]).
 
+use std::collections::BTreeMap;
 use std::sync::atomic::Ordering;
-use std::sync::mpsc::{Receiver, TryRecvError};
-use std::sync::Arc;
+use std::sync::mpsc::{Receiver, Sender, TryRecvError};
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use tokio::sync::watch;
 
 use super::job::Job;
-use super::{EngineError, EngineFrame, EngineStats, EngineStatus, JobOutput, Loader, ModelInfo};
+use super::{BatchHooks, EngineError, EngineFrame, EngineStats, EngineStatus, JobOutput, Loader, ModelInfo};
 use crate::model::aomsg::FrameVectors;
 use crate::model::detector::{Detection, Detector};
 use crate::model::embedder::{Embedder, Head, PreparedFrame};
 use crate::model::preprocess::{box_to_model_space, BoxSource, MODEL_SIZE};
 
-pub(super) struct Worker {
-    pub rx: Receiver<Job>,
+/// What every model thread shares.
+pub(super) struct Shared {
+    /// Batches are formed under this lock, so each is a run of consecutive jobs and the
+    /// batch numbers follow the queue order.
+    pub rx: Mutex<BatchQueue>,
     pub max_batch: usize,
     pub stats: Arc<EngineStats>,
     pub detector: Arc<std::sync::OnceLock<Arc<Detector>>>,
+    pub hooks: BatchHooks,
+}
+
+pub(super) struct BatchQueue {
+    pub rx: Receiver<Job>,
+    pub next: u64,
+}
+
+/// A job with its result.
+type Outcome = (Job, Result<JobOutput, EngineError>);
+
+/// A batch whose model run is over, with each job's result, in queue order.
+struct Finished {
+    number: u64,
+    results: Vec<Outcome>,
 }
 
 /// A mid-grey frame with one box: exercises the backbone, RoIAlign and the head.
@@ -45,46 +66,134 @@ fn model_info(embedder: &Embedder, load_ms: u64, warmup_ms: u64) -> ModelInfo {
     }
 }
 
-impl Worker {
-    pub fn run(self, loader: Loader, status: watch::Sender<EngineStatus>) {
-        let started = Instant::now();
-        let embedder = match loader() {
-            Ok(e) => e,
-            Err(e) => {
-                tracing::error!(error = %format!("{e:#}"), "loading the model failed");
-                status.send_replace(EngineStatus::Failed(format!("{e:#}")));
-                return self.drain();
-            }
-        };
-        let load_ms = started.elapsed().as_millis() as u64;
-        let warm = Instant::now();
-        if let Err(e) = embedder.embed(&[warmup_frame()]) {
-            tracing::error!(error = %e, "warm-up forward pass failed");
-            status.send_replace(EngineStatus::Failed(format!("warm-up forward pass failed: {e}")));
-            return self.drain();
+/// Loads and warms up the model, starts `workers` model threads on the one copy of it, then
+/// completes their batches in queue order on this thread until the engine shuts down.
+pub(super) fn run(shared: Arc<Shared>, workers: usize, loader: Loader, status: watch::Sender<EngineStatus>) {
+    let started = Instant::now();
+    let embedder = match loader() {
+        Ok(e) => Arc::new(e),
+        Err(e) => {
+            tracing::error!(error = %format!("{e:#}"), "loading the model failed");
+            status.send_replace(EngineStatus::Failed(format!("{e:#}")));
+            return drain(&shared);
         }
-        let info = model_info(&embedder, load_ms, warm.elapsed().as_millis() as u64);
-        tracing::info!(mode = %info.mode, output_dim = info.output_dim, load_ms, warmup_ms = info.warmup_ms, "model ready");
-        status.send_replace(EngineStatus::Ready(Arc::new(info)));
-        while let Some(jobs) = self.next_batch() {
-            self.run_batch(&embedder, self.detector.get().map(|d| d.as_ref()), jobs);
+    };
+    let load_ms = started.elapsed().as_millis() as u64;
+    let warm = Instant::now();
+    if let Err(e) = embedder.embed(&[warmup_frame()]) {
+        tracing::error!(error = %e, "warm-up forward pass failed");
+        status.send_replace(EngineStatus::Failed(format!("warm-up forward pass failed: {e}")));
+        return drain(&shared);
+    }
+    let info = model_info(&embedder, load_ms, warm.elapsed().as_millis() as u64);
+    let (done_tx, done_rx) = std::sync::mpsc::channel::<Finished>();
+    let threads_each = (rayon::current_num_threads() / workers.max(1)).max(1);
+    let mut threads = Vec::with_capacity(workers);
+    for i in 0..workers.max(1) {
+        let (shared, embedder, done) = (shared.clone(), embedder.clone(), done_tx.clone());
+        let spawned = std::thread::Builder::new()
+            .name(format!("msg-model-{i}"))
+            .spawn(move || model_loop(&shared, &embedder, own_pool(workers, threads_each), &done));
+        match spawned {
+            Ok(handle) => threads.push(handle),
+            Err(e) => tracing::error!(worker = i, error = %e, "cannot start a model thread"),
         }
-        tracing::info!("engine stopped");
     }
-
-    /// Drops queued jobs (their callbacks report `Stopped`) until the engine is shut down.
-    fn drain(self) {
-        while self.rx.recv().is_ok() {}
+    drop(done_tx);
+    if threads.is_empty() {
+        status.send_replace(EngineStatus::Failed("no model thread could be started".into()));
+        return drain(&shared);
     }
+    tracing::info!(mode = %info.mode, output_dim = info.output_dim, load_ms, warmup_ms = info.warmup_ms, workers = threads.len(), threads_each, "model ready");
+    status.send_replace(EngineStatus::Ready(Arc::new(info)));
+    complete_in_order(&shared, done_rx);
+    for handle in threads {
+        if handle.join().is_err() {
+            tracing::error!("a model thread panicked");
+        }
+    }
+    tracing::info!("engine stopped");
+}
 
+/// With several workers each gets a rayon pool of its own share of the cores: whole batches
+/// per thread group instead of every batch split over every core (measured in the README).
+/// One worker keeps the global pool.
+fn own_pool(workers: usize, threads: usize) -> Option<rayon::ThreadPool> {
+    if workers <= 1 {
+        return None;
+    }
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .thread_name(|i| format!("msg-model-pool-{i}"))
+        .build()
+        .map_err(|e| tracing::warn!(error = %e, "cannot build a model thread pool; sharing the global one"))
+        .ok()
+}
+
+/// Drops queued jobs (their callbacks report `Stopped`) until the engine is shut down.
+fn drain(shared: &Shared) {
+    let queue = shared.rx.lock().unwrap_or_else(|e| e.into_inner());
+    while queue.rx.recv().is_ok() {}
+}
+
+/// One model thread: forms a batch, runs it, hands it to the completing thread.
+fn model_loop(shared: &Shared, embedder: &Embedder, pool: Option<rayon::ThreadPool>, done: &Sender<Finished>) {
+    while let Some((number, jobs)) = shared.next_batch() {
+        let run = || shared.run_batch(embedder, shared.detector.get().map(|d| d.as_ref()), jobs);
+        let results = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| match &pool {
+            Some(pool) => pool.install(run),
+            None => run(),
+        }));
+        // A panic outside the guarded model calls dropped the batch's jobs (each reported
+        // `Stopped`); the number must still reach the completer, or every later batch waits.
+        let results = results.unwrap_or_else(|_| {
+            tracing::error!(batch = number, "a model thread panicked outside the model run");
+            Vec::new()
+        });
+        if done.send(Finished { number, results }).is_err() {
+            break;
+        }
+    }
+}
+
+/// Runs the callbacks of finished batches in batch order (batches of several model threads
+/// finish in any order), so every job completes in submission order; after each batch the
+/// batch hooks run (a caller that groups work per batch flushes there).
+fn complete_in_order(shared: &Shared, done: Receiver<Finished>) {
+    let mut waiting: BTreeMap<u64, Vec<Outcome>> = BTreeMap::new();
+    let mut next = 0u64;
+    while let Ok(finished) = done.recv() {
+        waiting.insert(finished.number, finished.results);
+        while let Some(results) = waiting.remove(&next) {
+            next += 1;
+            finish_batch(shared, results);
+        }
+    }
+    // Every model thread has stopped; a gap left by one that died cannot fill any more.
+    for (_, results) in std::mem::take(&mut waiting) {
+        finish_batch(shared, results);
+    }
+}
+
+fn finish_batch(shared: &Shared, results: Vec<Outcome>) {
+    for (mut job, result) in results {
+        job.finish(result);
+    }
+    shared.hooks.batch_done();
+}
+
+impl Shared {
     /// Blocks for one job, then takes whatever else is already queued, up to `max_batch`
     /// frames. Never waits to fill a batch: latency stays that of a single run when idle.
-    fn next_batch(&self) -> Option<Vec<Job>> {
-        let first = self.rx.recv().ok()?;
+    /// Abandoned jobs are marked here, under the queue lock, so a connection's later jobs
+    /// in later batches (on any model thread) see its cancel flag.
+    fn next_batch(&self) -> Option<(u64, Vec<Job>)> {
+        let mut queue = self.rx.lock().unwrap_or_else(|e| e.into_inner());
+        let first = queue.rx.recv().ok()?;
         let mut frames = first.frames.len();
         let mut jobs = vec![first];
         while frames < self.max_batch {
-            match self.rx.try_recv() {
+            match queue.rx.try_recv() {
                 Ok(job) => {
                     frames += job.frames.len();
                     jobs.push(job);
@@ -92,40 +201,62 @@ impl Worker {
                 Err(TryRecvError::Empty | TryRecvError::Disconnected) => break,
             }
         }
-        Some(jobs)
-    }
-
-    fn run_batch(&self, embedder: &Embedder, detector: Option<&Detector>, jobs: Vec<Job>) {
-        let mut live = Vec::with_capacity(jobs.len());
-        let mut skipped = 0;
-        for job in jobs {
+        for job in &mut jobs {
             if job.abandoned() {
-                skipped += 1;
                 job.skip();
-            } else {
-                live.push(job);
             }
         }
+        let number = queue.next;
+        queue.next += 1;
+        Some((number, jobs))
+    }
+
+    fn run_batch(&self, embedder: &Embedder, detector: Option<&Detector>, jobs: Vec<Job>) -> Vec<Outcome> {
+        let mut results = Vec::with_capacity(jobs.len());
+        let mut live = Vec::with_capacity(jobs.len());
+        for (i, job) in jobs.into_iter().enumerate() {
+            results.push(None);
+            if job.is_skipped() {
+                results[i] = Some((job, Err(EngineError::Abandoned)));
+            } else {
+                live.push((i, job));
+            }
+        }
+        let skipped = (results.len() - live.len()) as u64;
         self.stats.jobs_skipped_total.fetch_add(skipped, Ordering::Relaxed);
+        for (i, outcome) in self.run_live(embedder, detector, live, skipped) {
+            results[i] = Some(outcome);
+        }
+        results.into_iter().flatten().collect()
+    }
+
+    /// The model run of a batch's live jobs: `(position in the batch, (job, result))`.
+    fn run_live(
+        &self,
+        embedder: &Embedder,
+        detector: Option<&Detector>,
+        mut live: Vec<(usize, Job)>,
+        skipped: u64,
+    ) -> Vec<(usize, Outcome)> {
         if live.is_empty() {
             tracing::debug!(skipped, "batch had only abandoned jobs");
-            return;
+            return Vec::new();
         }
-        let counts: Vec<usize> = live.iter().map(|j| j.frames.len()).collect();
+        let counts: Vec<usize> = live.iter().map(|(_, j)| j.frames.len()).collect();
         let mut work: Vec<EngineFrame> = Vec::with_capacity(counts.iter().sum());
-        for job in &mut live {
+        for (_, job) in &mut live {
             work.append(&mut job.frames);
         }
         let started = Instant::now();
+        let failed = |live: Vec<(usize, Job)>, e: String| {
+            self.stats.model_errors_total.fetch_add(1, Ordering::Relaxed);
+            live.into_iter().map(|(i, job)| (i, (job, Err(EngineError::Model(e.clone()))))).collect()
+        };
         let (frames, detections, detector_ms) = match self.detect_boxes(detector, work) {
             Ok(d) => d,
             Err(e) => {
-                self.stats.model_errors_total.fetch_add(1, Ordering::Relaxed);
                 tracing::error!(error = %e, "detector run failed");
-                for mut job in live {
-                    job.finish(Err(EngineError::Model(e.clone())));
-                }
-                return;
+                return failed(live, e);
             }
         };
         let result = self.embed_chunks(embedder, &frames);
@@ -135,32 +266,31 @@ impl Worker {
         self.stats.batch_size.observe(frames.len() as f64);
         self.stats.batch_seconds.observe(model_ms / 1e3);
         tracing::info!(jobs = live.len(), frames = frames.len(), skipped, model_ms = format!("{model_ms:.1}"), "batch");
-        match result {
-            Ok(vectors) => {
-                let mut it = vectors.into_iter();
-                let mut dets = detections.into_iter().zip(detector_ms);
-                for (mut job, n) in live.into_iter().zip(counts) {
-                    let queued_ms = started.duration_since(job.submitted).as_secs_f64() * 1e3;
-                    let (detections, times): (Vec<_>, Vec<f64>) = dets.by_ref().take(n).unzip();
-                    let out = JobOutput {
-                        vectors: it.by_ref().take(n).collect(),
-                        detections,
-                        detector_ms: times.iter().sum(),
-                        queued_ms,
-                        model_ms,
-                        batch_frames: frames.len(),
-                    };
-                    job.finish(Ok(out));
-                }
-            }
+        let vectors = match result {
+            Ok(vectors) => vectors,
             Err(e) => {
-                self.stats.model_errors_total.fetch_add(1, Ordering::Relaxed);
                 tracing::error!(error = %e, "model run failed");
-                for mut job in live {
-                    job.finish(Err(EngineError::Model(e.to_string())));
-                }
+                return failed(live, e.to_string());
             }
-        }
+        };
+        let mut it = vectors.into_iter();
+        let mut dets = detections.into_iter().zip(detector_ms);
+        live.into_iter()
+            .zip(counts)
+            .map(|((i, job), n)| {
+                let queued_ms = started.duration_since(job.submitted).as_secs_f64() * 1e3;
+                let (detections, times): (Vec<_>, Vec<f64>) = dets.by_ref().take(n).unzip();
+                let out = JobOutput {
+                    vectors: it.by_ref().take(n).collect(),
+                    detections,
+                    detector_ms: times.iter().sum(),
+                    queued_ms,
+                    model_ms,
+                    batch_frames: frames.len(),
+                };
+                (i, (job, Ok(out)))
+            })
+            .collect()
     }
 
     /// Runs the detector on the frames that ask for it (each alone, as the reference runs a
@@ -208,8 +338,8 @@ impl Worker {
     fn embed_chunks(&self, embedder: &Embedder, frames: &[PreparedFrame]) -> candle_core::Result<Vec<FrameVectors>> {
         let mut out = Vec::with_capacity(frames.len());
         for chunk in frames.chunks(self.max_batch) {
-            // Input is validated before it is queued; a panic here would still take the
-            // only model thread down with it, so it becomes an ordinary error instead.
+            // Input is validated before it is queued; a panic here would still take a
+            // model thread down with it, so it becomes an ordinary error instead.
             let run = std::panic::catch_unwind(std::panic::AssertUnwindSafe(|| embedder.embed(chunk)));
             out.extend(
                 run.unwrap_or_else(|_| Err(candle_core::Error::Msg("the model panicked on this batch".into())))?,

@@ -41,6 +41,10 @@ pub struct ServeArgs {
     /// Most frames queued or running at once; beyond it requests get 429 at once.
     #[arg(long, env = "MSG_QUEUE_CAPACITY", default_value_t = DEFAULT_QUEUE_CAPACITY)]
     pub queue_capacity: usize,
+    /// Model threads running batches at once, sharing one copy of the weights, each on its
+    /// share of the cores (per-session order is kept).
+    #[arg(long, env = "MSG_WORKERS", default_value_t = crate::engine::DEFAULT_WORKERS, value_parser = clap::builder::RangedU64ValueParser::<usize>::new().range(1..=64))]
+    pub workers: usize,
     /// Largest request body (multipart / JSON frames) and largest NDJSON or WebSocket message.
     #[arg(long, env = "MSG_MAX_BODY_BYTES", default_value_t = DEFAULT_MAX_BODY_BYTES)]
     pub max_body_bytes: usize,

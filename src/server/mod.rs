@@ -139,7 +139,8 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     // The store first: a damaged database must stop the start before any weights are
     // fetched or loaded, with its one error line.
     let options = server_options(&args)?;
-    let engine_config = EngineConfig { max_batch: args.max_batch, queue_capacity: args.queue_capacity };
+    let engine_config =
+        EngineConfig { max_batch: args.max_batch, queue_capacity: args.queue_capacity, workers: args.workers };
     let engine = Arc::new(Engine::start_with_detector(
         model_loader(args.model.clone())?,
         detector_loader(&args)?,
@@ -157,7 +158,7 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     tokio::spawn(state.service.clone().expire_idle_sessions());
     let addr = args.addr()?;
     let listener = TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
-    tracing::info!(addr = %listener.local_addr()?, mode = %args.model.mode, max_batch = args.max_batch, queue_capacity = args.queue_capacity, "listening; loading the model");
+    tracing::info!(addr = %listener.local_addr()?, mode = %args.model.mode, max_batch = args.max_batch, queue_capacity = args.queue_capacity, workers = args.workers, "listening; loading the model");
     let state_for_report = state.clone();
     let mut server = tokio::spawn(serve_on(listener, state, shutdown_signal()));
     tokio::select! {

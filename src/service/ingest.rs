@@ -5,30 +5,28 @@
 //!    unchanged;
 //! 2. `submit`: reserve the frame ids (duplicates -> 409) and queue the frames as one
 //!    engine job;
-//! 3. the job's completion, on the engine thread in queue order, applies the frames to the
-//!    session's mapper and publishes the deltas.
+//! 3. the job's completion, on the engine's completing thread in queue order, parks the
+//!    result with the applier, which stores and applies the whole batch (`applier`).
 
 use std::collections::HashSet;
-use std::sync::atomic::Ordering;
 use std::sync::Arc;
 
 use tokio::sync::oneshot;
 
 use crate::engine::{CancelFlag, DetectRequest, EngineError, EngineFrame, JobOutput, SubmitError};
 use crate::graph::frame_id::check_frame_id;
-use crate::graph::mapper::{FrameInput, MapperError};
 use crate::model::aomsg::FrameVectors;
 use crate::model::embedder::PreparedFrame;
-use crate::model::preprocess::{box_to_model_space, decode_image, probe_image, BoxSource, PreprocessError};
-use crate::pipeline::{mapper_input, validate_detections, Detection, FrameSubmission};
+use crate::model::preprocess::{decode_image, probe_image, BoxSource, PreprocessError};
+use crate::pipeline::{validate_detections, Detection, FrameSubmission};
 use crate::service::admission;
-use crate::service::delta::{DetectionOut, FrameDelta};
+use crate::service::applier::Parked;
+use crate::service::delta::FrameDelta;
 use crate::service::error::ServiceError;
 use crate::service::limits::Limits;
-use crate::service::registry::{LiveSession, Service, SessionEntry};
-use crate::service::session::{now_ms, FrameBoxes, Session};
+use crate::service::registry::{Service, SessionEntry};
+use crate::service::session::FrameBoxes;
 use crate::service::thumbnail::{make_thumbnail, THUMBNAIL_MAX_SIDE};
-use crate::store::{RestoredSession, StoreError};
 
 /// A frame as uploaded: encoded image bytes and detections in original pixels.
 pub struct RawFrame {
@@ -167,14 +165,17 @@ pub async fn check_frames(
 /// What a submitted job resolves to.
 pub type Applied = Result<Vec<FrameDelta>, ServiceError>;
 
-/// Reserves the frame ids and queues the frames; the receiver yields the applied deltas.
-/// Dropping the receiver before the model runs abandons the frames (nothing is applied).
+/// A queued job: yields the applier's answer once the model has run. Dropping it before
+/// the model runs abandons the frames (nothing is applied).
+pub struct Submitted(oneshot::Receiver<oneshot::Receiver<Applied>>);
+
+/// Reserves the frame ids and queues the frames; [`applied`] waits for the deltas.
 pub fn submit(
     state: &Arc<Service>,
     entry: &Arc<SessionEntry>,
     frames: Vec<CheckedFrame>,
     cancel: Option<CancelFlag>,
-) -> Result<oneshot::Receiver<Applied>, ServiceError> {
+) -> Result<Submitted, ServiceError> {
     let mut live = entry.lock();
     if let Some(dup) =
         frames.iter().find(|f| live.session.contains_frame(&f.frame_id) || live.pending.contains(&f.frame_id))
@@ -194,165 +195,40 @@ pub fn submit(
     let target = entry.clone();
     // Enqueue under the session lock: reservation and queue position are taken together,
     // so the queue order of this session's jobs is the order they were accepted in.
-    let rx = state.engine.submit_frames(prepared, cancel, move |result| apply(&app, &target, metas, result))?;
+    let rx = state.engine.submit_frames(prepared, cancel, move |result| park(&app, target, metas, result))?;
     live.pending.extend(ids);
-    Ok(rx)
+    Ok(Submitted(rx))
 }
 
-type FrameMeta = (String, (u32, u32), Vec<Detection>, PreparedFrame, Option<Vec<u8>>);
+pub(crate) type FrameMeta = (String, (u32, u32), Vec<Detection>, PreparedFrame, Option<Vec<u8>>);
 
-/// Runs on the engine thread, once per job, in queue order.
-fn apply(
+/// The job's callback, on the completing thread in queue order: a result goes to the
+/// applier, applied with its batch; a job that did not run releases its ids at once.
+fn park(
     state: &Service,
-    entry: &SessionEntry,
-    mut metas: Vec<FrameMeta>,
+    entry: Arc<SessionEntry>,
+    metas: Vec<FrameMeta>,
     result: Result<JobOutput, EngineError>,
-) -> Applied {
-    let mut live = entry.lock();
-    for (id, ..) in &metas {
-        live.pending.remove(id);
-    }
-    let out = result?;
-    if out.vectors.len() != metas.len() {
-        return Err(ServiceError::Internal(format!(
-            "model returned {} results for {} frames",
-            out.vectors.len(),
-            metas.len()
-        )));
-    }
-    // Names of the detector's labels, per frame (None for client boxes).
-    let mut label_names: Vec<Vec<Option<String>>> = Vec::with_capacity(metas.len());
-    for ((_, size, dets, boxes, _), found) in metas.iter_mut().zip(&out.detections) {
-        match found {
-            Some(found) => {
-                // The engine scaled the same boxes the same way for the embedder.
-                let (w, h) = (size.0 as usize, size.1 as usize);
-                boxes.boxes_224 = found.iter().map(|d| box_to_model_space(d.bbox, w, h, BoxSource::Detector)).collect();
-                *dets = found.iter().map(|d| Detection::from_detector(d.bbox, d.score, &d.label)).collect();
-                label_names.push(found.iter().map(|d| Some(d.label.clone())).collect());
-            }
-            None => label_names.push(vec![None; dets.len()]),
-        }
-    }
-    let detection_outs: Vec<Vec<DetectionOut>> = metas
-        .iter()
-        .zip(label_names)
-        .map(|((_, _, dets, _, _), names)| {
-            dets.iter()
-                .zip(names)
-                .map(|(d, label_name)| DetectionOut { bbox: d.bbox, score: d.score, label: d.label, label_name })
-                .collect()
-        })
-        .collect();
-    let inputs: Vec<FrameInput> = metas
-        .iter()
-        .zip(out.vectors)
-        .map(|((id, size, dets, boxes, _), v)| mapper_input(id, *size, dets, boxes, v))
-        .collect();
-    let first_seq = live.session.mapper().places().len() as u64;
-    let to_service = |e: MapperError| match e {
-        MapperError::DuplicateFrame { frame_id } => ServiceError::DuplicateFrame(frame_id),
-        other => ServiceError::Model(other.to_string()),
-    };
-    // Checked, then stored, then applied: a store that refuses (full disk, I/O error)
-    // leaves the graph untouched, so the session stays served, unchanged, while the store
-    // recovers; nothing has to be rebuilt from a store that may be unreadable just then.
-    live.session.mapper().check(&inputs).map_err(to_service)?;
-    record_model(state, &entry.id, &mut live.session)?;
-    let thumbnails: Vec<Option<&[u8]>> = metas.iter().map(|(.., t)| t.as_deref()).collect();
-    persist(state, &entry.id, first_seq, &inputs, &thumbnails)?;
-    let deltas = match live.session.apply(inputs) {
-        Ok(deltas) => deltas,
+) -> oneshot::Receiver<Applied> {
+    let (reply, rx) = oneshot::channel();
+    match result {
+        Ok(out) => state.applier.park(Parked { entry, metas, out, reply }),
         Err(e) => {
-            // Stored but refused after the check passed (an assignment failure): the store
-            // is the truth, so the graph is rebuilt from it.
-            tracing::error!(session = %entry.id, error = %e, "stored frames could not be applied; reloading the session");
-            match reload(state, &entry.id) {
-                Ok(session) => live.session = session,
-                Err(reload) => {
-                    tracing::error!(session = %entry.id, error = %reload, "cannot reload the session from the store; unloading it");
-                    state.forget(&entry.id);
-                }
+            let mut live = entry.lock();
+            for (id, ..) in &metas {
+                live.pending.remove(id);
             }
-            return Err(to_service(e));
+            let _ = reply.send(Err(e.into()));
         }
-    };
-    if state.snapshots.due(first_seq, first_seq + deltas.len() as u64) {
-        snapshot_in_background(state, entry, &live);
     }
-    let n = deltas.len() as f64;
-    live.session.stats.model_ms_total += out.model_ms * n;
-    live.session.stats.queued_ms_total += out.queued_ms * n;
-    state.count_applied(deltas.len());
-    Ok(deltas
-        .into_iter()
-        .zip(detection_outs)
-        .map(|(d, dets)| {
-            entry.events.push(|seq| FrameDelta::new(seq, d, dets, out.queued_ms, out.model_ms, out.batch_frames))
-        })
-        .collect())
+    rx
 }
 
-/// A session created while the model was loading records it with its first frame, in
-/// the store before the frame, so no restart can pair its vectors with another model.
-fn record_model(state: &Service, id: &str, session: &mut Session) -> Result<(), ServiceError> {
-    if session.config.model.is_some() || !session.mapper().places().is_empty() {
-        return Ok(());
-    }
-    let Some(info) = state.engine.model_info() else { return Ok(()) };
-    session.config.model = Some(info.identity.clone());
-    state.store.update_meta(&session.store_meta()).map_err(|e| {
-        session.config.model = None;
-        tracing::error!(session = id, error = %e, "recording the session's model failed; nothing was applied");
-        ServiceError::Store(e)
-    })
-}
-
-/// Makes the frames (with their previews) durable before they are applied and anyone is told.
-fn persist(
-    state: &Service,
-    id: &str,
-    first_seq: u64,
-    frames: &[FrameInput],
-    thumbnails: &[Option<&[u8]>],
-) -> Result<(), ServiceError> {
-    state.store.append_with_thumbnails(id, first_seq, frames, thumbnails, now_ms()).map_err(|e| {
-        tracing::error!(session = id, error = %e, "storing frames failed; nothing was applied");
-        ServiceError::Store(e)
-    })
-}
-
-fn reload(state: &Service, id: &str) -> Result<Session, StoreError> {
-    let stored = state.store.load(id)?.ok_or_else(|| StoreError::SessionNotFound(id.to_string()))?;
-    let (meta, last_active_ms) = (stored.meta.clone(), stored.last_active_ms);
-    Session::restored(RestoredSession { meta, last_active_ms, mapper: stored.restore()? })
-}
-
-/// Encoding and writing a snapshot of an hour-long session takes about half a second, too
-/// long for the model thread; it gets a copy of the graph (a memcpy) and a thread of its
-/// own. One at a time per session; a due point skipped while one runs is caught up at the
-/// next. A failed snapshot loses nothing (the log is whole).
-fn snapshot_in_background(state: &Service, entry: &SessionEntry, live: &LiveSession) {
-    let busy = entry.snapshot_busy.clone();
-    if busy.swap(true, Ordering::AcqRel) {
-        return;
-    }
-    let (store, id, mapper) = (state.store.clone(), entry.id.clone(), live.session.mapper().clone());
-    let spawned = std::thread::Builder::new().name("snapshot".into()).spawn(move || {
-        if let Err(e) = store.save_snapshot(&id, &mapper) {
-            tracing::warn!(session = %id, error = %e, "snapshot failed");
-        }
-        busy.store(false, Ordering::Release);
-    });
-    if let Err(e) = spawned {
-        tracing::warn!(session = %entry.id, error = %e, "cannot start a snapshot thread");
-        entry.snapshot_busy.store(false, Ordering::Release);
-    }
-}
-
-/// Waits for a submitted job.
-pub async fn applied(rx: oneshot::Receiver<Applied>) -> Applied {
-    rx.await.unwrap_or_else(|_| Err(ServiceError::NotReady("the engine stopped".into())))
+/// Waits for a submitted job to be applied (or refused).
+pub async fn applied(submitted: Submitted) -> Applied {
+    let stopped = || ServiceError::NotReady("the engine stopped".into());
+    let answer = submitted.0.await.map_err(|_| stopped())?;
+    answer.await.unwrap_or_else(|_| Err(stopped()))
 }
 
 /// The name a localisation query is validated under (it appears in error messages only).

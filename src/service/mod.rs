@@ -7,10 +7,12 @@
 //!
 //! - [`registry`]: [`Service`], the sessions and their lifecycle.
 //! - [`ingest`]: uploaded frames -> validated frames -> engine job -> applied deltas.
+//! - [`applier`]: each model batch stored in one commit, then applied to its sessions.
 //! - [`session`]: one session's settings and graph; [`delta`]: what a frame changed;
 //!   [`events`]: the per-session delta log; [`thumbnail`]: frame previews.
 
 pub mod admission;
+pub mod applier;
 pub mod delta;
 pub mod error;
 pub mod events;

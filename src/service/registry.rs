@@ -15,6 +15,7 @@ use crate::model::embedder::Mode;
 use crate::model::embedder::ModelIdentity;
 use crate::model::preprocess::BoxSource;
 use crate::service::admission::Admission;
+use crate::service::applier::{Applier, CommitStats};
 use crate::service::error::ServiceError;
 use crate::service::events::EventLog;
 use crate::service::limits::Limits;
@@ -104,6 +105,9 @@ pub struct Service {
     pub frames_applied: AtomicU64,
     /// Bounds on decoding uploads (frames per request, decodes at once).
     pub admission: Admission,
+    /// Stores and applies each model batch's results (on the engine's completing thread).
+    pub(crate) applier: Applier,
+    pub commits: CommitStats,
     sessions: RwLock<HashMap<String, Arc<SessionEntry>>>,
     /// Set when shutdown begins, so endless responses (SSE, open uploads) wind down and
     /// graceful shutdown can complete.
@@ -114,7 +118,8 @@ impl Service {
     pub fn new(limits: Limits, engine: Arc<Engine>, options: ServiceOptions) -> Arc<Service> {
         let (closing, _) = tokio::sync::watch::channel(false);
         let ServiceOptions { store, snapshots, session_ttl } = options;
-        Arc::new(Service {
+        let hook_engine = engine.clone();
+        let service = Arc::new(Service {
             limits,
             engine,
             store,
@@ -122,9 +127,19 @@ impl Service {
             session_ttl,
             frames_applied: AtomicU64::new(0),
             admission: Admission::per_core(),
+            applier: Applier::default(),
+            commits: CommitStats::default(),
             sessions: RwLock::new(HashMap::new()),
             closing,
-        })
+        });
+        // Weak: the engine may outlive the service (and must not keep it alive).
+        let weak = Arc::downgrade(&service);
+        hook_engine.on_batch_done(move || {
+            if let Some(service) = weak.upgrade() {
+                service.applier.flush(&service);
+            }
+        });
+        service
     }
 
     pub fn begin_shutdown(&self) {

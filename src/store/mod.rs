@@ -137,6 +137,17 @@ pub struct RestoredSession {
     pub mapper: Mapper,
 }
 
+/// One session's part of [`SessionStore::append_many`]: what
+/// [`SessionStore::append_with_thumbnails`] takes.
+#[derive(Clone, Copy, Debug)]
+pub struct Append<'a> {
+    pub id: &'a str,
+    pub first_seq: u64,
+    pub frames: &'a [FrameInput],
+    pub thumbnails: &'a [Option<&'a [u8]>],
+    pub now_ms: u64,
+}
+
 /// A stored session that could not be rebuilt, and why.
 pub type FailedRestore = (String, StoreError);
 
@@ -199,6 +210,19 @@ pub trait SessionStore: Send + Sync + 'static {
             tracing::warn!(session = id, error = %e, "storing frame thumbnails failed; the viewer shows placeholders");
         }
         Ok(())
+    }
+
+    /// The appends of several sessions at once (one model batch), one result each, in
+    /// order. Each keeps [`SessionStore::append_with_thumbnails`]'s rules: all its frames or
+    /// none, and one that does not continue its log (or whose session is gone) fails alone;
+    /// a session listed twice continues with its first append. Durable when it returns.
+    /// The default appends one by one; stores that can commit them all in one transaction
+    /// (one fsync for the batch) do so.
+    fn append_many(&self, appends: &[Append<'_>]) -> Vec<Result<(), StoreError>> {
+        appends
+            .iter()
+            .map(|a| self.append_with_thumbnails(a.id, a.first_seq, a.frames, a.thumbnails, a.now_ms))
+            .collect()
     }
 
     /// Stores JPEG previews of stored frames by place index (deleted with the session).

@@ -34,8 +34,8 @@ use serde::{Deserialize, Serialize};
 use crate::graph::mapper::{FrameInput, Mapper};
 use crate::store::codec::{decode, encode};
 use crate::store::{
-    restore_each, FailedRestore, RestoredSession, SessionMeta, SessionStore, SessionSummary, Snapshot, StoreError,
-    StoredSession,
+    restore_each, Append, FailedRestore, RestoredSession, SessionMeta, SessionStore, SessionSummary, Snapshot,
+    StoreError, StoredSession,
 };
 
 const SESSIONS: TableDefinition<&str, &[u8]> = TableDefinition::new("sessions");
@@ -382,28 +382,38 @@ impl SessionStore for RedbStore {
         thumbnails: &[Option<&[u8]>],
         now_ms: u64,
     ) -> Result<(), StoreError> {
+        let append = Append { id, first_seq, frames, thumbnails, now_ms };
         // Encode outside the transaction: the single writer is held only for the writes.
-        let records = frames.iter().map(|f| encode("frame", f)).collect::<Result<Vec<_>, _>>()?;
-        let previews = thumbnail_records(id, (first_seq..).zip(thumbnails).filter_map(|(seq, t)| Some((seq, (*t)?))));
-        self.write(|txn| {
-            let mut sessions = txn.open_table(SESSIONS)?;
-            let mut row = Self::row(&sessions, id)?.ok_or_else(|| StoreError::SessionNotFound(id.to_string()))?;
-            if row.frames != first_seq {
-                return Err(StoreError::OutOfOrder { session: id.to_string(), stored: row.frames, first_seq });
+        let encoded = EncodedAppend::new(&append)?;
+        self.write(|txn| append_in(txn, &append, &encoded)?)
+    }
+
+    /// Every append in one transaction: one commit, one fsync, for the whole batch. An
+    /// append refused on its own (gone session, out of order) is checked before it writes
+    /// anything, so it is left out and the others commit.
+    fn append_many(&self, appends: &[Append<'_>]) -> Vec<Result<(), StoreError>> {
+        let encoded: Vec<Result<EncodedAppend, StoreError>> = appends.iter().map(EncodedAppend::new).collect();
+        let written = self.write(|txn| {
+            let mut results = Vec::with_capacity(appends.len());
+            for (append, encoded) in appends.iter().zip(&encoded) {
+                results.push(match encoded {
+                    Ok(encoded) => append_in(txn, append, encoded)?,
+                    // Replaced by the encoding error below.
+                    Err(_) => Ok(()),
+                });
             }
-            let mut log = txn.open_table(FRAMES)?;
-            for (seq, record) in (first_seq..).zip(&records) {
-                log.insert((id, seq), record.as_slice())?;
+            Ok(results)
+        });
+        match written {
+            Ok(results) => encoded.into_iter().zip(results).map(|(encoded, r)| encoded.and(r)).collect(),
+            Err(e) => {
+                let why = match e {
+                    StoreError::Database(why) => why,
+                    other => other.to_string(),
+                };
+                appends.iter().map(|_| Err(StoreError::Database(why.clone()))).collect()
             }
-            let mut table = txn.open_table(THUMBNAILS)?;
-            for (seq, record) in previews.iter().filter(|(seq, _)| *seq < first_seq + records.len() as u64) {
-                table.insert((id, *seq), record.as_slice())?;
-            }
-            row.frames += records.len() as u64;
-            row.last_active_ms = row.last_active_ms.max(now_ms);
-            sessions.insert(id, encode("session row", &row)?.as_slice())?;
-            Ok(())
-        })
+        }
     }
 
     fn put_thumbnails(&self, id: &str, thumbnails: &[(u64, &[u8])]) -> Result<(), StoreError> {
@@ -586,6 +596,51 @@ fn delete_in(txn: &redb::WriteTransaction, id: &str) -> Result<bool, StoreError>
     txn.open_table(FRAMES)?.retain_in((id, 0)..=(id, u64::MAX), |_, _| false)?;
     txn.open_table(THUMBNAILS)?.retain_in((id, 0)..=(id, u64::MAX), |_, _| false)?;
     Ok(existed)
+}
+
+/// An append's records, encoded before its transaction.
+struct EncodedAppend {
+    frames: Vec<Vec<u8>>,
+    previews: Vec<(u64, Vec<u8>)>,
+}
+
+impl EncodedAppend {
+    fn new(a: &Append<'_>) -> Result<EncodedAppend, StoreError> {
+        let frames = a.frames.iter().map(|f| encode("frame", f)).collect::<Result<Vec<_>, _>>()?;
+        let previews =
+            thumbnail_records(a.id, (a.first_seq..).zip(a.thumbnails).filter_map(|(seq, t)| Some((seq, (*t)?))));
+        Ok(EncodedAppend { frames, previews })
+    }
+}
+
+/// Writes one append in `txn`. The inner error refuses this append alone and is returned
+/// before anything is written; the outer one (the database failing) fails the transaction.
+fn append_in(
+    txn: &redb::WriteTransaction,
+    a: &Append<'_>,
+    encoded: &EncodedAppend,
+) -> Result<Result<(), StoreError>, StoreError> {
+    let (id, first_seq) = (a.id, a.first_seq);
+    let mut sessions = txn.open_table(SESSIONS)?;
+    let Some(mut row) = RedbStore::row(&sessions, id)? else {
+        return Ok(Err(StoreError::SessionNotFound(id.to_string())));
+    };
+    if row.frames != first_seq {
+        return Ok(Err(StoreError::OutOfOrder { session: id.to_string(), stored: row.frames, first_seq }));
+    }
+    let records = &encoded.frames;
+    let mut log = txn.open_table(FRAMES)?;
+    for (seq, record) in (first_seq..).zip(records) {
+        log.insert((id, seq), record.as_slice())?;
+    }
+    let mut table = txn.open_table(THUMBNAILS)?;
+    for (seq, record) in encoded.previews.iter().filter(|(seq, _)| *seq < first_seq + records.len() as u64) {
+        table.insert((id, *seq), record.as_slice())?;
+    }
+    row.frames += records.len() as u64;
+    row.last_active_ms = row.last_active_ms.max(a.now_ms);
+    sessions.insert(id, encode("session row", &row)?.as_slice())?;
+    Ok(Ok(()))
 }
 
 /// Previews as store records. One that cannot be encoded is left out (the viewer shows a

@@ -78,7 +78,7 @@ async fn session_reproduces_the_published_graph() {
     let opts = Options {
         mode: Mode::Aomsg,
         limits: Limits::for_mode(Mode::Aomsg),
-        engine: msg_server::engine::EngineConfig { max_batch: 8, queue_capacity: 256 },
+        engine: msg_server::engine::EngineConfig::new(8, 256),
         dinov2_dir: fx.join("dinov2-tiny"),
         aomsg_file: fx.join("aomsg-tiny/aomsg-tiny.pth"),
         loader: None,

@@ -140,10 +140,7 @@ struct Served {
 async fn start_server(shared: &Path) -> Served {
     let fx = shared.join("fixtures/reference").join(VIDEO);
     let model = ModelArgs::local(Mode::Aomsg, &fx.join("dinov2-tiny"), Some(&fx.join("aomsg-tiny/aomsg-tiny.pth")));
-    let engine = Arc::new(
-        Engine::start(server::model_loader(model).unwrap(), EngineConfig { max_batch: 8, queue_capacity: 256 })
-            .unwrap(),
-    );
+    let engine = Arc::new(Engine::start(server::model_loader(model).unwrap(), EngineConfig::new(8, 256)).unwrap());
     let specs = ModelSpecs {
         dinov2: "dinov2-tiny".into(),
         aomsg: Some("aomsg-tiny".into()),

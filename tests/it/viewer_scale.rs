@@ -272,10 +272,8 @@ struct Served {
 /// A server over a memory store, its router recording [`Arrivals`].
 async fn serve_over_memory() -> Served {
     let opts = Options::tiny();
-    let engine = Arc::new(
-        Engine::start(server::model_loader(opts.model()).unwrap(), EngineConfig { max_batch: 8, queue_capacity: 64 })
-            .unwrap(),
-    );
+    let engine =
+        Arc::new(Engine::start(server::model_loader(opts.model()).unwrap(), EngineConfig::new(8, 64)).unwrap());
     let specs = ModelSpecs { dinov2: "tiny".into(), aomsg: Some("tiny".into()), device: "cpu".into(), detector: None };
     let store = Arc::new(MemoryStore::new());
     let options = ServerOptions {

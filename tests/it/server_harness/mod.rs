@@ -50,7 +50,7 @@ impl Options {
         Options {
             mode: Mode::Aomsg,
             limits: Limits::for_mode(Mode::Aomsg),
-            engine: EngineConfig { max_batch: 8, queue_capacity: 256 },
+            engine: EngineConfig::new(8, 256),
             dinov2_dir: w.dinov2_dir.clone(),
             aomsg_file: w.aomsg_file.clone(),
             loader: None,
