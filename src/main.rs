@@ -29,6 +29,17 @@ enum Command {
     Bench(cli::bench::BenchArgs),
 }
 
+/// `bench --what server`: the server layer's bench, with the model `cli::bench` builds.
+fn bench_server(loader: msg_server::engine::Loader, a: &cli::bench::BenchArgs) -> anyhow::Result<serde_json::Value> {
+    use msg_server::server::bench::{run, ServerBench};
+    let engine = msg_server::engine::EngineConfig {
+        max_batch: 8,
+        queue_capacity: msg_server::server::config::DEFAULT_QUEUE_CAPACITY,
+        workers: a.workers,
+    };
+    run(loader, ServerBench { sessions: a.sessions, frames: a.server_frames, warmup: 16, engine, width: 320 })
+}
+
 fn main() {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
@@ -44,7 +55,7 @@ fn main() {
         Command::Infer(a) => cli::infer::run(a),
         Command::Eval(a) => cli::eval::run(a),
         Command::Embed(a) => cli::embed::run(a),
-        Command::Bench(a) => cli::bench::run(a),
+        Command::Bench(a) => cli::bench::run_with(a, &bench_server),
         Command::Detect(a) => cli::detect::run(a),
         Command::Calibrate(a) => cli::calibrate::run(a),
     };

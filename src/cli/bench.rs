@@ -8,13 +8,14 @@ use candle_nn::VarBuilder;
 use std::collections::HashMap;
 use std::time::Instant;
 
+use crate::engine::Loader;
 use crate::graph::mapper::{DetectionInput, FrameInput, Mapper, MapperConfig};
 use crate::model::aomsg::{self, Aomsg, AomsgConfig};
 use crate::model::dinov2::{self, Dinov2, Dinov2Config};
 use crate::model::embedder::{Embedder, Head, PreparedFrame};
 use crate::model::spec::ComputeArgs;
 
-#[derive(clap::Args, Debug)]
+#[derive(clap::Args, Clone, Debug)]
 pub struct BenchArgs {
     /// What to measure.
     #[arg(long, value_enum, default_value = "model")]
@@ -36,6 +37,15 @@ pub struct BenchArgs {
     /// Backbone size: base (published) or small.
     #[arg(long, default_value = "base")]
     pub backbone: String,
+    /// Concurrent sessions uploading (server), one client each.
+    #[arg(long, default_value_t = 16)]
+    pub sessions: usize,
+    /// Frames timed over HTTP (server), after a warm-up of two batches.
+    #[arg(long, default_value_t = 64)]
+    pub server_frames: usize,
+    /// Model threads of the server (server).
+    #[arg(long, default_value_t = crate::engine::DEFAULT_WORKERS)]
+    pub workers: usize,
 }
 
 #[derive(Clone, Copy, Debug, clap::ValueEnum)]
@@ -51,6 +61,10 @@ pub enum BenchTarget {
     Gemm,
     /// GroundingDINO at the grounding-dino-tiny shapes: seconds per frame at `--sizes`.
     Detector,
+    /// The live server over HTTP with the `model` weights and a redb store: acknowledged
+    /// frames/s of `--sessions` concurrent uploaders, next to `model` at batch 8 timed
+    /// before and after it in the same run.
+    Server,
 }
 
 pub fn dinov2_config(name: &str) -> Result<Dinov2Config> {
@@ -106,10 +120,11 @@ fn rss_kib() -> Option<u64> {
     s.lines().find(|l| l.starts_with("VmRSS:"))?.split_whitespace().nth(1)?.parse().ok()
 }
 
-fn bench_model(args: &BenchArgs, backbone_only: bool) -> Result<serde_json::Value> {
-    let (device, numerics) = args.compute.resolve()?;
+/// DINOv2 + AoMSG-S-4 on random weights of the published shapes (`--backbone`).
+pub fn random_embedder(compute: &ComputeArgs, backbone: &str) -> Result<Embedder> {
+    let (device, numerics) = compute.resolve()?;
     let dtype = numerics.dtype;
-    let dcfg = dinov2_config(&args.backbone)?;
+    let dcfg = dinov2_config(backbone)?;
     let dinov2 = Dinov2::with_gemm(
         VarBuilder::from_tensors(random_weights(&dinov2::expected_tensors(&dcfg), &device)?, dtype, &device),
         &dcfg,
@@ -120,7 +135,11 @@ fn bench_model(args: &BenchArgs, backbone_only: bool) -> Result<serde_json::Valu
         VarBuilder::from_tensors(random_weights(&aomsg::expected_tensors(&acfg), &device)?, dtype, &device),
         &acfg,
     )?;
-    let embedder = Embedder::assemble(dinov2, Head::Aomsg(decoder)).map_err(anyhow::Error::msg)?;
+    Embedder::assemble(dinov2, Head::Aomsg(decoder)).map_err(anyhow::Error::msg)
+}
+
+fn bench_model(args: &BenchArgs, backbone_only: bool) -> Result<serde_json::Value> {
+    let embedder = random_embedder(&args.compute, &args.backbone)?;
     let boxes = vec![
         [10.0, 20.0, 100.0, 150.0],
         [120.0, 30.0, 200.0, 90.0],
@@ -255,8 +274,38 @@ fn bench_gemm(args: &BenchArgs) -> Result<serde_json::Value> {
     )
 }
 
-pub fn run(args: BenchArgs) -> Result<()> {
+/// Runs the live server for `--what server` (it lives above this layer): given the model
+/// loader and the arguments, its report.
+pub type ServerBench<'a> = &'a dyn Fn(Loader, &BenchArgs) -> Result<serde_json::Value>;
+
+/// `model` at batch 8, the server, `model` at batch 8 again: the server's frames/s against
+/// the mean of the two model runs.
+fn bench_server(args: &BenchArgs, server: ServerBench<'_>) -> Result<serde_json::Value> {
+    let model_args = |a: &BenchArgs| BenchArgs { batches: vec![8], ..a.clone() };
+    let model_fps = |a: &BenchArgs| -> Result<f64> {
+        let report = bench_model(&model_args(a), false)?;
+        report["results"][0]["frames_per_s"].as_f64().ok_or_else(|| anyhow::anyhow!("no batch-8 row"))
+    };
+    let before = model_fps(args)?;
+    let (compute, backbone) = (args.compute.clone(), args.backbone.clone());
+    let loader: Loader = Box::new(move || random_embedder(&compute, &backbone));
+    let served = server(loader, args)?;
+    let after = model_fps(args)?;
+    let model = (before + after) / 2.0;
+    let fps = served["frames_per_s"].as_f64().unwrap_or(0.0);
+    Ok(serde_json::json!({
+        "target": "server", "backbone": args.backbone, "precision": args.compute.precision,
+        "threads": candle_core::utils::get_num_threads(),
+        "model_batch8_frames_per_s": {"before": before, "after": after, "mean": model},
+        "server": served,
+        "server_vs_model": fps / model,
+    }))
+}
+
+/// `msg-server bench`; `server` runs `--what server`.
+pub fn run_with(args: BenchArgs, server: ServerBench<'_>) -> Result<()> {
     let report = match args.what {
+        BenchTarget::Server => bench_server(&args, server)?,
         BenchTarget::Model => bench_model(&args, false)?,
         BenchTarget::Backbone => bench_model(&args, true)?,
         BenchTarget::Mapper => bench_mapper(&args)?,

@@ -106,6 +106,8 @@ pub fn render(m: &Metrics, service: &Service) -> String {
     write_histogram(&mut out, "msg_batch_size", "", &stats.batch_size);
     header(&mut out, "msg_batch_duration_seconds", "histogram", "Model time per batch.");
     write_histogram(&mut out, "msg_batch_duration_seconds", "", &stats.batch_seconds);
+    header(&mut out, "msg_store_commit_seconds", "histogram", "Store time per group commit (one per model batch).");
+    write_histogram(&mut out, "msg_store_commit_seconds", "", &service.commits.seconds);
     header(&mut out, "msg_detector_duration_seconds", "histogram", "Detector time per frame (model-boxes sessions).");
     write_histogram(&mut out, "msg_detector_duration_seconds", "", &stats.detector_seconds);
     for (name, help, v) in [
@@ -121,6 +123,16 @@ pub fn render(m: &Metrics, service: &Service) -> String {
             "msg_detector_frames_total",
             "Frames run through the detector.",
             stats.detector_frames_total.load(Ordering::Relaxed),
+        ),
+        (
+            "msg_store_commits_total",
+            "Group commits: each model batch's frames in one store transaction.",
+            service.commits.commits_total.load(Ordering::Relaxed),
+        ),
+        (
+            "msg_store_commit_frames_total",
+            "Frames stored by group commits.",
+            service.commits.frames_total.load(Ordering::Relaxed),
         ),
         (
             "msg_frames_applied_total",

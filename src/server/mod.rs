@@ -2,6 +2,7 @@
 //! layer. Layers: routes -> service (sessions) -> engine (model thread) -> model / graph.
 
 pub mod auth;
+pub mod bench;
 pub mod config;
 pub mod dto;
 pub mod error;

@@ -19,6 +19,7 @@ mod detector_service;
 mod eval_metrics;
 mod expiry_memory;
 mod graph_mapper;
+mod group_commit;
 mod hardening;
 mod layering;
 mod model_fast;

@@ -110,6 +110,8 @@ async fn sessions_frames_graph_and_metrics_round_trip() {
     for needle in [
         "msg_request_duration_seconds_bucket{method=\"POST\",route=\"/v1/sessions/{id}/frames\",le=\"+Inf\"} 2",
         "msg_frames_applied_total 5",
+        "msg_store_commit_frames_total 5",
+        "msg_store_commit_seconds_count",
         "msg_sessions 2",
         "msg_queue_depth 0",
         "msg_batch_size_count",

@@ -11,7 +11,7 @@ use std::process::{Command, Stdio};
 use std::time::{Duration, Instant};
 
 use msg_server::graph::mapper::{DetectionInput, FrameInput, Mapper, MapperConfig};
-use msg_server::store::{MemoryStore, RedbStore, SessionMeta, SessionStore, SnapshotPolicy, StoreError};
+use msg_server::store::{Append, MemoryStore, RedbStore, SessionMeta, SessionStore, SnapshotPolicy, StoreError};
 
 /// splitmix64: a tiny seeded generator, so every run (and the crash child) makes the same frames.
 struct Rng(u64);
@@ -148,6 +148,46 @@ fn check_semantics(store: &dyn SessionStore) {
     ahead.update(frames[37].clone()).unwrap();
     assert!(matches!(store.save_snapshot("s", &ahead), Err(StoreError::OutOfOrder { .. })));
     assert_eq!(json(&store.load("s").unwrap().unwrap().restore().unwrap()), json(&live));
+}
+
+/// A batch's appends in one call (group commit): each is refused or stored on its own,
+/// a session listed twice continues with its first append, previews go with their frames.
+fn check_append_many(store: &dyn SessionStore) {
+    let scene = Scene::new(16, 6);
+    let frames = scene.frames(0..6, 2);
+    for id in ["a", "b"] {
+        store.create(&meta(id, 1)).unwrap();
+    }
+    let jpeg: &[u8] = b"\xff\xd8preview";
+    let previews = [Some(jpeg), None];
+    let batch = [
+        Append { id: "a", first_seq: 0, frames: &frames[..2], thumbnails: &previews, now_ms: 10 },
+        Append { id: "b", first_seq: 3, frames: &frames[2..3], thumbnails: &[], now_ms: 10 },
+        Append { id: "a", first_seq: 2, frames: &frames[2..4], thumbnails: &[], now_ms: 20 },
+        Append { id: "gone", first_seq: 0, frames: &frames[..1], thumbnails: &[], now_ms: 10 },
+        Append { id: "b", first_seq: 0, frames: &frames[4..6], thumbnails: &[], now_ms: 30 },
+    ];
+    let results = store.append_many(&batch);
+    assert_eq!(results.len(), batch.len());
+    assert!(results[0].is_ok() && results[2].is_ok() && results[4].is_ok(), "{results:?}");
+    assert!(matches!(results[1], Err(StoreError::OutOfOrder { stored: 0, first_seq: 3, .. })), "{results:?}");
+    assert!(matches!(results[3], Err(StoreError::SessionNotFound(_))), "{results:?}");
+    let a = store.load("a").unwrap().unwrap();
+    assert_eq!((a.frames, a.last_active_ms), (4, 20));
+    let ids: Vec<&str> = a.tail.iter().map(|f| f.frame_id.as_str()).collect();
+    assert_eq!(ids, ["000000", "000001", "000002", "000003"]);
+    let b = store.load("b").unwrap().unwrap();
+    assert_eq!(b.tail.iter().map(|f| f.frame_id.as_str()).collect::<Vec<_>>(), ["000004", "000005"]);
+    assert_eq!(store.thumbnail("a", 0).unwrap().as_deref(), Some(jpeg));
+    assert_eq!(store.thumbnail("a", 1).unwrap(), None);
+}
+
+#[test]
+fn append_many_keeps_each_appends_rules() {
+    check_append_many(&MemoryStore::new());
+    let dir = tempfile::tempdir().unwrap();
+    let redb = RedbStore::open(dir.path()).unwrap();
+    check_append_many(&redb);
 }
 
 #[test]

@@ -38,6 +38,7 @@ def main():
     p.add_argument("--max-frames", type=int, default=3000)
     p.add_argument("--queue-capacity", type=int, default=8)
     p.add_argument("--max-batch", type=int, default=8)
+    p.add_argument("--workers", type=int, default=None, help="passed as --workers when given (builds before it lack the flag)")
     p.add_argument("--distinct-images", type=int, default=20)
     p.add_argument("--rss-growth", type=float, default=0.25)
     args = p.parse_args()
@@ -51,7 +52,7 @@ def main():
     base = f"http://127.0.0.1:{port}"
     log = open(os.path.join(work, "server.log"), "w")
     proc = subprocess.Popen([args.bin, "serve", "--host", "127.0.0.1", "--port", str(port), "--detector", "off", "--dinov2", args.dinov2, "--aomsg", args.aomsg,
-                             "--data-dir", os.path.join(work, "data"), "--queue-capacity", str(args.queue_capacity), "--max-batch", str(args.max_batch)],
+                             "--data-dir", os.path.join(work, "data"), "--queue-capacity", str(args.queue_capacity), "--max-batch", str(args.max_batch)] + (["--workers", str(args.workers)] if args.workers else []),
                             stdout=log, stderr=subprocess.STDOUT)
     try:
         wait_ready(base, proc)
@@ -122,7 +123,7 @@ def main():
     q = len(rss) // 4
     second_quarter = max(v for _, v in rss[q : 2 * q]) if q else rss[-1][1]
     last_quarter = max(v for _, v in rss[3 * q :]) if q else rss[-1][1]
-    print(f"load: {args.sessions} sessions, {elapsed:.1f} s, queue capacity {args.queue_capacity}, max batch {args.max_batch}")
+    print(f"load: {args.sessions} sessions, {elapsed:.1f} s, queue capacity {args.queue_capacity}, max batch {args.max_batch}, workers {args.workers or 'default'}")
     print(f"  acknowledged {stats['ok']} frames ({stats['ok'] / elapsed:.1f} frames/s), sent {stats['sent']}, 429s {stats['429']}, other errors {len(stats['other'])}")
     print(f"  latency of acknowledged frames: p50 {percentile(lat_ms, 0.5):.0f} ms, p99 {percentile(lat_ms, 0.99):.0f} ms")
     print(f"  server RSS: start {rss[0][1]:.0f} MiB, peak {max(v for _, v in rss):.0f} MiB, end {rss[-1][1]:.0f} MiB ({len(rss)} samples); 2nd-quarter peak {second_quarter:.0f}, last-quarter peak {last_quarter:.0f}")
