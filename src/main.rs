@@ -30,14 +30,15 @@ enum Command {
 }
 
 /// `bench --what server`: the server layer's bench, with the model `cli::bench` builds.
-fn bench_server(loader: msg_server::engine::Loader, a: &cli::bench::BenchArgs) -> anyhow::Result<serde_json::Value> {
+fn bench_server(
+    loader: Box<dyn FnOnce() -> anyhow::Result<msg_server::model::embedder::Embedder> + Send>,
+    a: &cli::bench::BenchArgs,
+) -> anyhow::Result<serde_json::Value> {
     use msg_server::server::bench::{run, ServerBench};
-    let engine = msg_server::engine::EngineConfig {
-        max_batch: 8,
-        queue_capacity: msg_server::server::config::DEFAULT_QUEUE_CAPACITY,
-        workers: a.workers,
-    };
-    run(loader, ServerBench { sessions: a.sessions, frames: a.server_frames, warmup: 16, engine, width: 320 })
+    run(
+        loader,
+        ServerBench { sessions: a.sessions, frames: a.server_frames, warmup: 16, workers: a.workers, width: 320 },
+    )
 }
 
 fn main() {

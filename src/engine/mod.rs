@@ -17,9 +17,10 @@
 //! frames in arrival order and takes them in completion order therefore applies them in
 //! arrival order, however they were batched with other sessions' frames.
 //!
-//! Abandoned work: a job whose reply receiver is gone (the client disconnected) is not run;
-//! its callback still runs, with [`EngineError::Abandoned`], so the caller can release what
-//! it reserved. Jobs can share a cancel flag (one streaming connection): once one of them is
+//! Abandoned work: a job whose reply receiver is gone (the client disconnected) is not run,
+//! and one whose client goes while it runs is not completed with its result; either way its
+//! callback still runs, with [`EngineError::Abandoned`], so the caller can release what it
+//! reserved. Jobs can share a cancel flag (one streaming connection): once one of them is
 //! skipped the later ones are skipped too, so a session never gets a later frame of a
 //! stream without the earlier ones.
 

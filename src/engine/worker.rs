@@ -175,8 +175,19 @@ fn complete_in_order(shared: &Shared, done: Receiver<Finished>) {
     }
 }
 
+/// A job run for a client that has gone since is completed as abandoned (so nothing of it
+/// is applied, as if it had been skipped before the run), and its connection's later jobs
+/// are skipped too; completion is in queue order, so they have not completed yet.
 fn finish_batch(shared: &Shared, results: Vec<Outcome>) {
     for (mut job, result) in results {
+        let result = match result {
+            Ok(_) if job.abandoned() => {
+                job.skip();
+                shared.stats.jobs_skipped_total.fetch_add(1, Ordering::Relaxed);
+                Err(EngineError::Abandoned)
+            }
+            other => other,
+        };
         job.finish(result);
     }
     shared.hooks.batch_done();

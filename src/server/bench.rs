@@ -18,9 +18,13 @@ use serde_json::{json, Value};
 
 use crate::engine::{Engine, EngineConfig, Loader};
 use crate::model::embedder::Mode;
+use crate::server::config::DEFAULT_QUEUE_CAPACITY;
 use crate::server::state::{AppState, ModelSpecs, ServerOptions};
 use crate::service::{Limits, ServiceOptions};
 use crate::store::{RedbStore, SnapshotPolicy};
+
+/// The batch `bench --what model` is compared at.
+const BATCH: usize = 8;
 
 pub struct ServerBench {
     /// Concurrent sessions, one client each.
@@ -29,7 +33,8 @@ pub struct ServerBench {
     pub frames: usize,
     /// Frames acknowledged before the timing starts.
     pub warmup: usize,
-    pub engine: EngineConfig,
+    /// Model threads (`--workers`); batches of 8, the default queue.
+    pub workers: usize,
     /// Side of the uploaded JPEGs (4:3, `width` x `width * 3 / 4`).
     pub width: u32,
 }
@@ -90,7 +95,8 @@ async fn run_async(loader: Loader, opts: ServerBench) -> Result<Value> {
     let dir = std::env::temp_dir().join(format!("msg-bench-server-{}", std::process::id()));
     let _ = std::fs::remove_dir_all(&dir);
     let store = Arc::new(RedbStore::open(&dir)?);
-    let engine = Arc::new(Engine::start(loader, opts.engine)?);
+    let config = EngineConfig { max_batch: BATCH, queue_capacity: DEFAULT_QUEUE_CAPACITY, workers: opts.workers };
+    let engine = Arc::new(Engine::start(loader, config)?);
     let info = engine.wait_ready().await.map_err(|e| anyhow::anyhow!("the model did not load: {e}"))?;
     let specs = ModelSpecs { dinov2: "random".into(), aomsg: None, device: "cpu".into(), detector: None };
     let service = ServiceOptions { store, snapshots: SnapshotPolicy::default(), session_ttl: None };
@@ -186,12 +192,12 @@ async fn drive(addr: std::net::SocketAddr, opts: &ServerBench, state: &AppState)
     let pct = |q: f64| latencies.get(((latencies.len() as f64 * q) as usize).min(latencies.len().saturating_sub(1)));
     let batches = stats.batches_total.load(Ordering::Relaxed) - batches0;
     let frames = stats.frames_total.load(Ordering::Relaxed) - frames0;
-    let commits = &state.service.commits;
+    let commits = state.service.commits();
     let commits_total = commits.commits_total.load(Ordering::Relaxed);
     Ok(json!({
         "sessions": opts.sessions,
-        "workers": opts.engine.workers,
-        "max_batch": opts.engine.max_batch,
+        "workers": opts.workers,
+        "max_batch": BATCH,
         "frames_timed": timed,
         "seconds": secs,
         "frames_per_s": timed as f64 / secs,

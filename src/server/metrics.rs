@@ -107,7 +107,7 @@ pub fn render(m: &Metrics, service: &Service) -> String {
     header(&mut out, "msg_batch_duration_seconds", "histogram", "Model time per batch.");
     write_histogram(&mut out, "msg_batch_duration_seconds", "", &stats.batch_seconds);
     header(&mut out, "msg_store_commit_seconds", "histogram", "Store time per group commit (one per model batch).");
-    write_histogram(&mut out, "msg_store_commit_seconds", "", &service.commits.seconds);
+    write_histogram(&mut out, "msg_store_commit_seconds", "", &service.commits().seconds);
     header(&mut out, "msg_detector_duration_seconds", "histogram", "Detector time per frame (model-boxes sessions).");
     write_histogram(&mut out, "msg_detector_duration_seconds", "", &stats.detector_seconds);
     for (name, help, v) in [
@@ -127,12 +127,12 @@ pub fn render(m: &Metrics, service: &Service) -> String {
         (
             "msg_store_commits_total",
             "Group commits: each model batch's frames in one store transaction.",
-            service.commits.commits_total.load(Ordering::Relaxed),
+            service.commits().commits_total.load(Ordering::Relaxed),
         ),
         (
             "msg_store_commit_frames_total",
             "Frames stored by group commits.",
-            service.commits.frames_total.load(Ordering::Relaxed),
+            service.commits().frames_total.load(Ordering::Relaxed),
         ),
         (
             "msg_frames_applied_total",

@@ -19,16 +19,23 @@ use std::sync::{Arc, Mutex};
 
 use tokio::sync::oneshot;
 
-use crate::engine::{Histogram, JobOutput};
+use crate::engine::{Engine, Histogram, JobOutput};
 use crate::graph::mapper::{FrameInput, MapperError};
+use crate::model::embedder::PreparedFrame;
 use crate::model::preprocess::{box_to_model_space, BoxSource};
 use crate::pipeline::{mapper_input, Detection};
 use crate::service::delta::{DetectionOut, FrameDelta};
+use crate::service::entry::{LiveSession, SessionEntry};
 use crate::service::error::ServiceError;
-use crate::service::ingest::{Applied, FrameMeta};
-use crate::service::registry::{LiveSession, Service, SessionEntry};
 use crate::service::session::{now_ms, Session};
-use crate::store::{Append, RestoredSession, StoreError};
+use crate::store::{Append, RestoredSession, SessionStore, SnapshotPolicy, StoreError};
+
+/// What a submitted job resolves to.
+pub type Applied = Result<Vec<FrameDelta>, ServiceError>;
+
+/// What the applier needs of a frame besides its vectors: id, image size, uploaded
+/// detections, model-space boxes, preview.
+pub(crate) type FrameMeta = (String, (u32, u32), Vec<Detection>, PreparedFrame, Option<Vec<u8>>);
 
 /// A job whose model run succeeded, waiting for the end of its batch.
 pub(crate) struct Parked {
@@ -38,10 +45,22 @@ pub(crate) struct Parked {
     pub reply: oneshot::Sender<Applied>,
 }
 
-/// The jobs of the batch being completed.
+/// The jobs of the batch being completed, and what the commits cost.
 #[derive(Default)]
 pub struct Applier {
     parked: Mutex<Vec<Parked>>,
+    commits: CommitStats,
+}
+
+/// The service's parts a flush works with.
+pub(crate) struct ApplyContext<'a> {
+    pub store: &'a Arc<dyn SessionStore>,
+    pub snapshots: SnapshotPolicy,
+    pub engine: &'a Engine,
+    /// Frames applied since start, all sessions.
+    pub frames_applied: &'a AtomicU64,
+    /// Unloads a session (one that cannot be rebuilt from the store).
+    pub forget: &'a dyn Fn(&str) -> bool,
 }
 
 /// Group commits: how many, how many frames, how long (for `/metrics`).
@@ -86,14 +105,18 @@ impl Applier {
         self.parked.lock().unwrap_or_else(|e| e.into_inner()).push(job);
     }
 
+    pub fn commits(&self) -> &CommitStats {
+        &self.commits
+    }
+
     /// The batch hook: applies the parked jobs, in the order they were parked.
-    pub fn flush(&self, state: &Service) {
+    pub(crate) fn flush(&self, state: &ApplyContext<'_>) {
         let jobs = std::mem::take(&mut *self.parked.lock().unwrap_or_else(|e| e.into_inner()));
         if jobs.is_empty() {
             return;
         }
         let staged = stage_all(state, jobs);
-        let stored = commit(state, &staged);
+        let stored = commit(state.store.as_ref(), &self.commits, &staged);
         let mut reloaded: Vec<Arc<SessionEntry>> = Vec::new();
         for (job, stored) in staged.into_iter().zip(stored) {
             let reply = match stored {
@@ -114,7 +137,7 @@ impl Applier {
     }
 }
 
-fn stage_all(state: &Service, jobs: Vec<Parked>) -> Vec<Staged> {
+fn stage_all(state: &ApplyContext<'_>, jobs: Vec<Parked>) -> Vec<Staged> {
     // Per session in this batch: the inputs staged before (to check the next job against).
     let mut earlier: HashMap<*const SessionEntry, Vec<FrameInput>> = HashMap::new();
     let mut staged = Vec::with_capacity(jobs.len());
@@ -138,7 +161,7 @@ type Refused = (oneshot::Sender<Applied>, ServiceError);
 
 /// Builds the job's mapper inputs and checks them, after `prior` (the batch's earlier
 /// staged frames of the same session). Records the session's model first when needed.
-fn stage(state: &Service, job: Parked, prior: &[FrameInput]) -> Result<Staged, Refused> {
+fn stage(state: &ApplyContext<'_>, job: Parked, prior: &[FrameInput]) -> Result<Staged, Refused> {
     let Parked { entry, mut metas, mut out, reply } = job;
     let mut live = entry.lock();
     for (id, ..) in &metas {
@@ -208,7 +231,7 @@ fn to_service(e: MapperError) -> ServiceError {
 }
 
 /// The batch's frames, with their previews, durable in one store call.
-fn commit(state: &Service, staged: &[Staged]) -> Vec<Result<(), StoreError>> {
+fn commit(store: &dyn SessionStore, stats: &CommitStats, staged: &[Staged]) -> Vec<Result<(), StoreError>> {
     let now = now_ms();
     let thumbnails: Vec<Vec<Option<&[u8]>>> =
         staged.iter().map(|s| s.thumbnails.iter().map(|t| t.as_deref()).collect()).collect();
@@ -221,13 +244,13 @@ fn commit(state: &Service, staged: &[Staged]) -> Vec<Result<(), StoreError>> {
         return Vec::new();
     }
     let started = std::time::Instant::now();
-    let results = state.store.append_many(&appends);
-    state.commits.observe(started.elapsed().as_secs_f64(), appends.iter().map(|a| a.frames.len()).sum());
+    let results = store.append_many(&appends);
+    stats.observe(started.elapsed().as_secs_f64(), appends.iter().map(|a| a.frames.len()).sum());
     results
 }
 
 /// Applies one committed job to its session and publishes its deltas.
-fn apply(state: &Service, job: &Staged, reloaded: &mut Vec<Arc<SessionEntry>>) -> Applied {
+fn apply(state: &ApplyContext<'_>, job: &Staged, reloaded: &mut Vec<Arc<SessionEntry>>) -> Applied {
     let entry = &job.entry;
     let mut live = entry.lock();
     let first_seq = live.session.mapper().places().len() as u64;
@@ -241,7 +264,7 @@ fn apply(state: &Service, job: &Staged, reloaded: &mut Vec<Arc<SessionEntry>>) -
                 Ok(session) => live.session = session,
                 Err(reload) => {
                     tracing::error!(session = %entry.id, error = %reload, "cannot reload the session from the store; unloading it");
-                    state.forget(&entry.id);
+                    (state.forget)(&entry.id);
                 }
             }
             reloaded.push(entry.clone());
@@ -255,7 +278,7 @@ fn apply(state: &Service, job: &Staged, reloaded: &mut Vec<Arc<SessionEntry>>) -
     let n = deltas.len() as f64;
     live.session.stats.model_ms_total += out.model_ms * n;
     live.session.stats.queued_ms_total += out.queued_ms * n;
-    state.count_applied(deltas.len());
+    state.frames_applied.fetch_add(deltas.len() as u64, Ordering::Relaxed);
     Ok(deltas
         .into_iter()
         .zip(job.detections.iter().cloned())
@@ -267,7 +290,7 @@ fn apply(state: &Service, job: &Staged, reloaded: &mut Vec<Arc<SessionEntry>>) -
 
 /// A session created while the model was loading records it with its first frame, in
 /// the store before the frame, so no restart can pair its vectors with another model.
-fn record_model(state: &Service, id: &str, session: &mut Session) -> Result<(), ServiceError> {
+fn record_model(state: &ApplyContext<'_>, id: &str, session: &mut Session) -> Result<(), ServiceError> {
     if session.config.model.is_some() || !session.mapper().places().is_empty() {
         return Ok(());
     }
@@ -280,7 +303,7 @@ fn record_model(state: &Service, id: &str, session: &mut Session) -> Result<(), 
     })
 }
 
-fn reload(state: &Service, id: &str) -> Result<Session, StoreError> {
+fn reload(state: &ApplyContext<'_>, id: &str) -> Result<Session, StoreError> {
     let stored = state.store.load(id)?.ok_or_else(|| StoreError::SessionNotFound(id.to_string()))?;
     let (meta, last_active_ms) = (stored.meta.clone(), stored.last_active_ms);
     Session::restored(RestoredSession { meta, last_active_ms, mapper: stored.restore()? })
@@ -290,7 +313,7 @@ fn reload(state: &Service, id: &str) -> Result<Session, StoreError> {
 /// long for the applier; it gets a copy of the graph (a memcpy) and a thread of its own.
 /// One at a time per session; a due point skipped while one runs is caught up at the
 /// next. A failed snapshot loses nothing (the log is whole).
-fn snapshot_in_background(state: &Service, entry: &SessionEntry, live: &LiveSession) {
+fn snapshot_in_background(state: &ApplyContext<'_>, entry: &SessionEntry, live: &LiveSession) {
     let busy = entry.snapshot_busy.clone();
     if busy.swap(true, Ordering::AcqRel) {
         return;

@@ -20,8 +20,8 @@ use crate::model::embedder::PreparedFrame;
 use crate::model::preprocess::{decode_image, probe_image, BoxSource, PreprocessError};
 use crate::pipeline::{validate_detections, Detection, FrameSubmission};
 use crate::service::admission;
-use crate::service::applier::Parked;
-use crate::service::delta::FrameDelta;
+pub use crate::service::applier::Applied;
+use crate::service::applier::{FrameMeta, Parked};
 use crate::service::error::ServiceError;
 use crate::service::limits::Limits;
 use crate::service::registry::{Service, SessionEntry};
@@ -162,9 +162,6 @@ pub async fn check_frames(
     Ok(checked)
 }
 
-/// What a submitted job resolves to.
-pub type Applied = Result<Vec<FrameDelta>, ServiceError>;
-
 /// A queued job: yields the applier's answer once the model has run. Dropping it before
 /// the model runs abandons the frames (nothing is applied).
 pub struct Submitted(oneshot::Receiver<oneshot::Receiver<Applied>>);
@@ -199,8 +196,6 @@ pub fn submit(
     live.pending.extend(ids);
     Ok(Submitted(rx))
 }
-
-pub(crate) type FrameMeta = (String, (u32, u32), Vec<Detection>, PreparedFrame, Option<Vec<u8>>);
 
 /// The job's callback, on the completing thread in queue order: a result goes to the
 /// applier, applied with its batch; a job that did not run releases its ids at once.

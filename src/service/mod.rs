@@ -5,7 +5,7 @@
 //! Nothing here knows about HTTP: errors are [`ServiceError`], mapped to statuses once in
 //! `server/error.rs`.
 //!
-//! - [`registry`]: [`Service`], the sessions and their lifecycle.
+//! - [`registry`]: [`Service`], the sessions and their lifecycle; [`entry`]: one live session.
 //! - [`ingest`]: uploaded frames -> validated frames -> engine job -> applied deltas.
 //! - [`applier`]: each model batch stored in one commit, then applied to its sessions.
 //! - [`session`]: one session's settings and graph; [`delta`]: what a frame changed;
@@ -14,6 +14,7 @@
 pub mod admission;
 pub mod applier;
 pub mod delta;
+pub mod entry;
 pub mod error;
 pub mod events;
 pub mod ingest;

@@ -5,8 +5,8 @@
 //! in-memory copy follows only once the store has committed.
 
 use std::collections::{HashMap, HashSet};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard, RwLock};
+use std::sync::atomic::AtomicU64;
+use std::sync::{Arc, RwLock};
 use std::time::Duration;
 
 use crate::engine::{DetectorStatus, Engine};
@@ -15,34 +15,12 @@ use crate::model::embedder::Mode;
 use crate::model::embedder::ModelIdentity;
 use crate::model::preprocess::BoxSource;
 use crate::service::admission::Admission;
-use crate::service::applier::{Applier, CommitStats};
+use crate::service::applier::{Applier, ApplyContext, CommitStats};
+pub use crate::service::entry::{LiveSession, SessionEntry};
 use crate::service::error::ServiceError;
-use crate::service::events::EventLog;
 use crate::service::limits::Limits;
 use crate::service::session::{now_ms, Session, SessionConfig};
 use crate::store::{MemoryStore, SessionStore, SnapshotPolicy, StoreError};
-
-/// The mutable part of a session: its graph and the frame ids accepted but not yet applied
-/// (so a duplicate is refused at submission, before any model work).
-pub struct LiveSession {
-    pub session: Session,
-    pub pending: HashSet<String>,
-}
-
-pub struct SessionEntry {
-    pub id: String,
-    live: Mutex<LiveSession>,
-    pub events: EventLog,
-    /// Set while a snapshot of this session is being written.
-    pub snapshot_busy: Arc<AtomicBool>,
-}
-
-impl SessionEntry {
-    /// Held briefly (validation of ids, one mapper update); never across an `.await`.
-    pub fn lock(&self) -> MutexGuard<'_, LiveSession> {
-        self.live.lock().unwrap_or_else(|e| e.into_inner())
-    }
-}
 
 /// How sessions are kept.
 pub struct ServiceOptions {
@@ -107,7 +85,6 @@ pub struct Service {
     pub admission: Admission,
     /// Stores and applies each model batch's results (on the engine's completing thread).
     pub(crate) applier: Applier,
-    pub commits: CommitStats,
     sessions: RwLock<HashMap<String, Arc<SessionEntry>>>,
     /// Set when shutdown begins, so endless responses (SSE, open uploads) wind down and
     /// graceful shutdown can complete.
@@ -128,7 +105,6 @@ impl Service {
             frames_applied: AtomicU64::new(0),
             admission: Admission::per_core(),
             applier: Applier::default(),
-            commits: CommitStats::default(),
             sessions: RwLock::new(HashMap::new()),
             closing,
         });
@@ -136,7 +112,7 @@ impl Service {
         let weak = Arc::downgrade(&service);
         hook_engine.on_batch_done(move || {
             if let Some(service) = weak.upgrade() {
-                service.applier.flush(&service);
+                service.flush_batch();
             }
         });
         service
@@ -164,14 +140,7 @@ impl Service {
     }
 
     fn entry(&self, session: Session, pending: HashSet<String>) -> Arc<SessionEntry> {
-        let applied = session.stats.frames;
-        Arc::new(SessionEntry {
-            id: session.id.clone(),
-            live: Mutex::new(LiveSession { session, pending }),
-            // Event ids continue from the stored frames, so Last-Event-ID survives a restart.
-            events: EventLog::resume(self.limits.event_buffer, applied),
-            snapshot_busy: Arc::new(AtomicBool::new(false)),
-        })
+        Arc::new(SessionEntry::new(session, pending, self.limits.event_buffer))
     }
 
     /// The settings a session gets for `req`: the server's mode (another is refused),
@@ -373,7 +342,20 @@ impl Service {
         self.sessions.read().unwrap_or_else(|e| e.into_inner()).len()
     }
 
-    pub(crate) fn count_applied(&self, frames: usize) {
-        self.frames_applied.fetch_add(frames as u64, Ordering::Relaxed);
+    /// The group commits so far.
+    pub fn commits(&self) -> &CommitStats {
+        self.applier.commits()
+    }
+
+    /// The batch hook: stores and applies the batch's parked results.
+    fn flush_batch(&self) {
+        let forget = |id: &str| self.forget(id);
+        self.applier.flush(&ApplyContext {
+            store: &self.store,
+            snapshots: self.snapshots,
+            engine: &self.engine,
+            frames_applied: &self.frames_applied,
+            forget: &forget,
+        });
     }
 }

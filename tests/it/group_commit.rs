@@ -104,7 +104,7 @@ async fn each_batch_is_one_commit_and_one_fsync() {
     );
     let syncs_used = syncs.load(Ordering::SeqCst) - syncs0;
     let batches = stats.batches_total.load(Ordering::SeqCst) - batches0;
-    let commits = srv.state.service.commits.commits_total.load(Ordering::SeqCst);
+    let commits = srv.state.service.commits().commits_total.load(Ordering::SeqCst);
     let jobs = (stream_frames.len() + per_session.iter().map(Vec::len).sum::<usize>()) as u64;
 
     // The pipelined stream puts several jobs of one session into one batch: they are
