@@ -118,14 +118,14 @@ impl Applier {
         let staged = stage_all(state, jobs);
         let stored = commit(state.store.as_ref(), &self.commits, &staged);
         let mut reloaded: Vec<Arc<SessionEntry>> = Vec::new();
-        for (job, stored) in staged.into_iter().zip(stored) {
+        for (mut job, stored) in staged.into_iter().zip(stored) {
             let reply = match stored {
                 Ok(()) if reloaded.iter().any(|e| Arc::ptr_eq(e, &job.entry)) => {
                     // An earlier job of this batch reloaded the session from the store, and
                     // the store has this one's frames too: they are in the reloaded graph.
                     Err(ServiceError::Internal("the session was reloaded from the store while these frames were applied; they are stored, read the graph".into()))
                 }
-                Ok(()) => apply(state, &job, &mut reloaded),
+                Ok(()) => apply(state, &mut job, &mut reloaded),
                 Err(e) => {
                     tracing::error!(session = %job.entry.id, error = %e, "storing frames failed; nothing was applied");
                     Err(ServiceError::Store(e))
@@ -250,11 +250,11 @@ fn commit(store: &dyn SessionStore, stats: &CommitStats, staged: &[Staged]) -> V
 }
 
 /// Applies one committed job to its session and publishes its deltas.
-fn apply(state: &ApplyContext<'_>, job: &Staged, reloaded: &mut Vec<Arc<SessionEntry>>) -> Applied {
+fn apply(state: &ApplyContext<'_>, job: &mut Staged, reloaded: &mut Vec<Arc<SessionEntry>>) -> Applied {
     let entry = &job.entry;
     let mut live = entry.lock();
     let first_seq = live.session.mapper().places().len() as u64;
-    let deltas = match live.session.apply(job.inputs.clone()) {
+    let deltas = match live.session.apply(std::mem::take(&mut job.inputs)) {
         Ok(deltas) => deltas,
         Err(e) => {
             // Stored but refused after the check passed (an assignment failure): the store
@@ -281,7 +281,7 @@ fn apply(state: &ApplyContext<'_>, job: &Staged, reloaded: &mut Vec<Arc<SessionE
     state.frames_applied.fetch_add(deltas.len() as u64, Ordering::Relaxed);
     Ok(deltas
         .into_iter()
-        .zip(job.detections.iter().cloned())
+        .zip(std::mem::take(&mut job.detections))
         .map(|(d, dets)| {
             entry.events.push(|seq| FrameDelta::new(seq, d, dets, out.queued_ms, out.model_ms, out.batch_frames))
         })
