@@ -5,8 +5,8 @@
 //! in-memory copy follows only once the store has committed.
 
 use std::collections::{HashMap, HashSet};
-use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
-use std::sync::{Arc, Mutex, MutexGuard, RwLock};
+use std::sync::atomic::AtomicU64;
+use std::sync::{Arc, Mutex, RwLock};
 use std::time::Duration;
 
 use crate::engine::{DetectorStatus, Engine};
@@ -15,33 +15,12 @@ use crate::model::embedder::Mode;
 use crate::model::embedder::ModelIdentity;
 use crate::model::preprocess::BoxSource;
 use crate::service::admission::Admission;
+use crate::service::applier::{Applier, ApplyContext, CommitStats};
+pub use crate::service::entry::{LiveSession, SessionEntry};
 use crate::service::error::ServiceError;
-use crate::service::events::EventLog;
 use crate::service::limits::Limits;
 use crate::service::session::{now_ms, Session, SessionConfig};
 use crate::store::{Claim, MemoryStore, RestoredSession, SessionStore, SnapshotPolicy, StoreError};
-
-/// The mutable part of a session: its graph and the frame ids accepted but not yet applied
-/// (so a duplicate is refused at submission, before any model work).
-pub struct LiveSession {
-    pub session: Session,
-    pub pending: HashSet<String>,
-}
-
-pub struct SessionEntry {
-    pub id: String,
-    live: Mutex<LiveSession>,
-    pub events: EventLog,
-    /// Set while a snapshot of this session is being written.
-    pub snapshot_busy: Arc<AtomicBool>,
-}
-
-impl SessionEntry {
-    /// Held briefly (validation of ids, one mapper update); never across an `.await`.
-    pub fn lock(&self) -> MutexGuard<'_, LiveSession> {
-        self.live.lock().unwrap_or_else(|e| e.into_inner())
-    }
-}
 
 /// How sessions are kept.
 pub struct ServiceOptions {
@@ -115,6 +94,8 @@ pub struct Service {
     pub frames_applied: AtomicU64,
     /// Bounds on decoding uploads (frames per request, decodes at once).
     pub admission: Admission,
+    /// Stores and applies each model batch's results (on the engine's completing thread).
+    pub(crate) applier: Applier,
     sessions: RwLock<HashMap<String, Arc<SessionEntry>>>,
     /// Held while a session is taken over from a shared store, so two requests for it do
     /// not both restore it.
@@ -128,7 +109,8 @@ impl Service {
     pub fn new(limits: Limits, engine: Arc<Engine>, options: ServiceOptions) -> Arc<Service> {
         let (closing, _) = tokio::sync::watch::channel(false);
         let ServiceOptions { store, snapshots, session_ttl } = options;
-        Arc::new(Service {
+        let hook_engine = engine.clone();
+        let service = Arc::new(Service {
             limits,
             engine,
             store,
@@ -136,10 +118,19 @@ impl Service {
             session_ttl,
             frames_applied: AtomicU64::new(0),
             admission: Admission::per_core(),
+            applier: Applier::default(),
             sessions: RwLock::new(HashMap::new()),
             claiming: Mutex::new(()),
             closing,
-        })
+        });
+        // Weak: the engine may outlive the service (and must not keep it alive).
+        let weak = Arc::downgrade(&service);
+        hook_engine.on_batch_done(move || {
+            if let Some(service) = weak.upgrade() {
+                service.flush_batch();
+            }
+        });
+        service
     }
 
     pub fn begin_shutdown(&self) {
@@ -164,14 +155,7 @@ impl Service {
     }
 
     fn entry(&self, session: Session, pending: HashSet<String>) -> Arc<SessionEntry> {
-        let applied = session.stats.frames;
-        Arc::new(SessionEntry {
-            id: session.id.clone(),
-            live: Mutex::new(LiveSession { session, pending }),
-            // Event ids continue from the stored frames, so Last-Event-ID survives a restart.
-            events: EventLog::resume(self.limits.event_buffer, applied),
-            snapshot_busy: Arc::new(AtomicBool::new(false)),
-        })
+        Arc::new(SessionEntry::new(session, pending, self.limits.event_buffer))
     }
 
     /// The settings a session gets for `req`: the server's mode (another is refused),
@@ -466,7 +450,20 @@ impl Service {
         self.sessions.read().unwrap_or_else(|e| e.into_inner()).len()
     }
 
-    pub(crate) fn count_applied(&self, frames: usize) {
-        self.frames_applied.fetch_add(frames as u64, Ordering::Relaxed);
+    /// The group commits so far.
+    pub fn commits(&self) -> &CommitStats {
+        self.applier.commits()
+    }
+
+    /// The batch hook: stores and applies the batch's parked results.
+    fn flush_batch(&self) {
+        let forget = |id: &str| self.forget(id);
+        self.applier.flush(&ApplyContext {
+            store: &self.store,
+            snapshots: self.snapshots,
+            engine: &self.engine,
+            frames_applied: &self.frames_applied,
+            forget: &forget,
+        });
     }
 }
