@@ -6,8 +6,15 @@
 
 FROM rust:1-bookworm AS build
 WORKDIR /src
+# build.rs fetches Intel MKL from PyPI with python3 (build/fetch_mkl.py) into $CARGO_HOME, in
+# the dependency layer below, so code changes neither fetch nor rebuild it again. The image
+# is the MKL build: a build that cannot get MKL fails here instead of shipping the slow one.
+RUN command -v python3 >/dev/null || { apt-get update && apt-get install -y --no-install-recommends python3 \
+    && rm -rf /var/lib/apt/lists/*; }
+ENV MSG_REQUIRE_MKL=1
 # Dependencies first, with placeholder sources, so code changes do not rebuild them.
-COPY Cargo.toml Cargo.lock ./
+COPY Cargo.toml Cargo.lock build.rs ./
+COPY build ./build
 RUN mkdir src && echo 'fn main() {}' > src/main.rs && touch src/lib.rs \
     && cargo build --release --locked \
     && rm -rf src target/release/msg-server target/release/deps/msg_server* target/release/deps/libmsg_server* \

@@ -246,9 +246,9 @@ fn bench_gemm(args: &BenchArgs) -> Result<serde_json::Value> {
             );
         }
     }
-    #[cfg(feature = "mkl")]
+    #[cfg(msg_mkl)]
     let amx = gemm::mkl::request_amx();
-    #[cfg(not(feature = "mkl"))]
+    #[cfg(not(msg_mkl))]
     let amx = false;
     Ok(
         serde_json::json!({"target": "gemm", "threads": rayon::current_num_threads(), "amx_granted": amx, "results": rows}),

@@ -15,7 +15,7 @@ enum Kernel {
     /// candle matmul against W^T (k x n), contiguous.
     Candle { weight_t: Tensor, bias: Option<Tensor> },
     /// MKL on CPU slices; the weight packed in its arithmetic.
-    #[cfg(feature = "mkl")]
+    #[cfg(msg_mkl)]
     Mkl { weight: super::gemm::PackedWeight, bias: Option<Vec<f32>> },
 }
 
@@ -35,7 +35,7 @@ impl Dense {
                 candle_core::bail!("dense: bias of {} for {n} outputs", b.dims1()?);
             }
         }
-        #[cfg(feature = "mkl")]
+        #[cfg(msg_mkl)]
         if mkl_capable(weight) {
             let w: Vec<f32> = weight.flatten_all()?.to_vec1()?;
             let bias = bias.map(|b| b.to_dtype(DType::F32)?.to_vec1::<f32>()).transpose()?;
@@ -52,7 +52,7 @@ impl Dense {
     }
 
     /// The packed weight and bias, when this projection runs on MKL.
-    #[cfg(feature = "mkl")]
+    #[cfg(msg_mkl)]
     pub fn mkl_projection(&self) -> Option<super::fused_layer::Projection<'_>> {
         match &self.kernel {
             Kernel::Mkl { weight, bias } => Some(super::fused_layer::Projection { weight, bias: bias.as_deref() }),
@@ -76,7 +76,7 @@ impl Dense {
                     None => y,
                 }
             }
-            #[cfg(feature = "mkl")]
+            #[cfg(msg_mkl)]
             Kernel::Mkl { .. } => x2.contiguous()?.apply_op1_no_bwd(self)?,
         };
         let mut out = dims;
@@ -97,7 +97,7 @@ impl CustomOp1 for Dense {
         "dense-mkl"
     }
 
-    #[cfg(feature = "mkl")]
+    #[cfg(msg_mkl)]
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = contiguous_f32(s, l, "dense")?;
         let m = x.len() / self.k;
@@ -106,7 +106,7 @@ impl CustomOp1 for Dense {
         Ok((CpuStorage::F32(y), Shape::from((m, self.n))))
     }
 
-    #[cfg(not(feature = "mkl"))]
+    #[cfg(not(msg_mkl))]
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let _ = contiguous_f32(s, l, "dense")?;
         candle_core::bail!("dense: MKL kernel in a build without mkl")
@@ -121,7 +121,7 @@ pub struct Mlp {
 
 impl Mlp {
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        #[cfg(feature = "mkl")]
+        #[cfg(msg_mkl)]
         if let (Kernel::Mkl { .. }, Kernel::Mkl { .. }) = (&self.fc1.kernel, &self.fc2.kernel) {
             let dims = x.dims().to_vec();
             if dims.last() != Some(&self.fc1.k) {
@@ -142,7 +142,7 @@ impl CustomOp1 for Mlp {
         "fused-mlp-mkl"
     }
 
-    #[cfg(feature = "mkl")]
+    #[cfg(msg_mkl)]
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = contiguous_f32(s, l, "mlp")?;
         let m = x.len() / self.fc1.k;
@@ -155,7 +155,7 @@ impl CustomOp1 for Mlp {
         Ok((CpuStorage::F32(y), Shape::from((m, self.fc2.n))))
     }
 
-    #[cfg(not(feature = "mkl"))]
+    #[cfg(not(msg_mkl))]
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let _ = contiguous_f32(s, l, "mlp")?;
         candle_core::bail!("mlp: MKL kernel in a build without mkl")
@@ -199,7 +199,7 @@ impl CustomOp1 for SelfAttention {
         "self-attention-mkl"
     }
 
-    #[cfg(feature = "mkl")]
+    #[cfg(msg_mkl)]
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let qkv = contiguous_f32(s, l, "attention")?;
         let (b, n, _) = l.shape().dims3()?;
@@ -207,14 +207,14 @@ impl CustomOp1 for SelfAttention {
         Ok((CpuStorage::F32(out), Shape::from((b, n, self.heads * self.head_dim))))
     }
 
-    #[cfg(not(feature = "mkl"))]
+    #[cfg(not(msg_mkl))]
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let _ = contiguous_f32(s, l, "attention")?;
         candle_core::bail!("attention: MKL kernel in a build without mkl")
     }
 }
 
-#[cfg(all(test, feature = "mkl"))]
+#[cfg(all(test, msg_mkl))]
 mod tests {
     use super::*;
     use candle_core::Device;

@@ -279,7 +279,7 @@ struct Layer {
     ffn: Ffn,
     scale2: Tensor,
     /// The layer scales as f32 values, for the fused layer (mkl builds).
-    #[cfg(feature = "mkl")]
+    #[cfg(msg_mkl)]
     scales_f32: Option<(Vec<f32>, Vec<f32>)>,
 }
 
@@ -292,7 +292,7 @@ impl Layer {
         let d = cfg.hidden_size;
         let scale1 = vb.get(d, "layer_scale1.lambda1")?;
         let scale2 = vb.get(d, "layer_scale2.lambda1")?;
-        #[cfg(feature = "mkl")]
+        #[cfg(msg_mkl)]
         let scales_f32 = if scale1.dtype() == DType::F32 && scale1.device().is_cpu() {
             Some((scale1.to_vec1()?, scale2.to_vec1()?))
         } else {
@@ -305,13 +305,13 @@ impl Layer {
             norm2: layer_norm(d, cfg.layer_norm_eps, vb.pp("norm2"))?,
             ffn: Ffn::new(vb.clone(), cfg, gemm)?,
             scale2,
-            #[cfg(feature = "mkl")]
+            #[cfg(msg_mkl)]
             scales_f32,
         })
     }
 
     /// This layer's parameters for the fused slice kernel, when every part runs on MKL.
-    #[cfg(feature = "mkl")]
+    #[cfg(msg_mkl)]
     fn fused(&self) -> Option<super::fused_layer::LayerParts<'_>> {
         let Ffn::Mlp(mlp) = &self.ffn else { return None };
         let (scale1, scale2) = self.scales_f32.as_ref()?;
@@ -438,7 +438,7 @@ impl Dinov2 {
     /// The encoder layers; with `fuse`, fused per layer where this build and the weights
     /// allow (same arithmetic, fewer passes over memory: `fused_layer.rs`).
     fn encode(&self, mut hidden: Tensor, fuse: bool) -> Result<Tensor> {
-        #[cfg(feature = "mkl")]
+        #[cfg(msg_mkl)]
         if fuse && hidden.device().is_cpu() && hidden.dtype() == DType::F32 {
             if let Some(parts) = self.layers.iter().map(Layer::fused).collect::<Option<Vec<_>>>() {
                 let (b, n, d) = hidden.dims3()?;
@@ -457,7 +457,7 @@ impl Dinov2 {
     }
 }
 
-#[cfg(all(test, feature = "mkl"))]
+#[cfg(all(test, msg_mkl))]
 mod tests {
     use super::*;
 

@@ -1,12 +1,12 @@
 //! Row-major GEMM kernels on CPU slices for the ViT's large products, where candle's generic
-//! matmul is slowest: Intel MKL (feature `mkl`) in f32, or in bf16 with f32 accumulation,
+//! matmul is slowest: Intel MKL (`cfg(msg_mkl)`, set by build.rs) in f32, or in bf16 with f32 accumulation,
 //! which MKL runs on AMX tiles where the CPU has them. Threading is ours: the M rows are
 //! split across rayon's pool and each part calls sequential MKL.
 //!
-//! Without the `mkl` feature only [`GemmPrecision::F32`] exists in name: callers fall back
+//! Without MKL (a portable build) only [`GemmPrecision::F32`] exists in name: callers fall back
 //! to candle's matmul (see `dense.rs`).
 
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 use rayon::prelude::*;
 
 /// The arithmetic of the large GEMMs; everything else (norms, softmax, GELU, residuals)
@@ -38,8 +38,8 @@ impl From<candle_core::DType> for Numerics {
 pub fn unavailable_reason(p: GemmPrecision) -> Option<String> {
     match p {
         GemmPrecision::F32 => None,
-        GemmPrecision::Bf16 if !cfg!(feature = "mkl") => {
-            Some("bf16 on the CPU needs a build with --features mkl (MKL's bf16 GEMM; see README, Performance)".into())
+        GemmPrecision::Bf16 if !cfg!(msg_mkl) => {
+            Some("bf16 on the CPU needs MKL's bf16 GEMM, and this binary was built without MKL (MSG_NO_MKL, or MKL could not be found or fetched: see the build's warning and README, Performance)".into())
         }
         GemmPrecision::Bf16 if !cpu_has_bf16() => {
             Some("bf16 on the CPU needs AVX512-BF16 or AMX-BF16 (this CPU has neither)".into())
@@ -63,7 +63,7 @@ fn cpu_has_bf16() -> bool {
 }
 
 /// True when this build carries the MKL kernels.
-pub const HAS_MKL: bool = cfg!(feature = "mkl");
+pub const HAS_MKL: bool = cfg!(msg_mkl);
 
 pub use super::kernels::{bf16_bits, to_bf16};
 
@@ -74,7 +74,7 @@ pub struct Operand<'a, T> {
     pub ld: usize,
 }
 
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 pub mod mkl {
     //! The MKL entry points used (LP64: MKL_INT is i32), and safe row-major wrappers.
     use super::Operand;
@@ -475,7 +475,7 @@ pub mod mkl {
 /// [`MAX_BLOCK_ROWS`] when that saves a round. One image (257 rows) on two threads is two
 /// blocks of 129: every call streams all of W, so 65-row blocks ran ~10% slower. A batch of
 /// 8 (2056 rows) is 18 blocks of 115.
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 pub fn block_rows(m: usize) -> usize {
     let threads = rayon::current_num_threads().max(1);
     let per_thread = m.div_ceil(threads);
@@ -485,10 +485,10 @@ pub fn block_rows(m: usize) -> usize {
 
 /// Weights of one projection, `n` outputs of `k` inputs given as (n x k) rows like
 /// PyTorch's `Linear.weight`, packed for MKL in the arithmetic they will be used in.
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 pub struct PackedWeight(mkl::Packed);
 
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 impl PackedWeight {
     pub fn new(weight_nk: &[f32], n: usize, k: usize, precision: GemmPrecision) -> Self {
         PackedWeight(match precision {
@@ -502,7 +502,7 @@ impl PackedWeight {
     }
 }
 
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 thread_local! {
     /// Per-thread buffer for A rounded to bf16: reused across calls, never re-zeroed.
     static BF16_SCRATCH: std::cell::RefCell<Vec<u16>> = const { std::cell::RefCell::new(Vec::new()) };
@@ -511,16 +511,16 @@ thread_local! {
 /// Rows of A per GEMM call: the (rows x n) f32 output block stays in L2 while the bias is
 /// written into it and MKL accumulates onto it, instead of streaming a 25 MB output three
 /// times through memory.
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 const BLOCK_ROWS: usize = 128;
 
 /// The most rows per GEMM call (and the row count weights are packed for): a 160-row fc1
 /// output block is 2 MB, about one core's L2.
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 const MAX_BLOCK_ROWS: usize = 160;
 
 /// `y (m x n) = x (m x k) . W' + bias`, row blocks spread over the pool.
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 pub fn linear(x: &[f32], m: usize, w: &PackedWeight, bias: Option<&[f32]>) -> Vec<f32> {
     let (_, n, k) = w.0.dims();
     assert_eq!(x.len(), m * k, "linear: input is not m x k");
@@ -535,7 +535,7 @@ pub fn linear(x: &[f32], m: usize, w: &PackedWeight, bias: Option<&[f32]>) -> Ve
 }
 
 /// `out = x W' + bias` for one block of at most [`MAX_BLOCK_ROWS`] rows, on this thread.
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 pub fn project_rows<'a>(
     x: &[f32],
     w: &PackedWeight,
@@ -558,7 +558,7 @@ pub fn project_rows<'a>(
 }
 
 /// Fills each row of `block` (rows of `bias.len()` values) with `bias`, or zeros.
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 fn fill_rows<'a>(block: &'a mut [std::mem::MaybeUninit<f32>], n: usize, bias: Option<&[f32]>) -> &'a mut [f32] {
     for row in block.chunks_mut(n) {
         match bias {
@@ -573,7 +573,7 @@ fn fill_rows<'a>(block: &'a mut [std::mem::MaybeUninit<f32>], n: usize, bias: Op
     unsafe { super::kernels::assume_init_mut(block) }
 }
 
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 thread_local! {
     /// Per-thread hidden activations of one row block of the fused MLP.
     static MLP_HIDDEN: std::cell::RefCell<(Vec<f32>, Vec<u16>)> = const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
@@ -581,7 +581,7 @@ thread_local! {
 
 /// `fc2(gelu(fc1(x)))` one row block at a time, so the 4x-wide hidden activations of a
 /// block stay in cache between the two GEMMs instead of going through memory three times.
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 pub fn mlp(
     x: &[f32],
     m: usize,
@@ -604,7 +604,7 @@ pub fn mlp(
 }
 
 /// `out = fc2(gelu(fc1(x)))` for one block of at most [`MAX_BLOCK_ROWS`] rows, on this thread.
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 pub fn mlp_rows<'a>(
     x: &[f32],
     fc1: &PackedWeight,
@@ -643,14 +643,14 @@ pub fn mlp_rows<'a>(
 
 /// The q|k|v projection of (b, n) tokens, (b, n, 3d) rows, in the arithmetic of the
 /// attention products that read it.
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 pub enum Qkv {
     F32(Vec<f32>),
     /// Rounded to bf16 (bits).
     Bf16(Vec<u16>),
 }
 
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 impl Qkv {
     pub fn rows(&self) -> QkvRows<'_> {
         match self {
@@ -660,7 +660,7 @@ impl Qkv {
     }
 }
 
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 #[derive(Clone, Copy)]
 pub enum QkvRows<'a> {
     F32(&'a [f32]),
@@ -670,7 +670,7 @@ pub enum QkvRows<'a> {
 /// Self-attention over a packed (b, n, 3d) q|k|v buffer, d = heads * head_dim: per (image,
 /// head) `softmax(q k^T / sqrt(head_dim)) v`, read straight out of the packed rows (no
 /// head permutes) and returned as (b, n, d) with heads concatenated.
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 pub fn self_attention(
     qkv: &[f32],
     b: usize,
@@ -690,11 +690,11 @@ pub fn self_attention(
 }
 
 /// The output of parallel tasks that each write a disjoint set of its elements.
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 #[derive(Clone, Copy)]
 struct DisjointOut(*mut f32);
 
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 impl DisjointOut {
     /// A method, not a field access, so closures capture the whole (Sync) wrapper.
     fn at(self, offset: usize) -> *mut f32 {
@@ -703,14 +703,14 @@ impl DisjointOut {
 }
 
 // SAFETY: only used by tasks that write pairwise-disjoint elements (see `attention`).
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 unsafe impl Send for DisjointOut {}
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 unsafe impl Sync for DisjointOut {}
 
 /// As [`self_attention`] on q|k|v already in the products' arithmetic. Each (image, head)
 /// task writes its context rows straight into its columns of the output.
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 pub fn attention(qkv: QkvRows, b: usize, n: usize, heads: usize, head_dim: usize) -> Vec<f32> {
     let d = heads * head_dim;
     let row = 3 * d;
@@ -816,7 +816,7 @@ mod tests {
         }
     }
 
-    #[cfg(feature = "mkl")]
+    #[cfg(msg_mkl)]
     #[test]
     fn row_blocks_are_bounded_and_balanced_across_threads() {
         let threads = rayon::current_num_threads();
@@ -840,12 +840,12 @@ mod tests {
     #[test]
     fn bf16_reported_unavailable_without_mkl() {
         if !HAS_MKL {
-            assert!(unavailable_reason(GemmPrecision::Bf16).unwrap().contains("--features mkl"));
+            assert!(unavailable_reason(GemmPrecision::Bf16).unwrap().contains("built without MKL"));
         }
         assert!(unavailable_reason(GemmPrecision::F32).is_none());
     }
 
-    #[cfg(feature = "mkl")]
+    #[cfg(msg_mkl)]
     #[test]
     fn mkl_linear_matches_naive() {
         // m spans two blocks and ends in a short one; n, k are not multiples of 16.

@@ -13,7 +13,7 @@ pub(crate) unsafe fn assume_init_mut(s: &mut [MaybeUninit<f32>]) -> &mut [f32] {
 
 /// An initialised slice seen as writable-uninitialised: sound, since only f32 values are
 /// ever written through it.
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 pub(crate) fn as_uninit_mut(s: &mut [f32]) -> &mut [MaybeUninit<f32>] {
     // SAFETY: same layout; MaybeUninit<f32> places no requirement on the contents.
     unsafe { &mut *(s as *mut [f32] as *mut [MaybeUninit<f32>]) }
@@ -242,7 +242,7 @@ multiversion! {
 }
 
 multiversion! {
-    #[cfg(feature = "mkl")]
+    #[cfg(msg_mkl)]
     pub(crate) fn gelu_erf_in_place(x: &mut [f32]) {
         for v in x.iter_mut() {
             *v = 0.5 * *v * (1.0 + erf_f32(*v * std::f32::consts::FRAC_1_SQRT_2));
@@ -252,7 +252,7 @@ multiversion! {
 
 multiversion! {
     /// GELU, rounded to bf16 on the way out (the fused MLP's fc2 input).
-    #[cfg(feature = "mkl")]
+    #[cfg(msg_mkl)]
     pub(crate) fn gelu_erf_to_bf16(x: &[f32], out: &mut [u16]) {
         for (o, &v) in out.iter_mut().zip(x) {
             *o = bf16_bits(0.5 * v * (1.0 + erf_f32(v * std::f32::consts::FRAC_1_SQRT_2)));

@@ -8,7 +8,7 @@ pub mod dense;
 pub mod detector;
 pub mod dinov2;
 pub mod embedder;
-#[cfg(feature = "mkl")]
+#[cfg(msg_mkl)]
 pub mod fused_layer;
 pub mod gemm;
 pub mod hub;

@@ -1,14 +1,14 @@
-//! `--precision bf16` on the CPU. In an mkl build (needs ../shared): how far the bf16 graph
+//! `--precision bf16` on the CPU. In an MKL build, the default (needs ../shared): how far the bf16 graph
 //! of each fixture video is from the f32 one — the share of identical place-place entries
 //! and of identical object assignments — printed and held to a floor, and the backbone
-//! tokens against PyTorch's own bf16 drift. In a build without mkl: the request is refused
+//! tokens against PyTorch's own bf16 drift. In a portable build (MSG_NO_MKL=1): the request is refused
 //! up front with the reason.
 //!
 //! The fixture models are tiny (DINOv2 of width 64, 3 layers) and their similarities sit
 //! close together, so a graph decision flips with small vector changes: the floors are set
 //! under what was measured (README, Performance), not at what a full-size model gives.
 //!
-//!   source bench/mkl-env.sh && cargo test --release --features mkl --test it bf16_agreement:: -- --nocapture
+//!   cargo test --release --test it bf16_agreement:: -- --nocapture   (MKL comes with the default build)
 
 use crate::common;
 
@@ -115,7 +115,7 @@ fn bf16_graphs_agree_with_f32_or_bf16_is_refused() {
         let run = infer(&shared, video, "bf16", out.path());
         assert!(!run.status.success(), "bf16 must be refused without mkl");
         let err = String::from_utf8_lossy(&run.stderr);
-        assert!(err.contains("--features mkl"), "reason names the build option: {err}");
+        assert!(err.contains("built without MKL"), "reason names the build option: {err}");
         return;
     }
     if let Some(why) = msg_server::model::gemm::unavailable_reason(msg_server::model::gemm::GemmPrecision::Bf16) {

@@ -77,8 +77,8 @@ fn missing_weights_fail_cleanly() {
     assert!(!err.contains("panicked"));
 }
 
-/// Without the mkl feature there is no CPU bf16 GEMM: every command that takes
-/// `--precision bf16` refuses it before loading anything, naming the build option.
+/// In a portable build (no MKL) there is no CPU bf16 GEMM: every command that takes
+/// `--precision bf16` refuses it before loading anything, saying the build lacks MKL.
 #[test]
 fn bf16_without_mkl_is_refused_up_front() {
     if msg_server::model::gemm::HAS_MKL {
@@ -98,7 +98,7 @@ fn bf16_without_mkl_is_refused_up_front() {
         "small",
     ]);
     assert!(!ok);
-    assert!(last_line(&err).contains("--features mkl"), "{err}");
+    assert!(last_line(&err).contains("built without MKL"), "{err}");
     let d = tempfile::tempdir().unwrap();
     let (ok, err) = run(&[
         "serve",
@@ -113,5 +113,5 @@ fn bf16_without_mkl_is_refused_up_front() {
         d.path().join("x.pth").to_str().unwrap(),
     ]);
     assert!(!ok, "serve must not start: {err}");
-    assert!(last_line(&err).contains("--features mkl"), "{err}");
+    assert!(last_line(&err).contains("built without MKL"), "{err}");
 }

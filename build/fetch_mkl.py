@@ -1,0 +1,91 @@
+"""Fetches Intel MKL's static libraries from PyPI for build.rs (no pip needed).
+
+    python3 build/fetch_mkl.py VERSION SHA256 DEST [INDEX]
+
+Reads the mkl-static release's files from the PyPI JSON API (INDEX, default
+https://pypi.org), downloads its manylinux x86-64 wheel, checks the wheel's size and sha256
+against the API's and its sha256 against the one build.rs pins, and extracts only the three
+archives a sequential LP64 link needs into DEST/lib. DEST appears whole or not at all (a
+temporary directory renamed into place), so two builds fetching at once cannot leave half a
+library behind. Exit status 0 on success; otherwise one line on stderr saying why.
+"""
+
+import hashlib
+import json
+import os
+import shutil
+import sys
+import tempfile
+import urllib.request
+import zipfile
+from urllib.parse import urljoin
+
+ARCHIVES = ("libmkl_intel_lp64.a", "libmkl_sequential.a", "libmkl_core.a")
+TIMEOUT_S = 120
+
+
+def wheel_entry(index, version):
+    api = f"{index.rstrip('/')}/pypi/mkl-static/json"
+    with urllib.request.urlopen(api, timeout=TIMEOUT_S) as r:
+        project = json.load(r)
+    files = project.get("releases", {}).get(version) or []
+    for f in files:
+        name = f["filename"]
+        if name.endswith("_x86_64.whl") and "manylinux" in name and not f.get("yanked"):
+            # Mirrors answer with relative links; pypi.org with absolute ones.
+            return urljoin(api, f["url"]), f["digests"]["sha256"], int(f["size"]), name
+    raise RuntimeError(f"mkl-static {version} has no manylinux x86-64 wheel at {api}")
+
+
+def download(url, path):
+    digest = hashlib.sha256()
+    size = 0
+    with urllib.request.urlopen(url, timeout=TIMEOUT_S) as r, open(path, "wb") as out:
+        while chunk := r.read(1 << 20):
+            digest.update(chunk)
+            out.write(chunk)
+            size += len(chunk)
+    return digest.hexdigest(), size
+
+
+def main():
+    version, pinned, dest = sys.argv[1], sys.argv[2].lower(), sys.argv[3]
+    index = sys.argv[4] if len(sys.argv) > 4 else "https://pypi.org"
+    url, api_sha, api_size, name = wheel_entry(index, version)
+    if api_sha.lower() != pinned:
+        raise RuntimeError(f"{name}: the index lists sha256 {api_sha}, build.rs pins {pinned}")
+    parent = os.path.dirname(os.path.abspath(dest))
+    os.makedirs(parent, exist_ok=True)
+    work = tempfile.mkdtemp(prefix=".mkl-fetch-", dir=parent)
+    try:
+        wheel = os.path.join(work, name)
+        sha, size = download(url, wheel)
+        if size != api_size or sha != pinned:
+            raise RuntimeError(f"{name}: got {size} bytes with sha256 {sha}, expected {api_size} bytes with {pinned}")
+        lib = os.path.join(work, "root", "lib")
+        os.makedirs(lib)
+        with zipfile.ZipFile(wheel) as z:
+            members = {os.path.basename(m): m for m in z.namelist() if m.endswith(ARCHIVES)}
+            for archive in ARCHIVES:
+                if archive not in members:
+                    raise RuntimeError(f"{name} has no {archive}")
+                with z.open(members[archive]) as src, open(os.path.join(lib, archive), "wb") as out:
+                    shutil.copyfileobj(src, out, 1 << 20)
+        with open(os.path.join(work, "root", "SOURCE"), "w") as f:
+            f.write(f"{name} sha256 {sha}\n")
+        try:
+            os.rename(os.path.join(work, "root"), dest)
+        except OSError:
+            # Another build finished the same fetch first: keep its copy.
+            if not os.path.isfile(os.path.join(dest, "SOURCE")):
+                raise
+    finally:
+        shutil.rmtree(work, ignore_errors=True)
+
+
+if __name__ == "__main__":
+    try:
+        main()
+    except Exception as e:  # noqa: BLE001 - any failure means the portable build
+        print(f"{type(e).__name__}: {e}", file=sys.stderr)
+        sys.exit(1)
