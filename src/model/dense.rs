@@ -1,12 +1,13 @@
 //! The ViT's projections (`y = x W^T + b`) and its attention core, each run by the fastest
-//! kernel this build has: MKL (f32 or bf16, see `gemm.rs`) for f32 CPU tensors when built
-//! with `mkl`, else candle's matmul. One type per job so the layers need not know which.
+//! kernel this build has: MKL (f32 or bf16, see `gemm.rs`) for f32 CPU tensors in an MKL
+//! build (the default, `cfg(msg_mkl)`), else candle's matmul. One type per job so the
+//! layers need not know which.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 
 use super::gemm::GemmPrecision;
 
-/// Whether `t` can take the MKL path: f32 on the CPU in an `mkl` build.
+/// Whether `t` can take the MKL path: f32 on the CPU in an MKL build.
 fn mkl_capable(t: &Tensor) -> bool {
     super::gemm::HAS_MKL && t.device().is_cpu() && t.dtype() == DType::F32
 }

@@ -1,5 +1,5 @@
 //! One DINOv2 layer (`h + ls1 * attn(norm1(h))`, then `h + ls2 * mlp(norm2(h))`) as three
-//! parallel passes over CPU slices, for the mkl build.
+//! parallel passes over CPU slices, for MKL builds.
 //!
 //! Run op by op, the layer streams its ~6 MB (batch 8) activations through memory about a
 //! dozen times: each norm, residual, bias fill and bf16 rounding is its own pass. Here every
@@ -14,7 +14,7 @@
 use rayon::prelude::*;
 
 use super::gemm::{self, block_rows, GemmPrecision, PackedWeight};
-use super::kernels::{add_scaled_rows, as_uninit_mut};
+use super::kernels::{add_biased_scaled_rows, add_scaled_rows, as_uninit_mut, bias_to_bf16_rows};
 use super::ops::LayerNorm;
 
 /// A projection `x W' + bias` with MKL-packed weights.
@@ -45,15 +45,18 @@ struct BlockScratch {
     normed: Vec<f32>,
     projected: Vec<f32>,
     residual: Vec<f32>,
+    /// The bf16 GEMMs' A rows (normed or context rows, rounded), and one f32 row.
+    rounded: Vec<u16>,
+    row: Vec<f32>,
 }
 
 thread_local! {
     static SCRATCH: std::cell::RefCell<BlockScratch> = std::cell::RefCell::new(BlockScratch::default());
 }
 
-fn grown(v: &mut Vec<f32>, len: usize) -> &mut [f32] {
+fn grown<T: Copy + Default>(v: &mut Vec<T>, len: usize) -> &mut [T] {
     if v.len() < len {
-        v.resize(len, 0.0);
+        v.resize(len, T::default());
     }
     &mut v[..len]
 }
@@ -93,11 +96,14 @@ fn project_qkv(h: &[f32], m: usize, d: usize, p: &LayerParts) -> gemm::Qkv {
             let mut qkv = vec![0u16; m * width];
             qkv.par_chunks_mut(rows * width).zip(h.par_chunks(rows * d)).for_each(|(block, h)| {
                 SCRATCH.with_borrow_mut(|s| {
-                    let normed = grown(&mut s.normed, h.len());
-                    p.norm1.rows(h, as_uninit_mut(normed));
+                    let normed = grown(&mut s.rounded, h.len());
+                    p.norm1.rows_bf16(h, &mut s.row, normed);
                     let projected = grown(&mut s.projected, block.len());
-                    gemm::project_rows(normed, p.qkv.weight, p.qkv.bias, as_uninit_mut(projected));
-                    gemm::to_bf16(projected, block);
+                    gemm::product_bf16_rows(normed, p.qkv.weight, projected);
+                    match p.qkv.bias {
+                        Some(b) => bias_to_bf16_rows(projected, b, block),
+                        None => gemm::to_bf16(projected, block),
+                    }
                 });
             });
             gemm::Qkv::Bf16(qkv)
@@ -105,8 +111,19 @@ fn project_qkv(h: &[f32], m: usize, d: usize, p: &LayerParts) -> gemm::Qkv {
     }
 }
 
+/// `out = h + (a + bias) * scale`, or without the bias.
+fn residual(h: &[f32], a: &[f32], bias: Option<&[f32]>, scale: &[f32], out: &mut [std::mem::MaybeUninit<f32>]) {
+    match bias {
+        Some(b) => add_biased_scaled_rows(h, a, b, scale, out),
+        None => add_scaled_rows(h, a, scale, out),
+    }
+}
+
 /// Pass 3: `h1 = h + ls1 * (ctx Wo' + bo)`, then `h1 + ls2 * mlp(norm2(h1))`, per row block.
 fn finish(h: &[f32], ctx: &[f32], m: usize, d: usize, p: &LayerParts) -> Vec<f32> {
+    if p.precision == GemmPrecision::Bf16 {
+        return finish_bf16(h, ctx, m, d, p);
+    }
     let rows = block_rows(m);
     let mut y: Vec<f32> = Vec::with_capacity(m * d);
     y.spare_capacity_mut()[..m * d]
@@ -126,6 +143,34 @@ fn finish(h: &[f32], ctx: &[f32], m: usize, d: usize, p: &LayerParts) -> Vec<f32
             });
         });
     // SAFETY: the blocks cover all m * d elements, each written by add_scaled_rows.
+    unsafe { y.set_len(m * d) };
+    y
+}
+
+/// Pass 3 with bf16 GEMMs: each GEMM's A rows are rounded once (the context here, norm2's
+/// output by the norm itself) and each bias goes into the pass after its product (the
+/// residual, or fc1's GELU), so no output is filled with a bias first.
+fn finish_bf16(h: &[f32], ctx: &[f32], m: usize, d: usize, p: &LayerParts) -> Vec<f32> {
+    let rows = block_rows(m);
+    let mut y: Vec<f32> = Vec::with_capacity(m * d);
+    y.spare_capacity_mut()[..m * d]
+        .par_chunks_mut(rows * d)
+        .zip(h.par_chunks(rows * d).zip(ctx.par_chunks(rows * d)))
+        .for_each(|(block, (h, ctx))| {
+            SCRATCH.with_borrow_mut(|s| {
+                let n = h.len();
+                let rounded = grown(&mut s.rounded, n);
+                gemm::to_bf16(ctx, rounded);
+                let projected = grown(&mut s.projected, n);
+                gemm::product_bf16_rows(rounded, p.out.weight, projected);
+                let h1 = grown(&mut s.residual, n);
+                residual(h, projected, p.out.bias, p.scale1, as_uninit_mut(h1));
+                p.norm2.rows_bf16(h1, &mut s.row, rounded);
+                gemm::mlp_bf16_rows(rounded, p.fc1.weight, p.fc1.bias, p.fc2.weight, projected);
+                residual(h1, projected, p.fc2.bias, p.scale2, block);
+            });
+        });
+    // SAFETY: the blocks cover all m * d elements, each written by `residual`.
     unsafe { y.set_len(m * d) };
     y
 }

@@ -552,9 +552,58 @@ pub fn project_rows<'a>(
     if let Some(b) = bias {
         assert_eq!(b.len(), n, "project_rows: bias length");
     }
+    if let mkl::Packed::Bf16 { .. } = w.0 {
+        // The fused layer adds a bf16 projection's bias after the product, in the pass
+        // that reads it; so does this path, for the same arithmetic.
+        let out = fill_rows(out, n, None);
+        BF16_SCRATCH.with_borrow_mut(|scratch| w.0.gemm(x.len() / k, Operand { data: x, ld: k }, scratch, 0.0, out, n));
+        if let Some(b) = bias {
+            super::kernels::add_bias_rows_in_place(out, b);
+        }
+        return out;
+    }
     let out = fill_rows(out, n, bias);
     BF16_SCRATCH.with_borrow_mut(|scratch| w.0.gemm(x.len() / k, Operand { data: x, ld: k }, scratch, 1.0, out, n));
     out
+}
+
+/// `out = x W'` (no bias) for one block of rows already in bf16, bf16 weights: MKL writes
+/// every element of `out` (beta 0), so it needs no fill.
+#[cfg(msg_mkl)]
+pub fn product_bf16_rows(x: &[u16], w: &PackedWeight, out: &mut [f32]) {
+    let (_, n, k) = w.0.dims();
+    assert!(
+        x.len().is_multiple_of(k) && out.len() == x.len() / k * n,
+        "product_bf16_rows: {} inputs and {} outputs for {k} -> {n}",
+        x.len(),
+        out.len()
+    );
+    w.0.gemm_bf16_input(x.len() / k, Operand { data: x, ld: k }, 0.0, out, n);
+}
+
+/// `out = fc2(gelu(fc1(x) + b1))` without fc2's bias, for rows already in bf16 and bf16
+/// weights: the fused layer adds that bias in its residual pass.
+#[cfg(msg_mkl)]
+pub fn mlp_bf16_rows(x: &[u16], fc1: &PackedWeight, b1: Option<&[f32]>, fc2: &PackedWeight, out: &mut [f32]) {
+    let (_, hidden, k) = fc1.0.dims();
+    let (_, n, k2) = fc2.0.dims();
+    assert_eq!(k2, hidden, "mlp: fc2 takes {k2}, fc1 gives {hidden}");
+    let r = x.len() / k;
+    MLP_HIDDEN.with_borrow_mut(|(h, hb)| {
+        if h.len() < r * hidden {
+            h.resize(r * hidden, 0.0);
+        }
+        if hb.len() < r * hidden {
+            hb.resize(r * hidden, 0);
+        }
+        let (h, hb) = (&mut h[..r * hidden], &mut hb[..r * hidden]);
+        product_bf16_rows(x, fc1, h);
+        match b1 {
+            Some(b) => super::kernels::gelu_erf_bias_to_bf16_rows(h, b, hb),
+            None => super::kernels::gelu_erf_to_bf16(h, hb),
+        }
+        fc2.0.gemm_bf16_input(r, Operand { data: hb, ld: hidden }, 0.0, out, n);
+    })
 }
 
 /// Fills each row of `block` (rows of `bias.len()` values) with `bias`, or zeros.
@@ -617,7 +666,23 @@ pub fn mlp_rows<'a>(
     let (_, n, k2) = fc2.0.dims();
     assert_eq!(k2, hidden, "mlp: fc2 takes {k2}, fc1 gives {hidden}");
     let r = x.len() / k;
-    MLP_HIDDEN.with_borrow_mut(|(h, hb)| {
+    if let mkl::Packed::Bf16 { .. } = fc1.0 {
+        // As the fused layer: rows rounded once, fc2's bias added after its product.
+        let out = fill_rows(out, n, None);
+        BF16_SCRATCH.with_borrow_mut(|xb| {
+            if xb.len() < x.len() {
+                xb.resize(x.len(), 0);
+            }
+            let xb = &mut xb[..x.len()];
+            to_bf16(x, xb);
+            mlp_bf16_rows(xb, fc1, b1, fc2, out);
+        });
+        if let Some(b) = b2 {
+            super::kernels::add_bias_rows_in_place(out, b);
+        }
+        return out;
+    }
+    MLP_HIDDEN.with_borrow_mut(|(h, _)| {
         if h.len() < r * hidden {
             h.resize(r * hidden, 0.0);
         }
@@ -627,16 +692,7 @@ pub fn mlp_rows<'a>(
                 super::kernels::gelu_erf_in_place(h);
                 project_rows(h, fc2, b2, out)
             }
-            mkl::Packed::Bf16 { .. } => {
-                if hb.len() < r * hidden {
-                    hb.resize(r * hidden, 0);
-                }
-                let hb = &mut hb[..r * hidden];
-                super::kernels::gelu_erf_to_bf16(h, hb);
-                let out = fill_rows(out, n, b2);
-                fc2.0.gemm_bf16_input(r, Operand { data: hb, ld: hidden }, 1.0, out, n);
-                out
-            }
+            mkl::Packed::Bf16 { .. } => unreachable!("bf16 MLPs take mlp_bf16_rows"),
         }
     })
 }

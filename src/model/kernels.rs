@@ -260,6 +260,58 @@ multiversion! {
     }
 }
 
+multiversion! {
+    /// `out = bf16(x + bias)` row by row (`bias` is one row long): a bf16 projection's bias
+    /// added on its way to bf16, rather than written into the GEMM's output first.
+    #[cfg(msg_mkl)]
+    pub(crate) fn bias_to_bf16_rows(x: &[f32], bias: &[f32], out: &mut [u16]) {
+        for (o, x) in out.chunks_mut(bias.len()).zip(x.chunks(bias.len())) {
+            for ((o, &v), &b) in o.iter_mut().zip(x).zip(bias) {
+                *o = bf16_bits(v + b);
+            }
+        }
+    }
+}
+
+multiversion! {
+    /// GELU of `x + bias` row by row, rounded to bf16 (fc1's bias, GELU and fc2's input).
+    #[cfg(msg_mkl)]
+    pub(crate) fn gelu_erf_bias_to_bf16_rows(x: &[f32], bias: &[f32], out: &mut [u16]) {
+        for (o, x) in out.chunks_mut(bias.len()).zip(x.chunks(bias.len())) {
+            for ((o, &v), &b) in o.iter_mut().zip(x).zip(bias) {
+                let v = v + b;
+                *o = bf16_bits(0.5 * v * (1.0 + erf_f32(v * std::f32::consts::FRAC_1_SQRT_2)));
+            }
+        }
+    }
+}
+
+multiversion! {
+    /// `out = h + (a + bias) * scale` row by row: a projection's bias and the layer-scaled
+    /// residual in one pass.
+    #[cfg(msg_mkl)]
+    pub(crate) fn add_biased_scaled_rows(h: &[f32], a: &[f32], bias: &[f32], scale: &[f32], out: &mut [MaybeUninit<f32>]) {
+        let n = scale.len();
+        for ((o, hr), ar) in out.chunks_mut(n).zip(h.chunks(n)).zip(a.chunks(n)) {
+            for ((((o, &h), &a), &b), &s) in o.iter_mut().zip(hr).zip(ar).zip(bias).zip(scale) {
+                o.write(h + (a + b) * s);
+            }
+        }
+    }
+}
+
+multiversion! {
+    /// `x += bias` row by row.
+    #[cfg(msg_mkl)]
+    pub(crate) fn add_bias_rows_in_place(x: &mut [f32], bias: &[f32]) {
+        for r in x.chunks_mut(bias.len()) {
+            for (v, &b) in r.iter_mut().zip(bias) {
+                *v += b;
+            }
+        }
+    }
+}
+
 /// f32 -> bf16 bits, round to nearest even; NaN stays NaN.
 #[inline(always)]
 pub fn bf16_bits(x: f32) -> u16 {

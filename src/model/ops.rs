@@ -116,6 +116,24 @@ impl LayerNorm {
         }
     }
 
+    /// As [`LayerNorm::rows`], rounded to bf16 (the input of a bf16 GEMM): each row is
+    /// normalised into `row` (one row long, in L1) and rounded from there.
+    #[cfg(msg_mkl)]
+    pub(crate) fn rows_bf16(&self, x: &[f32], row: &mut Vec<f32>, out: &mut [u16]) {
+        let d = self.weight.len();
+        assert!(
+            x.len().is_multiple_of(d) && out.len() == x.len(),
+            "layer norm rows: {} values into {} for width {d}",
+            x.len(),
+            out.len()
+        );
+        row.resize(d, 0.0);
+        for (o, x) in out.chunks_mut(d).zip(x.chunks(d)) {
+            layer_norm_row(x, &self.weight, &self.bias, self.eps, super::kernels::as_uninit_mut(row));
+            super::kernels::to_bf16(row, o);
+        }
+    }
+
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if x.device().is_cpu() && x.dtype() == DType::F32 && x.dim(candle_core::D::Minus1)? == self.weight.len() {
             x.contiguous()?.apply_op1_no_bwd(self)
