@@ -41,11 +41,24 @@ fn unit_dot_body(a: &[f32], b: &[f32]) -> f32 {
 /// The lanes summed in f64, plus the products past the last full group of lanes.
 #[inline(always)]
 fn finish(acc: &[f32; LANES], ra: &[f32], rb: &[f32]) -> f32 {
+    finish_sum(acc.iter().map(|&v| f64::from(v)).sum::<f64>(), ra, rb)
+}
+
+/// What an empty f64 `sum()` starts from (its neutral element, -0.0 in current Rust), so a
+/// hand-written running sum of the lanes is the iterator's bit for bit.
+#[inline(always)]
+fn sum_start() -> f64 {
+    std::iter::empty::<f64>().sum()
+}
+
+/// [`finish`] after its lane sum.
+#[inline(always)]
+fn finish_sum(lanes: f64, ra: &[f32], rb: &[f32]) -> f32 {
     let mut tail = 0f32;
     for (&x, &y) in ra.iter().zip(rb) {
         tail += x * y;
     }
-    (acc.iter().map(|&v| f64::from(v)).sum::<f64>() + f64::from(tail)) as f32
+    (lanes + f64::from(tail)) as f32
 }
 
 /// `out[j] = unit_dot(a, row j)` for the `out.len()` rows of `a.len()` values in `rows`.
@@ -184,12 +197,20 @@ mod x86 {
                 acc[r] = _mm512_add_ps(acc[r], _mm512_mul_ps(x, y));
             }
         }
-        std::array::from_fn(|r| {
-            let mut lanes = [0f32; LANES];
-            // SAFETY: `lanes` holds 16 f32.
-            unsafe { _mm512_storeu_ps(lanes.as_mut_ptr(), acc[r]) };
-            super::finish(&lanes, &a[body..], &b[r][body..])
-        })
+        let mut lanes = [[0f32; LANES]; R];
+        for r in 0..R {
+            // SAFETY: `lanes[r]` holds 16 f32.
+            unsafe { _mm512_storeu_ps(lanes[r].as_mut_ptr(), acc[r]) };
+        }
+        // super::finish's sums, lane by lane in the same order, with the R rows' chains
+        // interleaved: R sequential chains of 16 dependent adds took as long as the products.
+        let mut sums = [super::sum_start(); R];
+        for l in 0..LANES {
+            for r in 0..R {
+                sums[r] += f64::from(lanes[r][l]);
+            }
+        }
+        std::array::from_fn(|r| super::finish_sum(sums[r], &a[body..], &b[r][body..]))
     }
 
     /// 32 codes a step: sign-extended to i16, multiplied by the widened query and summed in
@@ -297,6 +318,28 @@ mod tests {
                     let portable = unit_dot_body(&a, &rows[j * d..(j + 1) * d]);
                     assert_eq!(portable.to_bits(), out[j].to_bits(), "portable d {d} n {n} j {j}");
                 }
+            }
+        }
+    }
+
+    #[test]
+    fn lane_sums_keep_signed_zeros_and_inexact_orders_of_the_scan() {
+        // Signed-zero products, and lanes of wildly different magnitudes that make the f64
+        // sum inexact, so that its order shows.
+        let d = 48;
+        let zeros = vec![-0.0f32; d];
+        let mixed: Vec<f32> = (0..d).map(|i| if i % 3 == 0 { 1e-30 } else { 1.0 + i as f32 * 1e-7 }).collect();
+        let huge: Vec<f32> = (0..d).map(|i| if i % 2 == 0 { 3e38 } else { -1e-38 * i as f32 }).collect();
+        let rows: Vec<f32> = [vec![1.0f32; d], mixed.clone(), huge.clone(), vec![0.5; d]].concat();
+        for a in [&zeros, &mixed, &huge] {
+            let mut out = vec![0f32; 4];
+            unit_dot_rows(a, &rows, &mut out);
+            let queries: Vec<Vec<f32>> = rows.chunks_exact(d).map(<[f32]>::to_vec).collect();
+            let mut by_query = vec![0f32; 4];
+            unit_dot_queries(&queries, a, &[], &mut by_query);
+            for j in 0..4 {
+                let want = unit_dot_body(a, &rows[j * d..(j + 1) * d]).to_bits();
+                assert_eq!((out[j].to_bits(), by_query[j].to_bits()), (want, want), "row {j}");
             }
         }
     }

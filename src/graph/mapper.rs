@@ -18,8 +18,9 @@ use serde::{Deserialize, Serialize};
 use thiserror::Error;
 
 use crate::graph::assignment::{linear_sum_assignment, AssignmentError};
+use crate::graph::bank_reads::{self, BankReads};
 pub(crate) use crate::graph::dot::unit_dot;
-use crate::graph::dot::unit_dot_queries;
+use crate::graph::object_bank::ObjectBank;
 use crate::graph::place_bank::PlaceBank;
 
 /// torch's `cosine_similarity` default eps; norms are clamped to it.
@@ -189,7 +190,7 @@ pub struct Mapper {
     /// Derived: each object's `feature / clamped_norm(feature)`, updated when it changes
     /// (the bank's norms were recomputed in f64 for every object at every frame).
     #[serde(skip)]
-    object_units: Vec<Vec<f32>>,
+    object_units: ObjectBank,
 }
 
 impl PartialEq for Mapper {
@@ -241,7 +242,10 @@ impl TryFrom<MapperState> for Mapper {
         for p in &s.places {
             place_bank.push(&unit(&p.vector, p.norm));
         }
-        let object_units = s.objects.iter().map(|o| unit(&o.feature, clamped_norm(&o.feature))).collect();
+        let mut object_units = ObjectBank::default();
+        for o in &s.objects {
+            object_units.push(&unit(&o.feature, clamped_norm(&o.feature)));
+        }
         Ok(Self {
             config: s.config,
             place_dim: s.place_dim,
@@ -265,7 +269,7 @@ impl Mapper {
             objects: Vec::new(),
             frame_index: HashMap::new(),
             place_bank: PlaceBank::default(),
-            object_units: Vec::new(),
+            object_units: ObjectBank::default(),
         }
     }
 
@@ -298,7 +302,14 @@ impl Mapper {
         let FrameInput { frame_id, place, detections, image_size } = frame;
 
         let place_index = self.places.len();
-        let place_edges = self.add_place(&frame_id, place, image_size);
+        let norm = clamped_norm(&place);
+        let place_unit = unit(&place, norm);
+        let det_units: Vec<Vec<f32>> =
+            detections.iter().map(|det| unit(&det.vector, clamped_norm(&det.vector))).collect();
+        let BankReads { linked, sims } =
+            bank_reads::read(&self.place_bank, &place_unit, self.config.pp_threshold, &self.object_units, &det_units);
+        let bank_sims = BankSimilarities { units: det_units, sims };
+        let place_edges = self.add_place(&frame_id, place, norm, place_unit, linked, image_size);
 
         let mut delta = GraphDelta {
             place_index,
@@ -308,7 +319,7 @@ impl Mapper {
             objects_created: Vec::new(),
             objects_extended: Vec::new(),
         };
-        self.assign_objects(&frame_id, place_index, image_size, detections, &mut delta)?;
+        self.assign_objects(&frame_id, place_index, image_size, detections, bank_sims, &mut delta)?;
         Ok(delta)
     }
 
@@ -372,16 +383,33 @@ impl Mapper {
         Ok(())
     }
 
-    /// Stores the place and links it to every earlier place above the threshold.
-    fn add_place(&mut self, frame_id: &str, vector: Vec<f32>, image_size: (u32, u32)) -> Vec<PlaceEdgeDelta> {
+    /// Stores the place and its edges to the earlier places `linked` (those above the
+    /// threshold, found by [`bank_reads::read`]).
+    fn add_place(
+        &mut self,
+        frame_id: &str,
+        vector: Vec<f32>,
+        norm: f32,
+        new_unit: Vec<f32>,
+        linked: Vec<(usize, f32)>,
+        image_size: (u32, u32),
+    ) -> Vec<PlaceEdgeDelta> {
         self.place_dim = Some(vector.len());
         let index = self.places.len();
-        let norm = clamped_norm(&vector);
-        let new_unit = unit(&vector, norm);
-        let linked = self.place_bank.linked(&new_unit, self.config.pp_threshold);
         let mut edges = Vec::with_capacity(linked.len());
         let mut delta = Vec::with_capacity(linked.len());
-        for (other, similarity) in linked {
+        // Each edge lands in a random earlier place: its node, its edge list's end and its id
+        // are three cache misses, fetched ahead in two stages (the node first, then what it
+        // points to) so that they overlap instead of queueing.
+        for (i, &(other, similarity)) in linked.iter().enumerate() {
+            if let Some(&(far, _)) = linked.get(i + 2 * PREFETCH_AHEAD) {
+                prefetch(&self.places[far]);
+            }
+            if let Some(&(near, _)) = linked.get(i + PREFETCH_AHEAD) {
+                let node = &self.places[near];
+                prefetch(node.edges.as_ptr().wrapping_add(node.edges.len()));
+                prefetch(node.frame_id.as_ptr());
+            }
             let existing = &mut self.places[other];
             edges.push(PlaceEdge { other, similarity });
             existing.edges.push(PlaceEdge { other: index, similarity });
@@ -393,34 +421,25 @@ impl Mapper {
         delta
     }
 
+    /// Matches the detections to objects, by their similarities to the bank as it was
+    /// before this frame.
     fn assign_objects(
         &mut self,
         frame_id: &str,
         place: usize,
         image_size: (u32, u32),
         detections: Vec<DetectionInput>,
+        bank_sims: BankSimilarities,
         delta: &mut GraphDelta,
     ) -> Result<(), MapperError> {
+        let BankSimilarities { units: det_units, sims } = bank_sims;
         let k = detections.len();
         if k == 0 {
             return Ok(());
         }
         self.object_dim = Some(detections[0].vector.len());
-
-        // Similarities against the bank as it was before this frame (K x M, f32 like torch).
         let m = self.objects.len();
-        let det_units: Vec<Vec<f32>> =
-            detections.iter().map(|det| unit(&det.vector, clamped_norm(&det.vector))).collect();
-        // Object-major: each bank vector is read once for all K detections.
-        let mut sims = vec![0f32; k * m];
-        let mut column = vec![0f32; k];
-        for (c, obj_unit) in self.object_units.iter().enumerate() {
-            let ahead = self.object_units.get(c + 1).map_or(&[][..], Vec::as_slice);
-            unit_dot_queries(&det_units, obj_unit, ahead, &mut column);
-            for (q, &s) in column.iter().enumerate() {
-                sims[q * m + c] = s;
-            }
-        }
+        debug_assert_eq!(sims.len(), k * m);
 
         let mut target: Vec<Option<(usize, f32)>> = vec![None; k];
         let mut accepted = vec![false; k];
@@ -451,7 +470,7 @@ impl Mapper {
             if let Some(det) = dets[q].take() {
                 let id = self.objects.len();
                 let app = appearance(place, q, image_size, &det);
-                self.object_units.push(unit(&det.vector, clamped_norm(&det.vector)));
+                self.object_units.push(&det_units[q]);
                 self.objects.push(ObjectTrack { id, feature: det.vector, appearances: vec![app] });
                 delta.objects_created.push(id);
                 assignments[q] = Some(DetectionAssignment {
@@ -475,8 +494,31 @@ impl Mapper {
         for (b, &e) in obj.feature.iter_mut().zip(vector) {
             *b = (*b * n + e) / (n + 1.0);
         }
-        self.object_units[id] = unit(&obj.feature, clamped_norm(&obj.feature));
+        self.object_units.set(id, &unit(&obj.feature, clamped_norm(&obj.feature)));
     }
+}
+
+/// A frame's detections against the object bank before the frame.
+struct BankSimilarities {
+    /// Each detection's unit vector.
+    units: Vec<Vec<f32>>,
+    /// K x M, `[q * M + c]`, in f32 like torch.
+    sims: Vec<f32>,
+}
+
+/// Edges between the prefetch of a place's node and its use (and again for what it points to).
+const PREFETCH_AHEAD: usize = 8;
+
+/// A hint to fetch `p`'s cache line; never faults, whatever `p` is.
+#[inline(always)]
+fn prefetch<T>(p: *const T) {
+    #[cfg(target_arch = "x86_64")]
+    // SAFETY: prefetch is a hint that does not dereference or fault (SSE is baseline x86-64).
+    unsafe {
+        std::arch::x86_64::_mm_prefetch::<{ std::arch::x86_64::_MM_HINT_T0 }>(p.cast());
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    let _ = p;
 }
 
 fn appearance(place: usize, detection: usize, image_size: (u32, u32), det: &DetectionInput) -> Appearance {

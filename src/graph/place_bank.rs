@@ -15,6 +15,8 @@
 //! [`unit_dot`]'s lanes; twice that is added, and 1e-12 for products that underflow. Norms of the residuals are computed in f64
 //! from the stored codes, so the bound holds whatever the rounding of the quantisation.
 
+use std::ops::Range;
+
 use crate::graph::dot::{code_dots, unit_dot_rows, unit_dot_selected};
 
 /// Codes are in [-127, 127]; their i32 dot products (and [`code_dots`]'s partial sums of
@@ -92,43 +94,72 @@ impl PlaceBank {
 
     /// Every row `j` with `unit_dot(unit, row j) > threshold`, as `(j, similarity)`, in
     /// ascending `j`: what [`Self::linked_exhaustive`] gives, read through the codes.
+    #[cfg(test)]
     pub(crate) fn linked(&self, unit: &[f32], threshold: f32) -> Vec<(usize, f32)> {
-        let n = self.len();
-        if n == 0 || self.dim > MAX_CODED_DIM || unit.len() != self.dim {
-            return self.linked_exhaustive(unit, threshold);
-        }
-        let query = quantize(unit);
-        let mut dots = vec![0i32; n];
-        code_dots(&query.codes, &self.codes, &mut dots);
+        self.search(unit, threshold).linked_in(0..self.len())
+    }
 
-        let threshold = f64::from(threshold);
-        // f32::EPSILON is 2^-23: twice the 2^-24 per step of the rounding bound.
-        let rounding = (self.dim / 16 + 18) as f64 * f64::from(f32::EPSILON) * query.norm;
-        let candidates: Vec<usize> = dots
-            .iter()
-            .zip(&self.rows)
-            .enumerate()
-            .filter(|(_, (&dot, row))| {
-                let estimate = f64::from(query.scale) * f64::from(row.scale) * f64::from(dot);
-                let bound =
-                    query.residual * (row.norm + row.residual) + query.norm * row.residual + rounding * row.norm;
-                // The relative slack covers the f64 rounding of the estimate and of the bound.
-                estimate + bound * (1.0 + 1e-9) + UNDERFLOW > threshold
-            })
-            .map(|(j, _)| j)
-            .collect();
-        let mut sims = vec![0f32; candidates.len()];
-        unit_dot_selected(unit, &self.units, &candidates, &mut sims);
-        candidates.into_iter().zip(sims).filter(|&(_, s)| f64::from(s) > threshold).collect()
+    /// The search for `unit`'s links, to run over row ranges (see [`PlaceSearch::linked_in`]).
+    pub(crate) fn search<'a>(&'a self, unit: &'a [f32], threshold: f32) -> PlaceSearch<'a> {
+        let coded = !self.rows.is_empty() && self.dim <= MAX_CODED_DIM && unit.len() == self.dim;
+        PlaceSearch { bank: self, unit, threshold, query: coded.then(|| quantize(unit)) }
     }
 
     /// The straightforward scan: every row's similarity, compared with the threshold.
+    #[cfg(test)]
     pub(crate) fn linked_exhaustive(&self, unit: &[f32], threshold: f32) -> Vec<(usize, f32)> {
         let mut sims = vec![0f32; self.len()];
         if self.len() > 0 {
             unit_dot_rows(unit, &self.units, &mut sims);
         }
         sims.into_iter().enumerate().filter(|&(_, s)| s > threshold).collect()
+    }
+}
+
+/// One new place's search of the bank, by row ranges: the ranges of a partition of the rows
+/// give, concatenated, exactly [`PlaceBank::linked`].
+pub(crate) struct PlaceSearch<'a> {
+    bank: &'a PlaceBank,
+    unit: &'a [f32],
+    threshold: f32,
+    /// The query's codes; None when the rows cannot be coded (then rows are scanned in f32).
+    query: Option<Coded>,
+}
+
+impl PlaceSearch<'_> {
+    /// The rows `j` in `rows` with `unit_dot(unit, row j) > threshold`, as `(j, similarity)`.
+    pub(crate) fn linked_in(&self, rows: Range<usize>) -> Vec<(usize, f32)> {
+        let bank = self.bank;
+        let d = bank.dim;
+        let Some(query) = &self.query else {
+            let mut sims = vec![0f32; rows.len()];
+            if !rows.is_empty() {
+                unit_dot_rows(self.unit, &bank.units[rows.start * d..rows.end * d], &mut sims);
+            }
+            return rows.zip(sims).filter(|&(_, s)| s > self.threshold).collect();
+        };
+        let mut dots = vec![0i32; rows.len()];
+        code_dots(&query.codes, &bank.codes[rows.start * d..rows.end * d], &mut dots);
+
+        let threshold = f64::from(self.threshold);
+        // f32::EPSILON is 2^-23: twice the 2^-24 per step of the rounding bound.
+        let rounding = (d / 16 + 18) as f64 * f64::from(f32::EPSILON) * query.norm;
+        let candidates: Vec<usize> = dots
+            .iter()
+            .zip(&bank.rows[rows.clone()])
+            .zip(rows)
+            .filter(|&((&dot, row), _)| {
+                let estimate = f64::from(query.scale) * f64::from(row.scale) * f64::from(dot);
+                let bound =
+                    query.residual * (row.norm + row.residual) + query.norm * row.residual + rounding * row.norm;
+                // The relative slack covers the f64 rounding of the estimate and of the bound.
+                estimate + bound * (1.0 + 1e-9) + UNDERFLOW > threshold
+            })
+            .map(|(_, j)| j)
+            .collect();
+        let mut sims = vec![0f32; candidates.len()];
+        unit_dot_selected(self.unit, &bank.units, &candidates, &mut sims);
+        candidates.into_iter().zip(sims).filter(|&(_, s)| f64::from(s) > threshold).collect()
     }
 }
 
@@ -194,6 +225,19 @@ mod tests {
             for t in [s, f32::from_bits(s.to_bits().wrapping_sub(1)), s.next_up()] {
                 assert_eq!(bank.linked(&q, t), bank.linked_exhaustive(&q, t), "row {j} threshold {t}");
             }
+        }
+    }
+
+    #[test]
+    fn searches_by_row_ranges_join_into_the_whole_search() {
+        let rows: Vec<Vec<f32>> =
+            (0..40).map(|i| (0..24).map(|k| ((i * 5 + k * 7) % 13) as f32 - 6.0).collect()).collect();
+        let bank = bank_of(&rows);
+        for (q, t) in [(unit_of(&rows[4]), 0.1f32), (unit_of(&rows[9]), -0.2), (vec![0.0; 24], -0.5)] {
+            let search = bank.search(&q, t);
+            let pieces: Vec<(usize, f32)> =
+                [0..0, 0..7, 7..8, 8..31, 31..40].into_iter().flat_map(|r| search.linked_in(r)).collect();
+            assert_eq!(pieces, bank.linked_exhaustive(&q, t));
         }
     }
 
