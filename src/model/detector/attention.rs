@@ -2,7 +2,9 @@
 //! (encoder) and of the decoder's self- and text cross-attention.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{linear, Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use super::linear::{linear, Linear};
 
 /// `GroundingDinoMultiheadAttention` (nn.MultiheadAttention, batch first, additive mask).
 #[derive(Clone, Debug)]

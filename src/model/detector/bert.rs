@@ -3,7 +3,9 @@
 
 use crate::model::detector::config::BertConfig;
 use candle_core::{DType, Module, Result, Tensor};
-use candle_nn::{embedding, layer_norm, linear, Embedding, LayerNorm, Linear, VarBuilder};
+use candle_nn::{embedding, layer_norm, Embedding, LayerNorm, VarBuilder};
+
+use super::linear::{linear, Linear};
 
 struct BertEmbeddings {
     word: Embedding,

@@ -3,7 +3,9 @@
 //! from the encoder's outputs to `logits` / `pred_boxes`.
 
 use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::{layer_norm, linear, LayerNorm, Linear, VarBuilder};
+use candle_nn::{layer_norm, LayerNorm, VarBuilder};
+
+use super::linear::{linear, Linear};
 
 use crate::model::detector::attention::MultiheadAttention;
 use crate::model::detector::config::GroundingDinoConfig;

@@ -7,7 +7,9 @@ use crate::model::detector::config::GroundingDinoConfig;
 use crate::model::detector::ms_deform_attn::MultiscaleDeformableAttention;
 use crate::model::detector::position::{get_sine_pos_embed, sine_position_embedding};
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{layer_norm, linear, LayerNorm, Linear, VarBuilder};
+use candle_nn::{layer_norm, LayerNorm, VarBuilder};
+
+use super::linear::{linear, Linear};
 
 /// Everything the query selection and the decoder need from the encoder.
 #[derive(Debug, Clone)]

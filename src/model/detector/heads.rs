@@ -3,7 +3,9 @@
 //! head under whichever name a checkpoint stores it.
 
 use candle_core::{Module, Result, Tensor, D};
-use candle_nn::{linear, Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use super::linear::{linear, Linear};
 
 use crate::model::detector::config::GroundingDinoConfig;
 

@@ -4,7 +4,7 @@
 //! `../shared/docs/grounding-dino.md`; parity: `tests/it/detector/`).
 //!
 //! One module per stage, each a candle `struct` with `new(vb, cfg)` and `forward` over the hub
-//! checkpoint's tensor names: [`attention`] (the plain multi-head attention), [`preprocess`] (resize, normalise, pad), [`text`] (tokens,
+//! checkpoint's tensor names: [`linear`] (`nn.Linear` on the fastest GEMM), [`attention`] (the plain multi-head attention), [`preprocess`] (resize, normalise, pad), [`text`] (tokens,
 //! per-phrase masks and positions), [`bert`], [`swin`], [`neck`] (input projections),
 //! [`position`] (sine embeddings), [`ms_deform_attn`] (the multi-scale deformable attention
 //! kernel), [`encoder`] (fusion, text enhancer, deformable layers), [`query_selection`]
@@ -17,6 +17,7 @@ pub mod config;
 pub mod decoder;
 pub mod encoder;
 pub mod heads;
+pub mod linear;
 pub mod model;
 pub mod ms_deform_attn;
 pub mod neck;

@@ -5,7 +5,9 @@
 //! [B*H, Dh, Q, P] per level.
 
 use candle_core::{DType, Device, Module, Result, Storage, Tensor, D};
-use candle_nn::{linear, Linear, VarBuilder};
+use candle_nn::VarBuilder;
+
+use super::linear::{linear, Linear};
 use rayon::prelude::*;
 
 /// Runs `f` on the contiguous f32 data of a CPU tensor without copying it.

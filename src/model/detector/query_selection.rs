@@ -3,7 +3,9 @@
 //! boxes; the content queries are the learned `query_position_embeddings`.
 
 use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::{layer_norm, linear, LayerNorm, Linear, VarBuilder};
+use candle_nn::{layer_norm, LayerNorm, VarBuilder};
+
+use super::linear::{linear, Linear};
 
 use crate::model::detector::config::GroundingDinoConfig;
 use crate::model::detector::heads::{contrastive_logits, encoder_box_head, MlpHead};

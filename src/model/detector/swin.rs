@@ -6,7 +6,9 @@
 //! linears run on contiguous rows; only the returned feature maps are NCHW.
 
 use candle_core::{Device, Module, Result, Tensor};
-use candle_nn::{LayerNorm, Linear, VarBuilder};
+use candle_nn::{LayerNorm, VarBuilder};
+
+use super::linear::{linear, linear_no_bias, Linear};
 
 use crate::model::detector::config::SwinConfig;
 
@@ -115,8 +117,8 @@ impl WindowAttention {
             (Some(q), Some(k), Some(v)) => Some(Tensor::cat(&[&(q * scale)?, &k, &v], 0)?),
             _ => None,
         };
-        let qkv = Linear::new(weight, bias);
-        let proj = candle_nn::linear(dim, dim, vb.pp("output").pp("dense"))?;
+        let qkv = Linear::new(weight, bias)?;
+        let proj = linear(dim, dim, vb.pp("output").pp("dense"))?;
 
         let n = ws * ws;
         let table = sv.get(((2 * ws - 1) * (2 * ws - 1), heads), "relative_position_bias_table")?;
@@ -170,8 +172,8 @@ impl SwinBlock {
             norm_before: layer_norm(dim, eps, vb.pp("layernorm_before"))?,
             attention: WindowAttention::new(vb.pp("attention"), dim, heads, cfg.window_size, cfg.qkv_bias)?,
             norm_after: layer_norm(dim, eps, vb.pp("layernorm_after"))?,
-            fc1: candle_nn::linear(dim, hidden, vb.pp("intermediate").pp("dense"))?,
-            fc2: candle_nn::linear(hidden, dim, vb.pp("output").pp("dense"))?,
+            fc1: linear(dim, hidden, vb.pp("intermediate").pp("dense"))?,
+            fc2: linear(hidden, dim, vb.pp("output").pp("dense"))?,
             window: cfg.window_size,
             shift,
         })
@@ -214,7 +216,7 @@ impl PatchMerging {
     fn new(vb: VarBuilder, dim: usize) -> Result<Self> {
         Ok(Self {
             norm: layer_norm(4 * dim, TORCH_LN_EPS, vb.pp("norm"))?,
-            reduction: candle_nn::linear_no_bias(4 * dim, 2 * dim, vb.pp("reduction"))?,
+            reduction: linear_no_bias(4 * dim, 2 * dim, vb.pp("reduction"))?,
         })
     }
 
@@ -287,7 +289,7 @@ impl SwinBackbone {
         let ev = vb.pp("embeddings");
         let pv = ev.pp("patch_embeddings").pp("projection");
         let w = pv.get((embed, cin, p, p), "weight")?.reshape((embed, cin * p * p))?;
-        let patch_embed = Linear::new(w, Some(pv.get(embed, "bias")?));
+        let patch_embed = Linear::new(w, Some(pv.get(embed, "bias")?))?;
         let embed_norm = layer_norm(embed, TORCH_LN_EPS, ev.pp("norm"))?;
 
         let shift = cfg.window_size / 2;
