@@ -5,7 +5,7 @@
 //!
 //! One module per stage, each a candle `struct` with `new(vb, cfg)` and `forward` over the hub
 //! checkpoint's tensor names: [`linear`] (`nn.Linear` on the fastest GEMM), [`attention`] (the plain multi-head attention), [`preprocess`] (resize, normalise, pad), [`text`] (tokens,
-//! per-phrase masks and positions), [`bert`], [`swin`], [`neck`] (input projections),
+//! per-phrase masks and positions), [`bert`], [`swin`] (its attention core: [`window_attention`]), [`neck`] (input projections),
 //! [`position`] (sine embeddings), [`ms_deform_attn`] (the multi-scale deformable attention
 //! kernel), [`encoder`] (fusion, text enhancer, deformable layers), [`query_selection`]
 //! (two-stage), [`decoder`], [`heads`], [`postprocess`] (what a detection is), and [`model`]
@@ -27,6 +27,7 @@ pub mod preprocess;
 pub mod query_selection;
 pub mod swin;
 pub mod text;
+pub mod window_attention;
 
 use std::path::Path;
 

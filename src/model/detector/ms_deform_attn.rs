@@ -11,7 +11,7 @@ use super::linear::{linear, Linear};
 use rayon::prelude::*;
 
 /// Runs `f` on the contiguous f32 data of a CPU tensor without copying it.
-fn with_f32_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+pub(super) fn with_f32_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
     let t = t.to_dtype(DType::F32)?.contiguous()?;
     let (storage, layout) = t.storage_and_layout();
     let (start, end) = layout

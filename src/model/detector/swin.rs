@@ -5,10 +5,12 @@
 //! Hidden states are kept channels-last `[B, H, W, C]` between blocks so that LayerNorms and
 //! linears run on contiguous rows; only the returned feature maps are NCHW.
 
-use candle_core::{Device, Module, Result, Tensor};
+use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{LayerNorm, VarBuilder};
 
 use super::linear::{linear, linear_no_bias, Linear};
+use super::ms_deform_attn::with_f32_slice;
+use super::window_attention::window_attention;
 
 use crate::model::detector::config::SwinConfig;
 
@@ -93,6 +95,8 @@ struct WindowAttention {
     proj: Linear,
     /// `[heads, ws*ws, ws*ws]`, gathered once from `relative_position_bias_table`.
     rel_bias: Tensor,
+    /// The same values for the CPU kernel.
+    rel_bias_rows: Vec<f32>,
     heads: usize,
 }
 
@@ -124,14 +128,34 @@ impl WindowAttention {
         let table = sv.get(((2 * ws - 1) * (2 * ws - 1), heads), "relative_position_bias_table")?;
         let index = Tensor::from_vec(relative_position_index(ws), n * n, table.device())?;
         let rel_bias = table.index_select(&index, 0)?.reshape((n, n, heads))?.permute((2, 0, 1))?.contiguous()?;
-        Ok(Self { qkv, proj, rel_bias, heads })
+        let rel_bias_rows = rel_bias.flatten_all()?.to_dtype(DType::F32)?.to_vec1()?;
+        Ok(Self { qkv, proj, rel_bias, rel_bias_rows, heads })
     }
 
     /// `windows`: `[B*nW, n, C]`; `mask`: `[nW, n, n]` for shifted blocks.
     fn forward(&self, windows: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
         let (bw, n, c) = windows.dims3()?;
         let hd = c / self.heads;
-        let qkv = self.qkv.forward(windows)?.reshape((bw, n, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
+        let qkv = self.qkv.forward(windows)?;
+        if qkv.device().is_cpu() && qkv.dtype() == DType::F32 {
+            let qkv = qkv.contiguous()?;
+            let mask = mask
+                .map(|m| Ok::<_, candle_core::Error>((m.flatten_all()?.to_vec1::<f32>()?, m.dim(0)?)))
+                .transpose()?;
+            let ctx = with_f32_slice(&qkv, |rows| {
+                Ok(window_attention(
+                    rows,
+                    bw,
+                    n,
+                    self.heads,
+                    hd,
+                    &self.rel_bias_rows,
+                    mask.as_ref().map(|(m, nw)| (&m[..], *nw)),
+                ))
+            })?;
+            return self.proj.forward(&Tensor::from_vec(ctx, (bw, n, c), qkv.device())?);
+        }
+        let qkv = qkv.reshape((bw, n, 3, self.heads, hd))?.permute((2, 0, 3, 1, 4))?;
         let q = qkv.get(0)?.contiguous()?;
         let k = qkv.get(1)?.contiguous()?;
         let v = qkv.get(2)?.contiguous()?;
