@@ -78,11 +78,7 @@ mod tests {
 
     #[test]
     fn pieced_reads_equal_the_whole_reads() {
-        let mut state = 0x2545_f491u32;
-        let mut next = move || {
-            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-            (state >> 8) as f32 / (1u32 << 23) as f32 - 1.0
-        };
+        let mut next = crate::graph::dot::test_stream(11);
         // Enough rows for several pieces of each kind.
         let dim = 256;
         let (n_places, n_objects) = (parallel::PIECE_BYTES / dim * 3 + 5, parallel::PIECE_BYTES / (4 * dim) * 2 + 9);

@@ -205,6 +205,7 @@ mod x86 {
         // super::finish's sums, lane by lane in the same order, with the R rows' chains
         // interleaved: R sequential chains of 16 dependent adds took as long as the products.
         let mut sums = [super::sum_start(); R];
+        #[allow(clippy::needless_range_loop)] // the lane loop outside is the point: R chains at once
         for l in 0..LANES {
             for r in 0..R {
                 sums[r] += f64::from(lanes[r][l]);
@@ -276,23 +277,25 @@ mod x86 {
     }
 }
 
+/// Reproducible values in [-1, 1) (xorshift), for the graph module's tests.
+#[cfg(test)]
+pub(crate) fn test_stream(seed: u64) -> impl FnMut() -> f32 {
+    let mut s = seed | 1;
+    move || {
+        s ^= s << 13;
+        s ^= s >> 7;
+        s ^= s << 17;
+        (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
-    fn stream(seed: u64) -> impl FnMut() -> f32 {
-        let mut s = seed | 1;
-        move || {
-            s ^= s << 13;
-            s ^= s >> 7;
-            s ^= s << 17;
-            (s >> 40) as f32 / (1u64 << 23) as f32 - 1.0
-        }
-    }
-
     #[test]
     fn batched_kernels_match_unit_dot_bit_for_bit() {
-        let mut next = stream(7);
+        let mut next = test_stream(7);
         for d in [1, 3, 15, 16, 17, 33, 64, 100, 1024, 1031] {
             for n in [0, 1, 3, 4, 5, 9] {
                 let a: Vec<f32> = (0..d).map(|_| next() * 0.3).collect();
@@ -346,7 +349,7 @@ mod tests {
 
     #[test]
     fn code_dots_are_exact() {
-        let mut next = stream(11);
+        let mut next = test_stream(11);
         for d in [1, 31, 32, 33, 63, 64, 65, 128, 1024, 1000] {
             let n = 5;
             let query: Vec<i8> = (0..d).map(|_| (next() * 127.0).round() as i8).collect();

@@ -16,11 +16,7 @@ pub(crate) struct ObjectBank {
 
 impl ObjectBank {
     pub(crate) fn len(&self) -> usize {
-        if self.dim == 0 {
-            0
-        } else {
-            self.units.len() / self.dim
-        }
+        self.units.len().checked_div(self.dim).unwrap_or(0)
     }
 
     fn row(&self, id: usize) -> &[f32] {
@@ -86,11 +82,7 @@ mod tests {
 
     #[test]
     fn similarities_are_unit_dot_of_every_pair_at_any_bank_size() {
-        let mut state = 0x9e37_79b9u32;
-        let mut next = move || {
-            state = state.wrapping_mul(1_664_525).wrapping_add(1_013_904_223);
-            (state >> 8) as f32 / (1u32 << 23) as f32 - 1.0
-        };
+        let mut next = crate::graph::dot::test_stream(13);
         let dim = 64;
         for m in [1, 5, 300] {
             let mut bank = ObjectBank::default();

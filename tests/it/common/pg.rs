@@ -155,7 +155,7 @@ impl Drop for Postgres {
 }
 
 /// nginx on 127.0.0.1:`port` in front of `upstreams`, hashing on the session id of the
-/// path (`hash $session_id consistent`, as `deploy/nginx.conf`).
+/// path (`hash $session_id consistent`, as `deploy/nginx/msg-server.conf`).
 pub struct Nginx {
     dir: tempfile::TempDir,
     child: std::process::Child,
