@@ -41,14 +41,16 @@ pub(crate) fn read(
     objects: &ObjectBank,
     detections: &[Vec<f32>],
 ) -> BankReads {
-    let dim = place.len().max(1);
-    // About PIECE_BYTES each: place rows by their 8-bit codes, objects by their f32 rows.
-    let object_pieces = if detections.is_empty() { 0..0 } else { 0..objects.len() };
-    let pieces: Vec<Piece> =
-        ranges(object_pieces.len(), parallel::PIECE_BYTES / (4 * detections.first().map_or(dim, Vec::len).max(1)))
-            .map(Piece::Objects)
-            .chain(ranges(places.len(), parallel::PIECE_BYTES / dim).map(Piece::Places))
-            .collect();
+    // About PIECE_BYTES each: place rows by their 8-bit codes, objects by their f32 rows
+    // (as long as a detection's vector); with no detections there are no objects to read.
+    let (objects_read, object_dim) = match detections.first() {
+        Some(d) => (objects.len(), d.len()),
+        None => (0, 1),
+    };
+    let pieces: Vec<Piece> = ranges(objects_read, parallel::PIECE_BYTES / (4 * object_dim.max(1)))
+        .map(Piece::Objects)
+        .chain(ranges(places.len(), parallel::PIECE_BYTES / place.len().max(1)).map(Piece::Places))
+        .collect();
     let search = places.search(place, threshold);
     let found = parallel::map_pieces(&pieces, |piece| match piece {
         Piece::Places(rows) => Found::Links(search.linked_in(rows.clone())),

@@ -66,7 +66,10 @@ impl ObjectBank {
     /// Writes [`Self::similarities_in`]'s `by_object` for `objects` into the K x M `sims`.
     pub(crate) fn scatter(&self, objects: Range<usize>, by_object: &[f32], sims: &mut [f32]) {
         let m = self.len();
-        let k = if objects.is_empty() { 0 } else { by_object.len() / objects.len() };
+        if m == 0 {
+            return;
+        }
+        let k = sims.len() / m;
         for (c, column) in objects.zip(by_object.chunks_exact(k.max(1))) {
             for (q, &s) in column.iter().enumerate() {
                 sims[q * m + c] = s;

@@ -23,7 +23,7 @@ use std::sync::{Condvar, Mutex, OnceLock};
 /// to hand over than they save.
 pub(crate) const PIECE_BYTES: usize = 1 << 20;
 
-/// A job with its borrows' lifetimes erased; see [`join`] for why that is sound.
+/// A job with its borrows' lifetimes erased; see [`map_pieces`] for why that is sound.
 type Job = Box<dyn FnOnce() + Send + 'static>;
 
 struct Helper {

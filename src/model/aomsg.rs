@@ -116,9 +116,9 @@ fn f32_dense(weight: &Tensor, bias: Option<&Tensor>) -> Result<Dense> {
     Dense::new(weight, bias, GemmPrecision::F32)
 }
 
-/// `nn.Linear(inp, out)` with bias, from `weight` (out x inp) and `bias`.
+/// `nn.Linear(inp, out)` with bias, f32 like every decoder projection.
 fn linear(vb: VarBuilder, inp: usize, out: usize) -> Result<Dense> {
-    f32_dense(&vb.get((out, inp), "weight")?, Some(&vb.get(out, "bias")?))
+    Dense::linear(vb, inp, out, GemmPrecision::F32)
 }
 
 fn layer_norm(h: usize, vb: VarBuilder) -> Result<LayerNorm> {

@@ -4,6 +4,7 @@
 //! layers need not know which.
 
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
+use candle_nn::VarBuilder;
 
 use super::gemm::GemmPrecision;
 
@@ -50,6 +51,11 @@ impl Dense {
             candle_core::bail!("dense: {precision:?} GEMM needs f32 CPU tensors in an mkl build");
         }
         Ok(Self { n, k, kernel: Kernel::Candle { weight_t: weight.t()?.contiguous()?, bias: bias.cloned() } })
+    }
+
+    /// `nn.Linear(inp, out)` with bias, from `weight` (out x inp) and `bias` under `vb`.
+    pub fn linear(vb: VarBuilder, inp: usize, out: usize, precision: GemmPrecision) -> Result<Self> {
+        Self::new(&vb.get((out, inp), "weight")?, Some(&vb.get(out, "bias")?), precision)
     }
 
     /// The packed weight and bias, when this projection runs on MKL.

@@ -236,10 +236,6 @@ enum Ffn {
     SwiGlu { weights_in: Dense, weights_out: Dense },
 }
 
-fn dense(vb: VarBuilder, inp: usize, out: usize, gemm: GemmPrecision) -> Result<Dense> {
-    Dense::new(&vb.get((out, inp), "weight")?, Some(&vb.get(out, "bias")?), gemm)
-}
-
 impl Ffn {
     fn new(vb: VarBuilder, cfg: &Dinov2Config, gemm: GemmPrecision) -> Result<Self> {
         let d = cfg.hidden_size;
@@ -247,13 +243,16 @@ impl Ffn {
             let h = cfg.swiglu_hidden();
             let vb = vb.pp("mlp");
             Ok(Ffn::SwiGlu {
-                weights_in: dense(vb.pp("weights_in"), d, 2 * h, gemm)?,
-                weights_out: dense(vb.pp("weights_out"), h, d, gemm)?,
+                weights_in: Dense::linear(vb.pp("weights_in"), d, 2 * h, gemm)?,
+                weights_out: Dense::linear(vb.pp("weights_out"), h, d, gemm)?,
             })
         } else {
             let vb = vb.pp("mlp");
             let hidden = cfg.mlp_hidden();
-            Ok(Ffn::Mlp(Mlp { fc1: dense(vb.pp("fc1"), d, hidden, gemm)?, fc2: dense(vb.pp("fc2"), hidden, d, gemm)? }))
+            Ok(Ffn::Mlp(Mlp {
+                fc1: Dense::linear(vb.pp("fc1"), d, hidden, gemm)?,
+                fc2: Dense::linear(vb.pp("fc2"), hidden, d, gemm)?,
+            }))
         }
     }
 

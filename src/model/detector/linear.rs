@@ -41,9 +41,7 @@ impl Module for Linear {
 
 /// `weight` (out, in) and `bias` (out) under `vb`.
 pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
-    let weight = vb.get((out_dim, in_dim), "weight")?;
-    let bias = vb.get(out_dim, "bias")?;
-    Linear::new(weight, Some(bias))
+    Ok(Linear(Arc::new(Dense::linear(vb, in_dim, out_dim, GemmPrecision::F32)?)))
 }
 
 /// `weight` (out, in) under `vb`, no bias.
