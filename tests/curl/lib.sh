@@ -88,9 +88,12 @@ json_field() {
 expect_error() {
     local want_status="$1" want_type="$2"
     shift 2
-    local status
-    status="$(curl -s -o "$WORK/error.json" -w '%{http_code}' "$@")"
-    [ "$status" = "$want_status" ] || fail "expected $want_status $want_type, got $status: $(cat "$WORK/error.json")"
+    local status rc=0
+    # A refused upload may be answered before the server has read all of it, which then
+    # closes the connection: curl exits non-zero (55/56) although the answer arrived. Under
+    # `set -e` that ended the script without a word; the answer is what is checked.
+    status="$(curl -s -o "$WORK/error.json" -w '%{http_code}' "$@")" || rc=$?
+    [ "$status" = "$want_status" ] || fail "expected $want_status $want_type, got $status (curl exit $rc): $(cat "$WORK/error.json")"
     python3 - "$WORK/error.json" "$want_type" <<'PY' || fail "bad error body for $want_type: $(cat "$WORK/error.json")"
 import json, sys
 body = json.load(open(sys.argv[1]))
