@@ -6,7 +6,7 @@
 use candle_core::{CpuStorage, CustomOp1, DType, Layout, Result, Shape, Tensor};
 use candle_nn::VarBuilder;
 
-use super::gemm::GemmPrecision;
+use super::gemm::{Activation, GemmPrecision};
 
 /// Whether `t` can take the MKL path: f32 on the CPU in an MKL build.
 fn mkl_capable(t: &Tensor) -> bool {
@@ -120,9 +120,10 @@ impl CustomOp1 for Dense {
     }
 }
 
-/// `fc2(gelu(fc1(x)))`, fused per row block when both projections run on MKL.
+/// `fc2(act(fc1(x)))`, fused per row block when both projections run on MKL.
 pub struct Mlp {
     pub fc1: Dense,
+    pub act: Activation,
     pub fc2: Dense,
 }
 
@@ -140,7 +141,12 @@ impl Mlp {
             *out.last_mut().expect("checked above") = self.fc2.n;
             return y.reshape(out);
         }
-        self.fc2.forward(&super::ops::gelu_erf(&self.fc1.forward(x)?)?)
+        let h = self.fc1.forward(x)?;
+        let h = match self.act {
+            Activation::GeluErf => super::ops::gelu_erf(&h)?,
+            Activation::Relu => h.relu()?,
+        };
+        self.fc2.forward(&h)
     }
 }
 
@@ -158,7 +164,7 @@ impl CustomOp1 for Mlp {
         else {
             candle_core::bail!("mlp: not MKL projections")
         };
-        let y = super::gemm::mlp(x, m, w1, b1.as_deref(), w2, b2.as_deref());
+        let y = super::gemm::mlp(x, m, w1, b1.as_deref(), self.act, w2, b2.as_deref());
         Ok((CpuStorage::F32(y), Shape::from((m, self.fc2.n))))
     }
 
@@ -281,25 +287,25 @@ mod tests {
             Tensor::randn(0f32, 0.1, 4 * d, &Device::Cpu).unwrap(),
             Tensor::randn(0f32, 0.1, d, &Device::Cpu).unwrap(),
         );
-        let plain = x
-            .reshape((b * n, d))
-            .unwrap()
-            .matmul(&w1.t().unwrap())
-            .unwrap()
-            .broadcast_add(&b1)
-            .unwrap()
-            .gelu_erf()
-            .unwrap()
-            .matmul(&w2.t().unwrap())
-            .unwrap()
-            .broadcast_add(&b2)
-            .unwrap()
-            .reshape((b, n, d))
-            .unwrap();
-        for (p, tol) in [(GemmPrecision::F32, 1e-5), (GemmPrecision::Bf16, 1e-2)] {
-            let mlp = Mlp { fc1: Dense::new(&w1, Some(&b1), p).unwrap(), fc2: Dense::new(&w2, Some(&b2), p).unwrap() };
-            let got = mlp.forward(&x).unwrap();
-            assert!(rel_err(&got, &plain) < tol, "{p:?} mlp {}", rel_err(&got, &plain));
+        // The fused MLP equals its two projections with the activation between, on both
+        // activations and both precisions (an odd row count leaves a short last block).
+        let x = Tensor::randn(0f32, 1.0, (b, n + 3, d), &Device::Cpu).unwrap();
+        for act in [Activation::GeluErf, Activation::Relu] {
+            let h = x.reshape((b * (n + 3), d)).unwrap().matmul(&w1.t().unwrap()).unwrap().broadcast_add(&b1).unwrap();
+            let h = match act {
+                Activation::GeluErf => h.gelu_erf().unwrap(),
+                Activation::Relu => h.relu().unwrap(),
+            };
+            let plain = h.matmul(&w2.t().unwrap()).unwrap().broadcast_add(&b2).unwrap().reshape((b, n + 3, d)).unwrap();
+            for (p, tol) in [(GemmPrecision::F32, 1e-5), (GemmPrecision::Bf16, 1e-2)] {
+                let mlp = Mlp {
+                    fc1: Dense::new(&w1, Some(&b1), p).unwrap(),
+                    act,
+                    fc2: Dense::new(&w2, Some(&b2), p).unwrap(),
+                };
+                let got = mlp.forward(&x).unwrap();
+                assert!(rel_err(&got, &plain) < tol, "{p:?} {act:?} mlp {}", rel_err(&got, &plain));
+            }
         }
     }
 }

@@ -251,6 +251,7 @@ impl Ffn {
             let hidden = cfg.mlp_hidden();
             Ok(Ffn::Mlp(Mlp {
                 fc1: Dense::linear(vb.pp("fc1"), d, hidden, gemm)?,
+                act: super::gemm::Activation::GeluErf,
                 fc2: Dense::linear(vb.pp("fc2"), hidden, d, gemm)?,
             }))
         }

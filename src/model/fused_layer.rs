@@ -138,7 +138,15 @@ fn finish(h: &[f32], ctx: &[f32], m: usize, d: usize, p: &LayerParts) -> Vec<f32
                 add_scaled_rows(h, projected, p.scale1, as_uninit_mut(residual));
                 let normed = grown(&mut s.normed, n);
                 p.norm2.rows(residual, as_uninit_mut(normed));
-                gemm::mlp_rows(normed, p.fc1.weight, p.fc1.bias, p.fc2.weight, p.fc2.bias, as_uninit_mut(projected));
+                gemm::mlp_rows(
+                    normed,
+                    p.fc1.weight,
+                    p.fc1.bias,
+                    gemm::Activation::GeluErf,
+                    p.fc2.weight,
+                    p.fc2.bias,
+                    as_uninit_mut(projected),
+                );
                 add_scaled_rows(residual, projected, p.scale2, block);
             });
         });
@@ -166,7 +174,14 @@ fn finish_bf16(h: &[f32], ctx: &[f32], m: usize, d: usize, p: &LayerParts) -> Ve
                 let h1 = grown(&mut s.residual, n);
                 residual(h, projected, p.out.bias, p.scale1, as_uninit_mut(h1));
                 p.norm2.rows_bf16(h1, &mut s.row, rounded);
-                gemm::mlp_bf16_rows(rounded, p.fc1.weight, p.fc1.bias, p.fc2.weight, projected);
+                gemm::mlp_bf16_rows(
+                    rounded,
+                    p.fc1.weight,
+                    p.fc1.bias,
+                    gemm::Activation::GeluErf,
+                    p.fc2.weight,
+                    projected,
+                );
                 residual(h1, projected, p.fc2.bias, p.scale2, block);
             });
         });

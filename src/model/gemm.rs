@@ -21,6 +21,15 @@ pub enum GemmPrecision {
     Bf16,
 }
 
+/// The nonlinearity between a fused MLP's two projections.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Activation {
+    /// torch's default `nn.GELU` (DINOv2, Swin).
+    GeluErf,
+    /// `nn.ReLU` (GroundingDINO's encoder and decoder FFNs).
+    Relu,
+}
+
 /// The dtype the model's tensors are held in, and the arithmetic of its large GEMMs.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct Numerics {
@@ -584,7 +593,14 @@ pub fn product_bf16_rows(x: &[u16], w: &PackedWeight, out: &mut [f32]) {
 /// `out = fc2(gelu(fc1(x) + b1))` without fc2's bias, for rows already in bf16 and bf16
 /// weights: the fused layer adds that bias in its residual pass.
 #[cfg(msg_mkl)]
-pub fn mlp_bf16_rows(x: &[u16], fc1: &PackedWeight, b1: Option<&[f32]>, fc2: &PackedWeight, out: &mut [f32]) {
+pub fn mlp_bf16_rows(
+    x: &[u16],
+    fc1: &PackedWeight,
+    b1: Option<&[f32]>,
+    act: Activation,
+    fc2: &PackedWeight,
+    out: &mut [f32],
+) {
     let (_, hidden, k) = fc1.0.dims();
     let (_, n, k2) = fc2.0.dims();
     assert_eq!(k2, hidden, "mlp: fc2 takes {k2}, fc1 gives {hidden}");
@@ -598,9 +614,16 @@ pub fn mlp_bf16_rows(x: &[u16], fc1: &PackedWeight, b1: Option<&[f32]>, fc2: &Pa
         }
         let (h, hb) = (&mut h[..r * hidden], &mut hb[..r * hidden]);
         product_bf16_rows(x, fc1, h);
-        match b1 {
-            Some(b) => super::kernels::gelu_erf_bias_to_bf16_rows(h, b, hb),
-            None => super::kernels::gelu_erf_to_bf16(h, hb),
+        match (act, b1) {
+            (Activation::GeluErf, Some(b)) => super::kernels::gelu_erf_bias_to_bf16_rows(h, b, hb),
+            (Activation::GeluErf, None) => super::kernels::gelu_erf_to_bf16(h, hb),
+            (Activation::Relu, b) => {
+                if let Some(b) = b {
+                    super::kernels::add_bias_rows_in_place(h, b);
+                }
+                super::kernels::relu_in_place(h);
+                to_bf16(h, hb);
+            }
         }
         fc2.0.gemm_bf16_input(r, Operand { data: hb, ld: hidden }, 0.0, out, n);
     })
@@ -636,6 +659,7 @@ pub fn mlp(
     m: usize,
     fc1: &PackedWeight,
     b1: Option<&[f32]>,
+    act: Activation,
     fc2: &PackedWeight,
     b2: Option<&[f32]>,
 ) -> Vec<f32> {
@@ -645,7 +669,7 @@ pub fn mlp(
     let rows = block_rows(m);
     let mut y: Vec<f32> = Vec::with_capacity(m * n);
     y.spare_capacity_mut()[..m * n].par_chunks_mut(rows * n).zip(x.par_chunks(rows * k)).for_each(|(block, x)| {
-        mlp_rows(x, fc1, b1, fc2, b2, block);
+        mlp_rows(x, fc1, b1, act, fc2, b2, block);
     });
     // SAFETY: the blocks cover all m * n elements, each initialised by mlp_rows.
     unsafe { y.set_len(m * n) };
@@ -658,6 +682,7 @@ pub fn mlp_rows<'a>(
     x: &[f32],
     fc1: &PackedWeight,
     b1: Option<&[f32]>,
+    act: Activation,
     fc2: &PackedWeight,
     b2: Option<&[f32]>,
     out: &'a mut [std::mem::MaybeUninit<f32>],
@@ -675,7 +700,7 @@ pub fn mlp_rows<'a>(
             }
             let xb = &mut xb[..x.len()];
             to_bf16(x, xb);
-            mlp_bf16_rows(xb, fc1, b1, fc2, out);
+            mlp_bf16_rows(xb, fc1, b1, act, fc2, out);
         });
         if let Some(b) = b2 {
             super::kernels::add_bias_rows_in_place(out, b);
@@ -689,7 +714,10 @@ pub fn mlp_rows<'a>(
         let h = project_rows(x, fc1, b1, super::kernels::as_uninit_mut(&mut h[..r * hidden]));
         match &fc2.0 {
             mkl::Packed::F32 { .. } => {
-                super::kernels::gelu_erf_in_place(h);
+                match act {
+                    Activation::GeluErf => super::kernels::gelu_erf_in_place(h),
+                    Activation::Relu => super::kernels::relu_in_place(h),
+                }
                 project_rows(h, fc2, b2, out)
             }
             mkl::Packed::Bf16 { .. } => unreachable!("bf16 MLPs take mlp_bf16_rows"),

@@ -61,6 +61,7 @@ macro_rules! multiversion {
         }
     };
 }
+pub(crate) use multiversion;
 
 /// erf(x) as a rational function of x (odd degree-13 over even degree-8 polynomials on
 /// [-4, 4], saturating beyond); max error ~2e-7 against f64 erf, and branch-free so it
@@ -236,6 +237,19 @@ multiversion! {
         for ((o, hr), ar) in out.chunks_mut(scale.len()).zip(h.chunks(scale.len())).zip(a.chunks(scale.len())) {
             for (((o, &h), &a), &s) in o.iter_mut().zip(hr).zip(ar).zip(scale) {
                 o.write(h + a * s);
+            }
+        }
+    }
+}
+
+multiversion! {
+    /// `max(x, 0)`, NaN kept (as torch's relu).
+    #[cfg(msg_mkl)]
+    pub(crate) fn relu_in_place(x: &mut [f32]) {
+        for v in x.iter_mut() {
+            // `<` rather than `max`: NaN stays NaN, as in torch.
+            if *v < 0.0 {
+                *v = 0.0;
             }
         }
     }

@@ -84,6 +84,7 @@ pub fn scaled_softmax_last_dim(x: &Tensor, scale: f64) -> Result<Tensor> {
 }
 
 /// LayerNorm over the last dimension, rows in parallel.
+#[derive(Clone)]
 pub struct LayerNorm {
     weight: Vec<f32>,
     bias: Vec<f32>,
@@ -140,6 +141,12 @@ impl LayerNorm {
         } else {
             candle_core::Module::forward(&self.fallback, x)
         }
+    }
+}
+
+impl std::fmt::Debug for LayerNorm {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("LayerNorm").field("width", &self.weight.len()).field("eps", &self.eps).finish()
     }
 }
 

@@ -3,9 +3,11 @@
 //! from the encoder's outputs to `logits` / `pred_boxes`.
 
 use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::{layer_norm, LayerNorm, VarBuilder};
+use candle_nn::VarBuilder;
 
-use super::linear::{linear, Linear};
+use super::ffn::FeedForward;
+use super::norm::{layer_norm, LayerNorm};
+use crate::model::gemm::Activation;
 
 use crate::model::detector::attention::MultiheadAttention;
 use crate::model::detector::config::GroundingDinoConfig;
@@ -43,8 +45,7 @@ pub struct DecoderLayer {
     encoder_attn_text_layer_norm: LayerNorm,
     encoder_attn: MultiscaleDeformableAttention,
     encoder_attn_layer_norm: LayerNorm,
-    fc1: Linear,
-    fc2: Linear,
+    ffn: FeedForward,
     final_layer_norm: LayerNorm,
 }
 
@@ -64,8 +65,7 @@ impl DecoderLayer {
                 cfg.decoder_n_points,
             )?,
             encoder_attn_layer_norm: layer_norm(d, eps, vb.pp("encoder_attn_layer_norm"))?,
-            fc1: linear(d, cfg.decoder_ffn_dim, vb.pp("fc1"))?,
-            fc2: linear(cfg.decoder_ffn_dim, d, vb.pp("fc2"))?,
+            ffn: FeedForward::new(vb.pp("fc1"), vb.pp("fc2"), d, cfg.decoder_ffn_dim, Activation::Relu)?,
             final_layer_norm: layer_norm(d, eps, vb.pp("final_layer_norm"))?,
         })
     }
@@ -98,7 +98,7 @@ impl DecoderLayer {
         )?;
         let h = self.encoder_attn_layer_norm.forward(&(&h + attn)?)?;
 
-        let ff = self.fc2.forward(&self.fc1.forward(&h)?.relu()?)?;
+        let ff = self.ffn.forward(&h)?;
         self.final_layer_norm.forward(&(&h + ff)?)
     }
 }

@@ -7,7 +7,12 @@ use crate::model::detector::config::GroundingDinoConfig;
 use crate::model::detector::ms_deform_attn::MultiscaleDeformableAttention;
 use crate::model::detector::position::{get_sine_pos_embed, sine_position_embedding};
 use candle_core::{DType, Device, Module, Result, Tensor, D};
-use candle_nn::{layer_norm, LayerNorm, VarBuilder};
+use candle_nn::VarBuilder;
+
+use super::ffn::FeedForward;
+use super::norm::{layer_norm, LayerNorm};
+use crate::model::gemm::Activation;
+use crate::model::ops::add_scaled;
 
 use super::linear::{linear, Linear};
 
@@ -57,8 +62,14 @@ impl BiMultiHeadAttention {
         if num_heads == 0 || !embed.is_multiple_of(num_heads) {
             candle_core::bail!("fusion embed_dim {embed} not divisible by {num_heads} heads");
         }
+        // The reference scales the projected queries; scaling the projection instead saves a
+        // pass over [S, embed] (73 MB at 800x1066) per layer.
+        let scale = ((embed / num_heads) as f64).powf(-0.5);
+        let vp = vb.pp("vision_proj");
+        let vision_proj =
+            Linear::new((vp.get((embed, d), "weight")? * scale)?, Some((vp.get(embed, "bias")? * scale)?))?;
         Ok(Self {
-            vision_proj: linear(d, embed, vb.pp("vision_proj"))?,
+            vision_proj,
             text_proj: linear(d, embed, vb.pp("text_proj"))?,
             values_vision_proj: linear(d, embed, vb.pp("values_vision_proj"))?,
             values_text_proj: linear(d, embed, vb.pp("values_text_proj"))?,
@@ -89,8 +100,7 @@ impl BiMultiHeadAttention {
         vision_pad_bias: &Tensor,
         text_pad_bias: &Tensor,
     ) -> Result<(Tensor, Tensor)> {
-        let scale = (self.head_dim as f64).powf(-0.5);
-        let q = self.heads(&(self.vision_proj.forward(vision)? * scale)?)?;
+        let q = self.heads(&self.vision_proj.forward(vision)?)?;
         let k = self.heads(&self.text_proj.forward(text)?)?;
         let v_vision = self.heads(&self.values_vision_proj.forward(vision)?)?;
         let v_text = self.heads(&self.values_text_proj.forward(text)?)?;
@@ -143,8 +153,8 @@ impl FusionLayer {
         let vision = self.layer_norm_vision.forward(vision)?;
         let text = self.layer_norm_text.forward(text)?;
         let (dv, dt) = self.attn.forward(&vision, &text, vision_bias, text_bias)?;
-        let vision = (vision + dv.broadcast_mul(&self.vision_param)?)?;
-        let text = (text + dt.broadcast_mul(&self.text_param)?)?;
+        let vision = add_scaled(&vision, &dv, &self.vision_param)?;
+        let text = add_scaled(&text, &dt, &self.text_param)?;
         Ok((vision, text))
     }
 }
@@ -153,8 +163,7 @@ impl FusionLayer {
 #[derive(Debug, Clone)]
 struct TextEnhancerLayer {
     self_attn: MultiheadAttention,
-    fc1: Linear,
-    fc2: Linear,
+    ffn: FeedForward,
     layer_norm_before: LayerNorm,
     layer_norm_after: LayerNorm,
 }
@@ -165,8 +174,7 @@ impl TextEnhancerLayer {
         let ffn = cfg.encoder_ffn_dim / 2;
         Ok(Self {
             self_attn: MultiheadAttention::new(vb.pp("self_attn"), d, cfg.encoder_attention_heads / 2)?,
-            fc1: linear(d, ffn, vb.pp("fc1"))?,
-            fc2: linear(ffn, d, vb.pp("fc2"))?,
+            ffn: FeedForward::new(vb.pp("fc1"), vb.pp("fc2"), d, ffn, Activation::Relu)?,
             layer_norm_before: layer_norm(d, cfg.layer_norm_eps, vb.pp("layer_norm_before"))?,
             layer_norm_after: layer_norm(d, cfg.layer_norm_eps, vb.pp("layer_norm_after"))?,
         })
@@ -176,7 +184,7 @@ impl TextEnhancerLayer {
         let qk = (hidden + pos)?;
         let attn = self.self_attn.forward(&qk, &qk, hidden, Some(mask))?;
         let hidden = self.layer_norm_before.forward(&(hidden + attn)?)?;
-        let ffn = self.fc2.forward(&self.fc1.forward(&hidden)?.relu()?)?;
+        let ffn = self.ffn.forward(&hidden)?;
         self.layer_norm_after.forward(&(hidden + ffn)?)
     }
 }
@@ -186,8 +194,7 @@ impl TextEnhancerLayer {
 struct DeformableLayer {
     self_attn: MultiscaleDeformableAttention,
     self_attn_layer_norm: LayerNorm,
-    fc1: Linear,
-    fc2: Linear,
+    ffn: FeedForward,
     final_layer_norm: LayerNorm,
 }
 
@@ -203,8 +210,7 @@ impl DeformableLayer {
                 cfg.encoder_n_points,
             )?,
             self_attn_layer_norm: layer_norm(d, cfg.layer_norm_eps, vb.pp("self_attn_layer_norm"))?,
-            fc1: linear(d, cfg.encoder_ffn_dim, vb.pp("fc1"))?,
-            fc2: linear(cfg.encoder_ffn_dim, d, vb.pp("fc2"))?,
+            ffn: FeedForward::new(vb.pp("fc1"), vb.pp("fc2"), d, cfg.encoder_ffn_dim, Activation::Relu)?,
             final_layer_norm: layer_norm(d, cfg.layer_norm_eps, vb.pp("final_layer_norm"))?,
         })
     }
@@ -220,7 +226,7 @@ impl DeformableLayer {
         let attn =
             self.self_attn.forward(hidden, Some(pos), reference_points, hidden, Some(valid_mask), spatial_shapes)?;
         let hidden = self.self_attn_layer_norm.forward(&(hidden + attn)?)?;
-        let ffn = self.fc2.forward(&self.fc1.forward(&hidden)?.relu()?)?;
+        let ffn = self.ffn.forward(&hidden)?;
         self.final_layer_norm.forward(&(hidden + ffn)?)
     }
 }

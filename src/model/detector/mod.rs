@@ -16,11 +16,13 @@ pub mod bert;
 pub mod config;
 pub mod decoder;
 pub mod encoder;
+pub mod ffn;
 pub mod heads;
 pub mod linear;
 pub mod model;
 pub mod ms_deform_attn;
 pub mod neck;
+pub mod norm;
 pub mod position;
 pub mod postprocess;
 pub mod preprocess;
@@ -28,6 +30,7 @@ pub mod query_selection;
 pub mod swin;
 pub mod text;
 pub mod window_attention;
+pub mod windows;
 
 use std::path::Path;
 

@@ -23,6 +23,79 @@ pub(super) fn with_f32_slice<R>(t: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>)
     }
 }
 
+/// The value map of one image: rows `[S, H, Dh]`, level `l`'s rows from `starts[l]`.
+#[derive(Clone, Copy)]
+struct ValueMap<'a> {
+    rows: &'a [f32],
+    shapes: &'a [(usize, usize)],
+    starts: &'a [usize],
+    heads: usize,
+    head_dim: usize,
+}
+
+crate::model::kernels::multiversion! {
+    /// One query's output (`out`, `H * Dh`): for each head, the attention-weighted bilinear
+    /// samples of its `L * P` points. `loc` is `[H, L, P, 2]` in grid_sample's [0, 1] convention
+    /// (align_corners=False, zero padding), `weights` `[H, L, P]`.
+    fn sample_query(map: ValueMap, points: usize, loc: &[f32], weights: &[f32], out: &mut [f32]) {
+        let (h, dh, l) = (map.heads, map.head_dim, map.shapes.len());
+        out.iter_mut().for_each(|v| *v = 0.0);
+        for hi in 0..h {
+            let acc = &mut out[hi * dh..(hi + 1) * dh];
+            for (li, &(hl, wl)) in map.shapes.iter().enumerate() {
+                for pi in 0..points {
+                    let wi = (hi * l + li) * points + pi;
+                    let aw = weights[wi];
+                    // grid_sample's unnormalisation of the grid 2 * loc - 1.
+                    let ix = ((2.0 * loc[wi * 2] - 1.0 + 1.0) * wl as f32 - 1.0) / 2.0;
+                    let iy = ((2.0 * loc[wi * 2 + 1] - 1.0 + 1.0) * hl as f32 - 1.0) / 2.0;
+                    // Also false for NaN: such a sample contributes zero, as in grid_sample.
+                    if !(ix > -1.0 && ix < wl as f32 && iy > -1.0 && iy < hl as f32) {
+                        continue;
+                    }
+                    // floor() of a value in (-1, size): truncation, or -1 below zero (libm's
+                    // floorf is a call on the baseline target).
+                    let x0 = if ix < 0.0 { -1 } else { ix as isize };
+                    let y0 = if iy < 0.0 { -1 } else { iy as isize };
+                    let fx = ix - x0 as f32;
+                    let fy = iy - y0 as f32;
+                    let corners = [
+                        (x0, y0, (1.0 - fx) * (1.0 - fy)),
+                        (x0 + 1, y0, fx * (1.0 - fy)),
+                        (x0, y0 + 1, (1.0 - fx) * fy),
+                        (x0 + 1, y0 + 1, fx * fy),
+                    ];
+                    for (cx, cy, cw) in corners {
+                        if cx < 0 || cy < 0 || cx >= wl as isize || cy >= hl as isize {
+                            continue;
+                        }
+                        let row = map.starts[li] + cy as usize * wl + cx as usize;
+                        let base = (row * h + hi) * dh;
+                        let k = aw * cw;
+                        for (a, &x) in acc.iter_mut().zip(&map.rows[base..base + dh]) {
+                            *a += k * x;
+                        }
+                    }
+                }
+            }
+        }
+    }
+}
+
+/// First row of each level, checked against the value's row count.
+fn level_starts(spatial_shapes: &[(usize, usize)], s: usize) -> Result<Vec<usize>> {
+    let mut starts = Vec::with_capacity(spatial_shapes.len());
+    let mut total = 0usize;
+    for &(hl, wl) in spatial_shapes {
+        starts.push(total);
+        total += hl * wl;
+    }
+    if total != s {
+        candle_core::bail!("ms_deform_attn: spatial shapes cover {total} rows, value has {s}");
+    }
+    Ok(starts)
+}
+
 /// value: [B, S, H, Dh] f32; spatial_shapes: (h, w) per level, level l's rows start at sum of h*w of earlier levels;
 /// sampling_locations: [B, Q, H, L, P, 2] normalised (x, y) in grid_sample's [0,1] convention (the caller passes
 /// locations; the kernel maps them to pixel coords as grid_sample(align_corners=False, padding_mode="zeros") at 2*loc-1);
@@ -58,69 +131,137 @@ pub fn ms_deform_attn(
             spatial_shapes.len()
         );
     }
-    let mut starts = Vec::with_capacity(l);
-    let mut total = 0usize;
-    for &(hl, wl) in spatial_shapes {
-        starts.push(total);
-        total += hl * wl;
-    }
-    if total != s {
-        candle_core::bail!("ms_deform_attn: spatial shapes cover {total} rows, value has {s}");
-    }
+    let starts = level_starts(spatial_shapes, s)?;
     let mut out = vec![0f32; b * q * h * dh];
+    let per_query = h * l * p;
     with_f32_slice(value, |val| {
         with_f32_slice(sampling_locations, |loc| {
             with_f32_slice(attention_weights, |wts| {
                 out.par_chunks_mut(h * dh).enumerate().for_each(|(bq, out_row)| {
                     let bi = bq / q;
-                    let val_b = &val[bi * s * h * dh..(bi + 1) * s * h * dh];
-                    for hi in 0..h {
-                        let acc = &mut out_row[hi * dh..(hi + 1) * dh];
-                        for (li, &(hl, wl)) in spatial_shapes.iter().enumerate() {
-                            for pi in 0..p {
-                                let wi = (((bq * h + hi) * l + li) * p) + pi;
-                                let aw = wts[wi];
-                                let lx = loc[wi * 2];
-                                let ly = loc[wi * 2 + 1];
-                                // grid_sample unnormalisation (align_corners=False) of the grid 2*loc-1.
-                                let ix = ((2.0 * lx - 1.0 + 1.0) * wl as f32 - 1.0) / 2.0;
-                                let iy = ((2.0 * ly - 1.0 + 1.0) * hl as f32 - 1.0) / 2.0;
-                                // Also false for NaN: such a sample contributes zero, as in grid_sample.
-                                if !(ix > -1.0 && ix < wl as f32 && iy > -1.0 && iy < hl as f32) {
-                                    continue;
-                                }
-                                let x0f = ix.floor();
-                                let y0f = iy.floor();
-                                let fx = ix - x0f;
-                                let fy = iy - y0f;
-                                let (x0, y0) = (x0f as isize, y0f as isize);
-                                let corners = [
-                                    (x0, y0, (1.0 - fx) * (1.0 - fy)),
-                                    (x0 + 1, y0, fx * (1.0 - fy)),
-                                    (x0, y0 + 1, (1.0 - fx) * fy),
-                                    (x0 + 1, y0 + 1, fx * fy),
-                                ];
-                                for (cx, cy, cw) in corners {
-                                    if cx < 0 || cy < 0 || cx >= wl as isize || cy >= hl as isize {
-                                        continue;
-                                    }
-                                    let row = starts[li] + cy as usize * wl + cx as usize;
-                                    let base = (row * h + hi) * dh;
-                                    let v = &val_b[base..base + dh];
-                                    let k = aw * cw;
-                                    for (a, &x) in acc.iter_mut().zip(v) {
-                                        *a += k * x;
-                                    }
-                                }
-                            }
-                        }
-                    }
+                    let map = ValueMap {
+                        rows: &val[bi * s * h * dh..(bi + 1) * s * h * dh],
+                        shapes: spatial_shapes,
+                        starts: &starts,
+                        heads: h,
+                        head_dim: dh,
+                    };
+                    let loc = &loc[bq * per_query * 2..(bq + 1) * per_query * 2];
+                    let wts = &wts[bq * per_query..(bq + 1) * per_query];
+                    sample_query(map, p, loc, wts, out_row);
                 });
                 Ok(())
             })
         })
     })?;
     Tensor::from_vec(out, (b, q, h * dh), &Device::Cpu)
+}
+
+/// The reference points of one query, `[L, 2]` (x, y) or `[L, 4]` (cx, cy, w, h).
+fn locations_of(reference: &[f32], offsets: &[f32], shapes: &[(usize, usize)], points: usize, loc: &mut [f32]) {
+    let l = shapes.len();
+    let r = reference.len() / l;
+    for (i, (o, d)) in offsets.chunks_exact(2).zip(loc.chunks_exact_mut(2)).enumerate() {
+        let li = i / points % l;
+        let rf = &reference[li * r..(li + 1) * r];
+        if r == 2 {
+            // reference + offset / (w, h), as the tensor formulation's broadcast ops.
+            let (hl, wl) = shapes[li];
+            d[0] = rf[0] + o[0] / wl as f32;
+            d[1] = rf[1] + o[1] / hl as f32;
+        } else {
+            // xy + offset / P * wh * 0.5.
+            let inv_p = 1.0 / points as f32;
+            d[0] = rf[0] + o[0] * inv_p * rf[2] * 0.5;
+            d[1] = rf[1] + o[1] * inv_p * rf[3] * 0.5;
+        }
+    }
+}
+
+/// `exp(x - max) / sum` over each head's `L * P` logits, as candle's `softmax_last_dim`.
+fn softmax_rows(logits: &[f32], width: usize, out: &mut [f32]) {
+    for (x, o) in logits.chunks_exact(width).zip(out.chunks_exact_mut(width)) {
+        let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0f32;
+        for (o, &v) in o.iter_mut().zip(x) {
+            *o = (v - max).exp();
+            sum += *o;
+        }
+        o.iter_mut().for_each(|v| *v /= sum);
+    }
+}
+
+/// [`ms_deform_attn`] from the layer's raw projections, on the CPU in f32: each query's
+/// locations (`reference` [B, Q, L, 2|4] + `offsets` [B, Q, H*L*P*2]) and softmaxed weights
+/// (`logits` [B, Q, H*L*P]) are made in the task that samples them, instead of as five
+/// broadcast tensor ops over [B, Q, H, L, P, 2].
+fn ms_deform_attn_from_offsets(
+    value: &Tensor,
+    spatial_shapes: &[(usize, usize)],
+    points: usize,
+    reference: &Tensor,
+    offsets: &Tensor,
+    logits: &Tensor,
+) -> Result<Tensor> {
+    let (b, s, h, dh) = value.dims4()?;
+    let (_, q, l, r) = reference.dims4()?;
+    let per_query = h * l * points;
+    if offsets.dims() != [b, q, per_query * 2] || logits.dims() != [b, q, per_query] || l != spatial_shapes.len() {
+        candle_core::bail!(
+            "ms_deform_attn: shapes disagree: value {:?}, reference {:?}, offsets {:?}, logits {:?}",
+            value.dims(),
+            reference.dims(),
+            offsets.dims(),
+            logits.dims()
+        );
+    }
+    let starts = level_starts(spatial_shapes, s)?;
+    let mut out = vec![0f32; b * q * h * dh];
+    with_f32_slice(value, |val| {
+        with_f32_slice(reference, |refs| {
+            with_f32_slice(offsets, |offs| {
+                with_f32_slice(logits, |lg| {
+                    out.par_chunks_mut(h * dh).enumerate().for_each_init(
+                        || (vec![0f32; per_query * 2], vec![0f32; per_query]),
+                        |(loc, wts), (bq, out_row)| {
+                            let bi = bq / q;
+                            let map = ValueMap {
+                                rows: &val[bi * s * h * dh..(bi + 1) * s * h * dh],
+                                shapes: spatial_shapes,
+                                starts: &starts,
+                                heads: h,
+                                head_dim: dh,
+                            };
+                            let offs = &offs[bq * per_query * 2..(bq + 1) * per_query * 2];
+                            locations_of(&refs[bq * l * r..(bq + 1) * l * r], offs, spatial_shapes, points, loc);
+                            softmax_rows(&lg[bq * per_query..(bq + 1) * per_query], l * points, wts);
+                            sample_query(map, points, loc, wts, out_row);
+                        },
+                    );
+                    Ok(())
+                })
+            })
+        })
+    })?;
+    Tensor::from_vec(out, (b, q, h * dh), &Device::Cpu)
+}
+
+/// `reference` [B, Q, L, 2|4] moved by `offsets` [B, Q, H, L, P, 2] as tensor ops (the other
+/// devices' formulation of [`locations_of`]): `ref + offset / (w, h)` for points,
+/// `xy + offset / P * wh * 0.5` for boxes.
+fn sampling_locations(reference: &Tensor, offsets: &Tensor, spatial_shapes: &[(usize, usize)]) -> Result<Tensor> {
+    let &[b, q, _, l, p, _] = offsets.dims() else {
+        candle_core::bail!("ms_deform_attn: offsets must be 6-d, got {:?}", offsets.dims());
+    };
+    if reference.dim(D::Minus1)? == 2 {
+        let norm: Vec<f32> = spatial_shapes.iter().flat_map(|&(hl, wl)| [wl as f32, hl as f32]).collect();
+        let norm = Tensor::from_vec(norm, (1, 1, 1, l, 1, 2), reference.device())?;
+        reference.reshape((b, q, 1, l, 1, 2))?.broadcast_add(&offsets.broadcast_div(&norm)?)
+    } else {
+        let xy = reference.narrow(D::Minus1, 0, 2)?.reshape((b, q, 1, l, 1, 2))?;
+        let wh = reference.narrow(D::Minus1, 2, 2)?.reshape((b, q, 1, l, 1, 2))?;
+        xy.broadcast_add(&((offsets / p as f64)?.broadcast_mul(&wh)? * 0.5)?)
+    }
 }
 
 /// `GroundingDinoMultiscaleDeformableAttention`: used by the encoder (2-d reference points, self-attention over
@@ -179,29 +320,26 @@ impl MultiscaleDeformableAttention {
         }
         let mut value = self.value_proj.forward(value_input)?;
         if let Some(mask) = value_mask {
-            let keep = mask.ne(0u8)?.to_dtype(value.dtype())?.unsqueeze(D::Minus1)?;
-            value = value.broadcast_mul(&keep)?;
+            // A frame without padding (the usual single image) has nothing to zero.
+            if mask.eq(0u8)?.to_dtype(DType::F32)?.sum_all()?.to_scalar::<f32>()? > 0.0 {
+                let keep = mask.ne(0u8)?.to_dtype(value.dtype())?.unsqueeze(D::Minus1)?;
+                value = value.broadcast_mul(&keep)?;
+            }
         }
         let value = value.reshape((b, s, h, self.d_model / h))?;
-        let offsets = self.sampling_offsets.forward(&query)?.reshape((b, q, h, l, p, 2))?;
-        let weights = self.attention_weights.forward(&query)?.reshape((b, q, h, l * p))?;
-        let weights = candle_nn::ops::softmax_last_dim(&weights)?.reshape((b, q, h, l, p))?;
-        let dev = query.device();
-        let locations = match reference_points.dim(D::Minus1)? {
-            2 => {
-                let norm: Vec<f32> = spatial_shapes.iter().flat_map(|&(hl, wl)| [wl as f32, hl as f32]).collect();
-                let norm = Tensor::from_vec(norm, (1, 1, 1, l, 1, 2), dev)?;
-                let reference = reference_points.reshape((b, q, 1, l, 1, 2))?;
-                reference.broadcast_add(&offsets.broadcast_div(&norm)?)?
-            }
-            4 => {
-                let xy = reference_points.narrow(D::Minus1, 0, 2)?.reshape((b, q, 1, l, 1, 2))?;
-                let wh = reference_points.narrow(D::Minus1, 2, 2)?.reshape((b, q, 1, l, 1, 2))?;
-                let delta = ((offsets / p as f64)?.broadcast_mul(&wh)? * 0.5)?;
-                xy.broadcast_add(&delta)?
-            }
-            n => candle_core::bail!("last dim of reference_points must be 2 or 4, got {n}"),
-        };
+        let offsets = self.sampling_offsets.forward(&query)?;
+        let logits = self.attention_weights.forward(&query)?;
+        let r = reference_points.dim(D::Minus1)?;
+        if r != 2 && r != 4 {
+            candle_core::bail!("last dim of reference_points must be 2 or 4, got {r}");
+        }
+        if query.device().is_cpu() && value.dtype() == DType::F32 {
+            let out = ms_deform_attn_from_offsets(&value, spatial_shapes, p, reference_points, &offsets, &logits)?;
+            return self.output_proj.forward(&out);
+        }
+        let offsets = offsets.reshape((b, q, h, l, p, 2))?;
+        let weights = candle_nn::ops::softmax_last_dim(&logits.reshape((b, q, h, l * p))?)?.reshape((b, q, h, l, p))?;
+        let locations = sampling_locations(reference_points, &offsets, spatial_shapes)?;
         let out = ms_deform_attn(&value, spatial_shapes, &locations, &weights)?;
         self.output_proj.forward(&out)
     }
@@ -279,6 +417,31 @@ mod tests {
         let max = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
         assert!(max < 1e-5, "max abs err {max}");
         assert!(want.iter().any(|&x| x != 0.0));
+        Ok(())
+    }
+
+    #[test]
+    fn fused_locations_and_softmax_match_the_tensor_formulation() -> Result<()> {
+        let dev = Device::Cpu;
+        let shapes = [(5usize, 7usize), (3, 4), (1, 2)];
+        let s: usize = shapes.iter().map(|(h, w)| h * w).sum();
+        let (b, q, h, dh, l, p) = (2, 9, 2, 4, shapes.len(), 4);
+        let value = Tensor::randn(0f32, 1.0, (b, s, h, dh), &dev)?;
+        let offsets = Tensor::randn(0f32, 2.0, (b, q, h * l * p * 2), &dev)?;
+        let logits = Tensor::randn(0f32, 3.0, (b, q, h * l * p), &dev)?;
+        for r in [2, 4] {
+            let reference = Tensor::rand(0f32, 1.0, (b, q, l, r), &dev)?;
+            let got: Vec<f32> = ms_deform_attn_from_offsets(&value, &shapes, p, &reference, &offsets, &logits)?
+                .flatten_all()?
+                .to_vec1()?;
+            let weights =
+                candle_nn::ops::softmax_last_dim(&logits.reshape((b, q, h, l * p))?)?.reshape((b, q, h, l, p))?;
+            let locations = sampling_locations(&reference, &offsets.reshape((b, q, h, l, p, 2))?, &shapes)?;
+            let want: Vec<f32> = ms_deform_attn(&value, &shapes, &locations, &weights)?.flatten_all()?.to_vec1()?;
+            let max = got.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
+            assert!(max < 1e-5, "reference width {r}: max abs err {max}");
+            assert!(want.iter().any(|&x| x != 0.0));
+        }
         Ok(())
     }
 

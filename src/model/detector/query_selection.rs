@@ -3,7 +3,9 @@
 //! boxes; the content queries are the learned `query_position_embeddings`.
 
 use candle_core::{DType, Module, Result, Tensor, D};
-use candle_nn::{layer_norm, LayerNorm, VarBuilder};
+use candle_nn::VarBuilder;
+
+use super::norm::{layer_norm, LayerNorm};
 
 use super::linear::{linear, Linear};
 

@@ -6,11 +6,15 @@
 //! linears run on contiguous rows; only the returned feature maps are NCHW.
 
 use candle_core::{DType, Device, Module, Result, Tensor};
-use candle_nn::{LayerNorm, VarBuilder};
+use candle_nn::VarBuilder;
 
+use super::ffn::FeedForward;
 use super::linear::{linear, linear_no_bias, Linear};
 use super::ms_deform_attn::with_f32_slice;
+use super::norm::{layer_norm, LayerNorm};
 use super::window_attention::window_attention;
+use super::windows::{gather, scatter_add, WindowGrid};
+use crate::model::gemm::Activation;
 
 use crate::model::detector::config::SwinConfig;
 
@@ -19,10 +23,6 @@ use crate::model::detector::config::SwinConfig;
 const TORCH_LN_EPS: f64 = 1e-5;
 /// Value HF adds to attention scores between tokens of different shifted-window regions.
 const SHIFT_MASK_VALUE: f32 = -100.0;
-
-fn layer_norm(dim: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {
-    candle_nn::layer_norm(dim, candle_nn::LayerNormConfig { eps, ..Default::default() }, vb)
-}
 
 /// Nearest-neighbour downsampling of a `[B, H, W]` pixel mask to `[B, h, w]` (u8, 1 = valid),
 /// as `F.interpolate(mask[None].float(), size=(h, w)).to(bool)[0]` does.
@@ -59,9 +59,17 @@ fn relative_position_index(ws: usize) -> Vec<u32> {
     idx
 }
 
+/// A stage's SW-MSA mask, `[nW, ws*ws, ws*ws]`: as a tensor for other devices and as rows
+/// for the CPU kernel, each made once per stage.
+struct ShiftMask {
+    tensor: Tensor,
+    rows: Vec<f32>,
+    windows: usize,
+}
+
 /// SW-MSA mask `[nW, ws*ws, ws*ws]` for a padded `hp x wp` map: 0 within a region, -100
 /// across regions (regions as HF's `get_attn_mask` slices them).
-fn shift_attention_mask(hp: usize, wp: usize, ws: usize, shift: usize, dev: &Device) -> Result<Tensor> {
+fn shift_attention_mask(hp: usize, wp: usize, ws: usize, shift: usize, dev: &Device) -> Result<ShiftMask> {
     // slice(0, -ws), slice(-ws, -shift), slice(-shift, None)
     let region = |i: usize, len: usize| -> usize {
         if i < len - ws {
@@ -86,7 +94,7 @@ fn shift_attention_mask(hp: usize, wp: usize, ws: usize, shift: usize, dev: &Dev
             }
         }
     }
-    Tensor::from_vec(data, (nh * nw, n, n), dev)
+    Ok(ShiftMask { tensor: Tensor::from_slice(&data, (nh * nw, n, n), dev)?, rows: data, windows: nh * nw })
 }
 
 struct WindowAttention {
@@ -132,16 +140,12 @@ impl WindowAttention {
         Ok(Self { qkv, proj, rel_bias, rel_bias_rows, heads })
     }
 
-    /// `windows`: `[B*nW, n, C]`; `mask`: `[nW, n, n]` for shifted blocks.
-    fn forward(&self, windows: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+    /// `windows`: `[B*nW, n, C]`; `mask` for shifted blocks.
+    fn forward(&self, windows: &Tensor, mask: Option<&ShiftMask>) -> Result<Tensor> {
         let (bw, n, c) = windows.dims3()?;
         let hd = c / self.heads;
         let qkv = self.qkv.forward(windows)?;
         if qkv.device().is_cpu() && qkv.dtype() == DType::F32 {
-            let qkv = qkv.contiguous()?;
-            let mask = mask
-                .map(|m| Ok::<_, candle_core::Error>((m.flatten_all()?.to_vec1::<f32>()?, m.dim(0)?)))
-                .transpose()?;
             let ctx = with_f32_slice(&qkv, |rows| {
                 Ok(window_attention(
                     rows,
@@ -150,7 +154,7 @@ impl WindowAttention {
                     self.heads,
                     hd,
                     &self.rel_bias_rows,
-                    mask.as_ref().map(|(m, nw)| (&m[..], *nw)),
+                    mask.map(|m| (&m.rows[..], m.windows)),
                 ))
             })?;
             return self.proj.forward(&Tensor::from_vec(ctx, (bw, n, c), qkv.device())?);
@@ -163,7 +167,7 @@ impl WindowAttention {
         let scores = match mask {
             None => scores.broadcast_add(&self.rel_bias)?,
             Some(mask) => {
-                let nw = mask.dim(0)?;
+                let (mask, nw) = (&mask.tensor, mask.windows);
                 // One [nW, heads, n, n] bias so the big score tensor is touched once.
                 let bias = mask.unsqueeze(1)?.broadcast_add(&self.rel_bias.unsqueeze(0)?)?;
                 scores
@@ -182,8 +186,7 @@ struct SwinBlock {
     norm_before: LayerNorm,
     attention: WindowAttention,
     norm_after: LayerNorm,
-    fc1: Linear,
-    fc2: Linear,
+    mlp: FeedForward,
     window: usize,
     shift: usize,
 }
@@ -196,15 +199,37 @@ impl SwinBlock {
             norm_before: layer_norm(dim, eps, vb.pp("layernorm_before"))?,
             attention: WindowAttention::new(vb.pp("attention"), dim, heads, cfg.window_size, cfg.qkv_bias)?,
             norm_after: layer_norm(dim, eps, vb.pp("layernorm_after"))?,
-            fc1: linear(dim, hidden, vb.pp("intermediate").pp("dense"))?,
-            fc2: linear(hidden, dim, vb.pp("output").pp("dense"))?,
+            mlp: FeedForward::new(
+                vb.pp("intermediate").pp("dense"),
+                vb.pp("output").pp("dense"),
+                dim,
+                hidden,
+                Activation::GeluErf,
+            )?,
             window: cfg.window_size,
             shift,
         })
     }
 
     /// `x`: `[B, H, W, C]`; `mask`: the stage's SW-MSA mask (used only when shifted).
-    fn forward(&self, x: &Tensor, mask: Option<&Tensor>) -> Result<Tensor> {
+    fn forward(&self, x: &Tensor, mask: Option<&ShiftMask>) -> Result<Tensor> {
+        let (b, h, w, c) = x.dims4()?;
+        let ws = self.window;
+        let x = if x.device().is_cpu() && x.dtype() == DType::F32 {
+            let g = WindowGrid { b, h, w, c, ws, shift: self.shift };
+            let windows = with_f32_slice(x, |rows| Ok(gather(rows, g, &self.norm_before)))?;
+            let windows = Tensor::from_vec(windows, (g.windows(), ws * ws, c), x.device())?;
+            let attn = self.attention.forward(&windows, if self.shift > 0 { mask } else { None })?;
+            let x = with_f32_slice(x, |rows| with_f32_slice(&attn, |attn| Ok(scatter_add(rows, attn, g))))?;
+            Tensor::from_vec(x, (b, h, w, c), attn.device())?
+        } else {
+            self.attend_with_tensor_ops(x, mask)?
+        };
+        &x + self.mlp.forward(&self.norm_after.forward(&x)?)?
+    }
+
+    /// The same as the CPU path's gather, attention and scatter, for other devices.
+    fn attend_with_tensor_ops(&self, x: &Tensor, mask: Option<&ShiftMask>) -> Result<Tensor> {
         let (b, h, w, c) = x.dims4()?;
         let ws = self.window;
         let (hp, wp) = (h.div_ceil(ws) * ws, w.div_ceil(ws) * ws);
@@ -225,9 +250,7 @@ impl SwinBlock {
         let xs = if shift > 0 { xs.roll(shift, 1)?.roll(shift, 2)? } else { xs };
         let xs = if hp != h || wp != w { xs.narrow(1, 0, h)?.narrow(2, 0, w)?.contiguous()? } else { xs };
 
-        let x = (x + xs)?;
-        let y = self.fc1.forward(&self.norm_after.forward(&x)?)?.gelu_erf()?;
-        x + self.fc2.forward(&y)?
+        x + xs
     }
 }
 
@@ -419,8 +442,9 @@ mod tests {
     fn shift_mask_small_map() -> Result<()> {
         // A 7x7 padded map is one window: regions split at 4 (= 7 - 3) on each axis.
         let m = shift_attention_mask(7, 7, 7, 3, &Device::Cpu)?;
-        assert_eq!(m.dims(), &[1, 49, 49]);
-        let v: Vec<f32> = m.flatten_all()?.to_vec1()?;
+        assert_eq!((m.tensor.dims(), m.windows), (&[1, 49, 49][..], 1));
+        let v: Vec<f32> = m.tensor.flatten_all()?.to_vec1()?;
+        assert_eq!(v, m.rows);
         assert_eq!(v[1], 0.0); // (0,0) vs (0,1)
         assert_eq!(v[4], SHIFT_MASK_VALUE); // (0,0) vs (0,4)
         Ok(())

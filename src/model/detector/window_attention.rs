@@ -30,44 +30,61 @@ pub fn window_attention(
     }
     let mut out = vec![0f32; windows * n * c];
     out.par_chunks_mut(n * c).zip(qkv.par_chunks(n * 3 * c)).enumerate().for_each_init(
-        || (vec![0f32; hd * n], vec![0f32; n], vec![0f32; hd]),
-        |(k_t, row, ctx), (w, (out, qkv))| {
+        || Scratch { k_t: vec![0f32; hd * n], row: vec![0f32; n], ctx: vec![0f32; hd] },
+        |scratch, (w, (out, qkv))| {
             let mask = mask.map(|(m, nw)| &m[(w % nw) * n * n..(w % nw + 1) * n * n]);
-            for h in 0..heads {
-                // k transposed to [hd, n]: each score row is then hd axpys over n keys.
-                for (j, token) in qkv.chunks_exact(3 * c).enumerate() {
-                    for (d, &x) in token[c + h * hd..c + (h + 1) * hd].iter().enumerate() {
-                        k_t[d * n + j] = x;
-                    }
-                }
-                let bias = &bias[h * n * n..(h + 1) * n * n];
-                for i in 0..n {
-                    let q = &qkv[i * 3 * c + h * hd..i * 3 * c + (h + 1) * hd];
-                    row.copy_from_slice(&bias[i * n..(i + 1) * n]);
-                    if let Some(m) = mask {
-                        for (r, &mv) in row.iter_mut().zip(&m[i * n..(i + 1) * n]) {
-                            *r += mv;
-                        }
-                    }
-                    add_scores(q, k_t, row);
-                    softmax_in_place(row);
-                    ctx.iter_mut().for_each(|x| *x = 0.0);
-                    for (j, &p) in row.iter().enumerate() {
-                        let v = &qkv[j * 3 * c + 2 * c + h * hd..j * 3 * c + 2 * c + (h + 1) * hd];
-                        for (x, &vv) in ctx.iter_mut().zip(v) {
-                            *x += p * vv;
-                        }
-                    }
-                    out[i * c + h * hd..i * c + (h + 1) * hd].copy_from_slice(ctx);
-                }
-            }
+            attend_window(qkv, heads, bias, mask, scratch, out);
         },
     );
     out
 }
 
+/// One task's buffers: k transposed (`hd * n`), a score row (`n`), a context row (`hd`).
+struct Scratch {
+    k_t: Vec<f32>,
+    row: Vec<f32>,
+    ctx: Vec<f32>,
+}
+
+crate::model::kernels::multiversion! {
+    /// One window: `qkv` its `[n, 3c]` rows, `out` its `[n, c]` context.
+    fn attend_window(qkv: &[f32], heads: usize, bias: &[f32], mask: Option<&[f32]>, scratch: &mut Scratch, out: &mut [f32]) {
+        let Scratch { k_t, row, ctx } = scratch;
+        let (n, hd) = (row.len(), ctx.len());
+        let c = heads * hd;
+        for h in 0..heads {
+            // k transposed to [hd, n]: each score row is then hd axpys over n keys.
+            for (j, token) in qkv.chunks_exact(3 * c).enumerate() {
+                for (d, &x) in token[c + h * hd..c + (h + 1) * hd].iter().enumerate() {
+                    k_t[d * n + j] = x;
+                }
+            }
+            let bias = &bias[h * n * n..(h + 1) * n * n];
+            for i in 0..n {
+                let q = &qkv[i * 3 * c + h * hd..i * 3 * c + (h + 1) * hd];
+                row.copy_from_slice(&bias[i * n..(i + 1) * n]);
+                if let Some(m) = mask {
+                    for (r, &mv) in row.iter_mut().zip(&m[i * n..(i + 1) * n]) {
+                        *r += mv;
+                    }
+                }
+                add_scores(q, k_t, row);
+                softmax_in_place(row);
+                ctx.iter_mut().for_each(|x| *x = 0.0);
+                for (j, &p) in row.iter().enumerate() {
+                    let v = &qkv[j * 3 * c + 2 * c + h * hd..j * 3 * c + 2 * c + (h + 1) * hd];
+                    for (x, &vv) in ctx.iter_mut().zip(v) {
+                        *x += p * vv;
+                    }
+                }
+                out[i * c + h * hd..i * c + (h + 1) * hd].copy_from_slice(ctx);
+            }
+        }
+    }
+}
+
 /// `row[j] += q . k_j` for the keys of `k_t` ([hd, n], n = `row.len()`).
-#[inline]
+#[inline(always)]
 fn add_scores(q: &[f32], k_t: &[f32], row: &mut [f32]) {
     let n = row.len();
     for (d, &qd) in q.iter().enumerate() {
@@ -78,6 +95,7 @@ fn add_scores(q: &[f32], k_t: &[f32], row: &mut [f32]) {
 }
 
 /// `exp(x - max) / sum`, as candle's `softmax_last_dim`.
+#[inline(always)]
 fn softmax_in_place(x: &mut [f32]) {
     let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     let mut sum = 0f32;
