@@ -179,6 +179,19 @@ pub fn add_scaled(h: &Tensor, a: &Tensor, scale: &Tensor) -> Result<Tensor> {
     h.contiguous()?.apply_op2_no_bwd(&a.contiguous()?, &AddScaled { scale: scale.to_vec1()? })
 }
 
+/// `h + a` for tensors of one shape: rows in parallel for f32 CPU tensors (candle's binary
+/// ops run on one thread). Multiplying `a` by 1 is exact, so this is the plain sum.
+pub fn add(h: &Tensor, a: &Tensor) -> Result<Tensor> {
+    match h.dims().last() {
+        Some(&d)
+            if d > 0 && h.device().is_cpu() && h.dims() == a.dims() && [h.dtype(), a.dtype()] == [DType::F32; 2] =>
+        {
+            h.contiguous()?.apply_op2_no_bwd(&a.contiguous()?, &AddScaled { scale: vec![1.0; d] })
+        }
+        _ => h + a,
+    }
+}
+
 struct AddScaled {
     scale: Vec<f32>,
 }
@@ -242,6 +255,15 @@ mod tests {
                 }
             }
         }
+    }
+
+    #[test]
+    fn add_is_the_plain_sum() {
+        let h = Tensor::randn(0f32, 1.0, (3, 5, 7), &Device::Cpu).unwrap();
+        let a = Tensor::randn(0f32, 1.0, (3, 5, 7), &Device::Cpu).unwrap();
+        let got: Vec<f32> = add(&h, &a).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let want: Vec<f32> = (&h + &a).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(got, want);
     }
 
     #[test]

@@ -12,7 +12,7 @@ use candle_nn::VarBuilder;
 use super::ffn::FeedForward;
 use super::norm::{layer_norm, LayerNorm};
 use crate::model::gemm::Activation;
-use crate::model::ops::add_scaled;
+use crate::model::ops::{add, add_scaled};
 
 use super::linear::{linear, Linear};
 
@@ -51,7 +51,6 @@ struct BiMultiHeadAttention {
     out_vision_proj: Linear,
     out_text_proj: Linear,
     num_heads: usize,
-    head_dim: usize,
 }
 
 impl BiMultiHeadAttention {
@@ -76,20 +75,7 @@ impl BiMultiHeadAttention {
             out_vision_proj: linear(embed, d, vb.pp("out_vision_proj"))?,
             out_text_proj: linear(embed, d, vb.pp("out_text_proj"))?,
             num_heads,
-            head_dim: embed / num_heads,
         })
-    }
-
-    /// [B, N, e] -> [B, heads, N, head_dim]
-    fn heads(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, n, _) = x.dims3()?;
-        x.reshape((b, n, self.num_heads, self.head_dim))?.transpose(1, 2)?.contiguous()
-    }
-
-    /// [B, heads, N, head_dim] -> [B, N, e]
-    fn merge(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, _, n, _) = x.dims4()?;
-        x.transpose(1, 2)?.reshape((b, n, self.num_heads * self.head_dim))
     }
 
     /// vision_pad_bias: [B, 1, 1, N], text_pad_bias: [B, 1, 1, T] (0 or -inf). Returns (delta vision, delta text).
@@ -100,25 +86,59 @@ impl BiMultiHeadAttention {
         vision_pad_bias: &Tensor,
         text_pad_bias: &Tensor,
     ) -> Result<(Tensor, Tensor)> {
-        let q = self.heads(&self.vision_proj.forward(vision)?)?;
-        let k = self.heads(&self.text_proj.forward(text)?)?;
-        let v_vision = self.heads(&self.values_vision_proj.forward(vision)?)?;
-        let v_text = self.heads(&self.values_text_proj.forward(text)?)?;
-        // [B, heads, N, T]; the max is over the whole batch, as in the reference.
-        let logits = q.matmul(&k.t()?)?;
-        let logits = logits.broadcast_sub(&logits.max_all()?)?.clamp(-50000f32, 50000f32)?;
-
-        let text_logits = logits.transpose(2, 3)?.contiguous()?;
-        let text_logits = text_logits.broadcast_sub(&text_logits.max_keepdim(D::Minus1)?)?;
-        let text_logits = text_logits.clamp(-50000f32, 50000f32)?.broadcast_add(vision_pad_bias)?;
-        let text_probs = candle_nn::ops::softmax_last_dim(&text_logits)?;
-
-        let vision_probs = candle_nn::ops::softmax_last_dim(&logits.broadcast_add(text_pad_bias)?)?;
-
-        let vision_out = self.merge(&vision_probs.matmul(&v_text)?)?;
-        let text_out = self.merge(&text_probs.matmul(&v_vision)?)?;
+        let q = self.vision_proj.forward(vision)?;
+        let k = self.text_proj.forward(text)?;
+        let v_vision = self.values_vision_proj.forward(vision)?;
+        let v_text = self.values_text_proj.forward(text)?;
+        #[cfg(msg_mkl)]
+        if q.device().is_cpu() && q.dtype() == DType::F32 {
+            let (vision_out, text_out) = super::fusion_attention::bi_attention_tensors(
+                (&q, &k, &v_vision, &v_text),
+                vision_pad_bias,
+                text_pad_bias,
+                self.num_heads,
+            )?;
+            return Ok((self.out_vision_proj.forward(&vision_out)?, self.out_text_proj.forward(&text_out)?));
+        }
+        let (vision_out, text_out) =
+            bi_attention_tensor_ops((&q, &k, &v_vision, &v_text), vision_pad_bias, text_pad_bias, self.num_heads)?;
         Ok((self.out_vision_proj.forward(&vision_out)?, self.out_text_proj.forward(&text_out)?))
     }
+}
+
+/// [B, N, e] -> [B, heads, N, e / heads]
+fn split_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, n, e) = x.dims3()?;
+    x.reshape((b, n, heads, e / heads))?.transpose(1, 2)?.contiguous()
+}
+
+/// [B, heads, N, head_dim] -> [B, N, heads * head_dim]
+fn merge_heads(x: &Tensor) -> Result<Tensor> {
+    let (b, heads, n, hd) = x.dims4()?;
+    x.transpose(1, 2)?.reshape((b, n, heads * hd))
+}
+
+/// The fusion's attention core after the input projections as tensor ops (every device;
+/// an MKL build's CPU path is `fusion_attention.rs`). Returns the vision and text contexts.
+fn bi_attention_tensor_ops(
+    (q, k, v_vision, v_text): (&Tensor, &Tensor, &Tensor, &Tensor),
+    vision_pad_bias: &Tensor,
+    text_pad_bias: &Tensor,
+    heads: usize,
+) -> Result<(Tensor, Tensor)> {
+    let (q, k) = (split_heads(q, heads)?, split_heads(k, heads)?);
+    let (v_vision, v_text) = (split_heads(v_vision, heads)?, split_heads(v_text, heads)?);
+    // [B, heads, N, T]; the max is over the whole batch, as in the reference.
+    let logits = q.matmul(&k.t()?)?;
+    let logits = logits.broadcast_sub(&logits.max_all()?)?.clamp(-50000f32, 50000f32)?;
+
+    let text_logits = logits.transpose(2, 3)?.contiguous()?;
+    let text_logits = text_logits.broadcast_sub(&text_logits.max_keepdim(D::Minus1)?)?;
+    let text_logits = text_logits.clamp(-50000f32, 50000f32)?.broadcast_add(vision_pad_bias)?;
+    let text_probs = candle_nn::ops::softmax_last_dim(&text_logits)?;
+
+    let vision_probs = candle_nn::ops::softmax_last_dim(&logits.broadcast_add(text_pad_bias)?)?;
+    Ok((merge_heads(&vision_probs.matmul(&v_text)?)?, merge_heads(&text_probs.matmul(&v_vision)?)?))
 }
 
 /// `GroundingDinoFusionLayer`: pre-LN on both streams, residual from the normalised inputs, layer scales.
@@ -225,9 +245,9 @@ impl DeformableLayer {
     ) -> Result<Tensor> {
         let attn =
             self.self_attn.forward(hidden, Some(pos), reference_points, hidden, Some(valid_mask), spatial_shapes)?;
-        let hidden = self.self_attn_layer_norm.forward(&(hidden + attn)?)?;
+        let hidden = self.self_attn_layer_norm.forward(&add(hidden, &attn)?)?;
         let ffn = self.ffn.forward(&hidden)?;
-        self.final_layer_norm.forward(&(hidden + ffn)?)
+        self.final_layer_norm.forward(&add(&hidden, &ffn)?)
     }
 }
 
@@ -419,4 +439,35 @@ fn reference_points(shapes: &[(usize, usize)], ratios: &[[f32; 2]], b: usize, de
         }
     }
     Tensor::from_vec(out, (b, s, l, 2), device)
+}
+
+#[cfg(all(test, msg_mkl))]
+mod tests {
+    use super::*;
+
+    /// The MKL kernel against the tensor formulation: two images, padding on both sides,
+    /// rows across several product blocks.
+    #[test]
+    fn fused_bi_attention_matches_tensor_ops() -> Result<()> {
+        let dev = Device::Cpu;
+        let (b, n, t, heads, hd) = (2, 600, 7, 2, 8);
+        let e = heads * hd;
+        let q = (Tensor::randn(0f32, 1.0, (b, n, e), &dev)? * 0.5)?;
+        let k = Tensor::randn(0f32, 1.0, (b, t, e), &dev)?;
+        let v_vision = Tensor::randn(0f32, 1.0, (b, n, e), &dev)?;
+        let v_text = Tensor::randn(0f32, 1.0, (b, t, e), &dev)?;
+        let vision_pad: Vec<u8> = (0..b * n).map(|i| u8::from(i >= n && i % n >= 450)).collect();
+        let text_pad: Vec<u8> = (0..b * t).map(|i| u8::from(i % t >= 5 && i >= t)).collect();
+        let vision_bias = neg_inf_bias(&Tensor::from_vec(vision_pad, (b, n), &dev)?)?.unsqueeze(1)?.unsqueeze(1)?;
+        let text_bias = neg_inf_bias(&Tensor::from_vec(text_pad, (b, t), &dev)?)?.unsqueeze(1)?.unsqueeze(1)?;
+        let inputs = (&q, &k, &v_vision, &v_text);
+        let (gv, gt) = super::super::fusion_attention::bi_attention_tensors(inputs, &vision_bias, &text_bias, heads)?;
+        let (wv, wt) = bi_attention_tensor_ops(inputs, &vision_bias, &text_bias, heads)?;
+        for (got, want, what) in [(gv, wv, "vision"), (gt, wt, "text")] {
+            assert_eq!(got.dims(), want.dims(), "{what}");
+            let err = (got - want)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+            assert!(err < 1e-5, "{what}: max error {err}");
+        }
+        Ok(())
+    }
 }

@@ -17,6 +17,8 @@ pub mod config;
 pub mod decoder;
 pub mod encoder;
 pub mod ffn;
+#[cfg(msg_mkl)]
+pub mod fusion_attention;
 pub mod heads;
 pub mod linear;
 pub mod model;

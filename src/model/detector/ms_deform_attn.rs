@@ -8,6 +8,7 @@ use candle_core::{DType, Device, Module, Result, Storage, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::linear::{linear, Linear};
+use crate::model::kernels::scaled_softmax_row_in_place;
 use rayon::prelude::*;
 
 /// Runs `f` on the contiguous f32 data of a CPU tensor without copying it.
@@ -131,33 +132,56 @@ pub fn ms_deform_attn(
             spatial_shapes.len()
         );
     }
-    let starts = level_starts(spatial_shapes, s)?;
-    let mut out = vec![0f32; b * q * h * dh];
     let per_query = h * l * p;
-    with_f32_slice(value, |val| {
+    let out = with_f32_slice(value, |val| {
         with_f32_slice(sampling_locations, |loc| {
             with_f32_slice(attention_weights, |wts| {
-                out.par_chunks_mut(h * dh).enumerate().for_each(|(bq, out_row)| {
-                    let bi = bq / q;
-                    let map = ValueMap {
-                        rows: &val[bi * s * h * dh..(bi + 1) * s * h * dh],
-                        shapes: spatial_shapes,
-                        starts: &starts,
-                        heads: h,
-                        head_dim: dh,
-                    };
-                    let loc = &loc[bq * per_query * 2..(bq + 1) * per_query * 2];
-                    let wts = &wts[bq * per_query..(bq + 1) * per_query];
-                    sample_query(map, p, loc, wts, out_row);
-                });
-                Ok(())
+                per_query_rows(
+                    val,
+                    (b, s, h, dh),
+                    q,
+                    spatial_shapes,
+                    || (),
+                    |_, bq, map, out_row| {
+                        let loc = &loc[bq * per_query * 2..(bq + 1) * per_query * 2];
+                        let wts = &wts[bq * per_query..(bq + 1) * per_query];
+                        sample_query(map, p, loc, wts, out_row);
+                    },
+                )
             })
         })
     })?;
     Tensor::from_vec(out, (b, q, h * dh), &Device::Cpu)
 }
 
-/// The reference points of one query, `[L, 2]` (x, y) or `[L, 4]` (cx, cy, w, h).
+/// The `[B, Q, H * Dh]` output, each (batch, query) row written in parallel by `sample`
+/// (given its task's scratch from `init`, the row's index and its image's value map).
+fn per_query_rows<S>(
+    val: &[f32],
+    (b, s, h, dh): (usize, usize, usize, usize),
+    q: usize,
+    spatial_shapes: &[(usize, usize)],
+    init: impl Fn() -> S + Sync + Send,
+    sample: impl Fn(&mut S, usize, ValueMap, &mut [f32]) + Sync + Send,
+) -> Result<Vec<f32>> {
+    let starts = level_starts(spatial_shapes, s)?;
+    let mut out = vec![0f32; b * q * h * dh];
+    out.par_chunks_mut(h * dh).enumerate().for_each_init(init, |scratch, (bq, out_row)| {
+        let bi = bq / q;
+        let map = ValueMap {
+            rows: &val[bi * s * h * dh..(bi + 1) * s * h * dh],
+            shapes: spatial_shapes,
+            starts: &starts,
+            heads: h,
+            head_dim: dh,
+        };
+        sample(scratch, bq, map, out_row);
+    });
+    Ok(out)
+}
+
+/// One query's sampling locations (`loc`, `[H, L, P, 2]`): its `reference` (`[L, 2]` (x, y)
+/// or `[L, 4]` (cx, cy, w, h)) moved by its `offsets` (`[H, L, P, 2]`).
 fn locations_of(reference: &[f32], offsets: &[f32], shapes: &[(usize, usize)], points: usize, loc: &mut [f32]) {
     let l = shapes.len();
     let r = reference.len() / l;
@@ -178,17 +202,10 @@ fn locations_of(reference: &[f32], offsets: &[f32], shapes: &[(usize, usize)], p
     }
 }
 
-/// `exp(x - max) / sum` over each head's `L * P` logits, as candle's `softmax_last_dim`.
+/// The softmax of each head's `L * P` logits, on the backbone's vectorised row.
 fn softmax_rows(logits: &[f32], width: usize, out: &mut [f32]) {
-    for (x, o) in logits.chunks_exact(width).zip(out.chunks_exact_mut(width)) {
-        let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0f32;
-        for (o, &v) in o.iter_mut().zip(x) {
-            *o = (v - max).exp();
-            sum += *o;
-        }
-        o.iter_mut().for_each(|v| *v /= sum);
-    }
+    out.copy_from_slice(logits);
+    out.chunks_exact_mut(width).for_each(|row| scaled_softmax_row_in_place(row, 1.0));
 }
 
 /// [`ms_deform_attn`] from the layer's raw projections, on the CPU in f32: each query's
@@ -215,30 +232,23 @@ fn ms_deform_attn_from_offsets(
             logits.dims()
         );
     }
-    let starts = level_starts(spatial_shapes, s)?;
-    let mut out = vec![0f32; b * q * h * dh];
-    with_f32_slice(value, |val| {
+    let out = with_f32_slice(value, |val| {
         with_f32_slice(reference, |refs| {
             with_f32_slice(offsets, |offs| {
                 with_f32_slice(logits, |lg| {
-                    out.par_chunks_mut(h * dh).enumerate().for_each_init(
+                    per_query_rows(
+                        val,
+                        (b, s, h, dh),
+                        q,
+                        spatial_shapes,
                         || (vec![0f32; per_query * 2], vec![0f32; per_query]),
-                        |(loc, wts), (bq, out_row)| {
-                            let bi = bq / q;
-                            let map = ValueMap {
-                                rows: &val[bi * s * h * dh..(bi + 1) * s * h * dh],
-                                shapes: spatial_shapes,
-                                starts: &starts,
-                                heads: h,
-                                head_dim: dh,
-                            };
+                        |(loc, wts), bq, map, out_row| {
                             let offs = &offs[bq * per_query * 2..(bq + 1) * per_query * 2];
                             locations_of(&refs[bq * l * r..(bq + 1) * l * r], offs, spatial_shapes, points, loc);
                             softmax_rows(&lg[bq * per_query..(bq + 1) * per_query], l * points, wts);
                             sample_query(map, points, loc, wts, out_row);
                         },
-                    );
-                    Ok(())
+                    )
                 })
             })
         })

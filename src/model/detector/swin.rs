@@ -225,7 +225,7 @@ impl SwinBlock {
         } else {
             self.attend_with_tensor_ops(x, mask)?
         };
-        &x + self.mlp.forward(&self.norm_after.forward(&x)?)?
+        crate::model::ops::add(&x, &self.mlp.forward(&self.norm_after.forward(&x)?)?)
     }
 
     /// The same as the CPU path's gather, attention and scatter, for other devices.

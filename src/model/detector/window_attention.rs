@@ -9,6 +9,8 @@
 
 use rayon::prelude::*;
 
+use crate::model::kernels::scaled_softmax_row_in_place;
+
 /// The attention of `windows` windows of `n` tokens, from `qkv` rows of `3 * heads * hd`
 /// values (q already scaled by 1/sqrt(hd)): `bias` is `[heads, n, n]`, `mask` (shifted
 /// blocks) `[mask_windows, n, n]` for window `w % mask_windows`. Returns `[windows, n, heads
@@ -69,7 +71,9 @@ crate::model::kernels::multiversion! {
                     }
                 }
                 add_scores(q, k_t, row);
-                softmax_in_place(row);
+                // The backbone's vectorised row (Cephes exp, ~1 ulp): libm's expf, one call
+                // per score, cost more than the products.
+                scaled_softmax_row_in_place(row, 1.0);
                 ctx.iter_mut().for_each(|x| *x = 0.0);
                 for (j, &p) in row.iter().enumerate() {
                     let v = &qkv[j * 3 * c + 2 * c + h * hd..j * 3 * c + 2 * c + (h + 1) * hd];
@@ -91,20 +95,6 @@ fn add_scores(q: &[f32], k_t: &[f32], row: &mut [f32]) {
         for (sj, &kj) in row.iter_mut().zip(&k_t[d * n..(d + 1) * n]) {
             *sj += qd * kj;
         }
-    }
-}
-
-/// `exp(x - max) / sum`, as candle's `softmax_last_dim`.
-#[inline(always)]
-fn softmax_in_place(x: &mut [f32]) {
-    let max = x.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-    let mut sum = 0f32;
-    for v in x.iter_mut() {
-        *v = (*v - max).exp();
-        sum += *v;
-    }
-    for v in x.iter_mut() {
-        *v /= sum;
     }
 }
 
