@@ -590,7 +590,7 @@ pub fn product_bf16_rows(x: &[u16], w: &PackedWeight, out: &mut [f32]) {
     w.0.gemm_bf16_input(x.len() / k, Operand { data: x, ld: k }, 0.0, out, n);
 }
 
-/// `out = fc2(gelu(fc1(x) + b1))` without fc2's bias, for rows already in bf16 and bf16
+/// `out = fc2(act(fc1(x) + b1))` without fc2's bias, for rows already in bf16 and bf16
 /// weights: the fused layer adds that bias in its residual pass.
 #[cfg(msg_mkl)]
 pub fn mlp_bf16_rows(
@@ -651,7 +651,7 @@ thread_local! {
     static MLP_HIDDEN: std::cell::RefCell<(Vec<f32>, Vec<u16>)> = const { std::cell::RefCell::new((Vec::new(), Vec::new())) };
 }
 
-/// `fc2(gelu(fc1(x)))` one row block at a time, so the 4x-wide hidden activations of a
+/// `fc2(act(fc1(x)))` one row block at a time, so the 4x-wide hidden activations of a
 /// block stay in cache between the two GEMMs instead of going through memory three times.
 #[cfg(msg_mkl)]
 pub fn mlp(
@@ -676,7 +676,7 @@ pub fn mlp(
     y
 }
 
-/// `out = fc2(gelu(fc1(x)))` for one block of at most [`MAX_BLOCK_ROWS`] rows, on this thread.
+/// `out = fc2(act(fc1(x)))` for one block of at most [`MAX_BLOCK_ROWS`] rows, on this thread.
 #[cfg(msg_mkl)]
 pub fn mlp_rows<'a>(
     x: &[f32],
