@@ -9,9 +9,10 @@ WORKDIR /src
 # build.rs fetches Intel MKL from PyPI with python3 (build/fetch_mkl.py) into $CARGO_HOME, in
 # the dependency layer below, so code changes neither fetch nor rebuild it again. The image
 # is the MKL build: a build that cannot get MKL fails here instead of shipping the slow one.
-RUN command -v python3 >/dev/null || { apt-get update && apt-get install -y --no-install-recommends python3 \
-    && rm -rf /var/lib/apt/lists/*; }
-ENV MSG_REQUIRE_MKL=1
+# oneDNN (Debian's libdnnl-dev) runs the f32 GEMMs where MKL would not use AVX-512 (AMD CPUs).
+RUN apt-get update && apt-get install -y --no-install-recommends python3 libdnnl-dev \
+    && rm -rf /var/lib/apt/lists/*
+ENV MSG_REQUIRE_MKL=1 MSG_REQUIRE_DNNL=1
 # Dependencies first, with placeholder sources, so code changes do not rebuild them.
 COPY Cargo.toml Cargo.lock build.rs ./
 COPY build ./build
@@ -26,7 +27,7 @@ RUN cargo build --release --locked
 
 FROM debian:bookworm-slim
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends ca-certificates curl \
+    && apt-get install -y --no-install-recommends ca-certificates curl libdnnl2 \
     && rm -rf /var/lib/apt/lists/* \
     && useradd --system --create-home --uid 10001 msg \
     && mkdir -p /data/hf /data/sessions && chown msg /data/hf /data/sessions

@@ -13,6 +13,11 @@
 //! When none works (offline, no python3, another OS or CPU), or `MSG_NO_MKL=1`, it prints a
 //! cargo warning and the build is the portable one (candle's gemm; bf16 refused on the CPU);
 //! with `MSG_REQUIRE_MKL=1` (CI, the Dockerfile) that is an error instead.
+//!
+//! With MKL it also links oneDNN where the system has it (Debian's libdnnl-dev, or
+//! `DNNL_ROOT`), setting `cfg(msg_dnnl)`: MKL keeps AVX-512 for Intel CPUs, oneDNN does not
+//! (see src/model/onednn.rs). `MSG_NO_DNNL=1` leaves it out; a build without it warns, or
+//! fails with `MSG_REQUIRE_DNNL=1` (CI, the Dockerfile).
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -29,8 +34,25 @@ fn main() {
     for var in ["MSG_NO_MKL", "MSG_REQUIRE_MKL", "MKLROOT", "MSG_MKL_CACHE", "MSG_MKL_INDEX", "CARGO_HOME"] {
         println!("cargo:rerun-if-env-changed={var}");
     }
+    println!("cargo::rustc-check-cfg=cfg(msg_dnnl)");
+    for var in ["MSG_NO_DNNL", "MSG_REQUIRE_DNNL", "DNNL_ROOT"] {
+        println!("cargo:rerun-if-env-changed={var}");
+    }
     match find_or_fetch() {
-        Ok(lib) => link(&lib),
+        Ok(lib) => {
+            link(&lib);
+            match find_dnnl() {
+                Ok(dir) => link_dnnl(&dir),
+                Err(why) if env_flag("MSG_REQUIRE_DNNL") => {
+                    panic!("MSG_REQUIRE_DNNL is set but oneDNN is unavailable: {why}")
+                }
+                Err(why) => println!(
+                    "cargo:warning=f32 GEMMs on MKL only ({why}): MKL runs its AVX-512 kernels on Intel \
+                     CPUs only, so on AMD CPUs with AVX-512 the f32 model is about 2x slower; `apt install \
+                     libdnnl-dev` (oneDNN) and rebuild; see README, Performance"
+                ),
+            }
+        }
         Err(why) if env_flag("MSG_REQUIRE_MKL") => panic!("MSG_REQUIRE_MKL is set but MKL is unavailable: {why}"),
         Err(why) => println!(
             "cargo:warning=portable build without MKL ({why}): slower backbone, --precision bf16 \
@@ -124,5 +146,37 @@ fn link(lib: &Path) {
     println!("cargo:rustc-link-arg=-Wl,--end-group");
     for l in ["-lpthread", "-lm", "-ldl"] {
         println!("cargo:rustc-link-arg={l}");
+    }
+}
+
+/// Where oneDNN's shared library is: `DNNL_ROOT/lib`, else the system's library folders
+/// (Debian's libdnnl-dev). Only its `dnnl_sgemm` is used (see src/model/onednn.rs).
+fn find_dnnl() -> Result<(PathBuf, String), String> {
+    if env_flag("MSG_NO_DNNL") {
+        return Err("MSG_NO_DNNL is set".into());
+    }
+    let mut dirs: Vec<PathBuf> = Vec::new();
+    if let Some(root) = std::env::var_os("DNNL_ROOT").filter(|r| !r.is_empty()) {
+        dirs.push(Path::new(&root).join("lib"));
+        dirs.push(Path::new(&root).join("lib64"));
+    }
+    dirs.extend(["/usr/lib/x86_64-linux-gnu", "/usr/lib64", "/usr/lib", "/usr/local/lib"].map(PathBuf::from));
+    for dir in dirs {
+        for file in ["libdnnl.so", "libdnnl.so.3", "libdnnl.so.2"] {
+            if dir.join(file).exists() {
+                return Ok((dir, file.to_string()));
+            }
+        }
+    }
+    Err("oneDNN's libdnnl.so is neither under DNNL_ROOT nor in the system's library folders".into())
+}
+
+fn link_dnnl((dir, file): &(PathBuf, String)) {
+    println!("cargo:rustc-cfg=msg_dnnl");
+    println!("cargo:rerun-if-changed={}", dir.join(file).display());
+    println!("cargo:rustc-link-search=native={}", dir.display());
+    println!("cargo:rustc-link-arg=-l:{file}");
+    if !dir.starts_with("/usr/lib") && !dir.starts_with("/lib") {
+        println!("cargo:rustc-link-arg=-Wl,-rpath,{}", dir.display());
     }
 }

@@ -247,7 +247,13 @@ fn bench_gemm(args: &BenchArgs) -> Result<serde_json::Value> {
     let m = 8 * 257;
     let mut precisions = Vec::new();
     if gemm::HAS_MKL {
-        precisions.push(("mkl-f32", GemmPrecision::F32));
+        precisions.push((
+            match gemm::f32_kernel() {
+                gemm::F32Kernel::Mkl => "mkl-f32",
+                gemm::F32Kernel::OneDnn => "onednn-f32",
+            },
+            GemmPrecision::F32,
+        ));
         if gemm::unavailable_reason(GemmPrecision::Bf16).is_none() {
             precisions.push(("mkl-bf16", GemmPrecision::Bf16));
         }
@@ -282,7 +288,7 @@ fn bench_gemm(args: &BenchArgs) -> Result<serde_json::Value> {
     #[cfg(not(msg_mkl))]
     let amx = false;
     Ok(
-        serde_json::json!({"target": "gemm", "threads": rayon::current_num_threads(), "amx_granted": amx, "results": rows}),
+        serde_json::json!({"target": "gemm", "threads": rayon::current_num_threads(), "amx_granted": amx, "f32_kernel": gemm::f32_kernel().name(), "results": rows}),
     )
 }
 

@@ -74,6 +74,76 @@ fn cpu_has_bf16() -> bool {
 /// True when this build carries the MKL kernels.
 pub const HAS_MKL: bool = cfg!(msg_mkl);
 
+/// True when build.rs linked oneDNN for the f32 products (see `onednn.rs`).
+pub const HAS_ONEDNN: bool = cfg!(msg_dnnl);
+
+/// The library that runs the f32 products of an MKL build.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum F32Kernel {
+    Mkl,
+    OneDnn,
+}
+
+impl F32Kernel {
+    pub fn name(self) -> &'static str {
+        match self {
+            F32Kernel::Mkl => "mkl",
+            F32Kernel::OneDnn => "onednn",
+        }
+    }
+}
+
+/// Chosen once per process: `MSG_F32_GEMM=mkl|onednn` where set (oneDNN only if linked),
+/// else oneDNN where linked and the CPU is not Intel's (MKL keeps its AVX-512 kernels for
+/// Intel CPUs), else MKL. Both give the f32 products to within rounding order.
+pub fn f32_kernel() -> F32Kernel {
+    static KERNEL: std::sync::OnceLock<F32Kernel> = std::sync::OnceLock::new();
+    *KERNEL.get_or_init(|| {
+        let wanted = std::env::var("MSG_F32_GEMM").ok();
+        let kernel = match wanted.as_deref().map(str::trim) {
+            Some("mkl") => F32Kernel::Mkl,
+            Some("onednn") if HAS_ONEDNN => F32Kernel::OneDnn,
+            Some("onednn") => {
+                tracing::warn!("MSG_F32_GEMM=onednn, but this binary was built without oneDNN: using MKL");
+                F32Kernel::Mkl
+            }
+            Some(other) if !other.is_empty() => {
+                tracing::warn!(value = other, "MSG_F32_GEMM is neither mkl nor onednn: choosing by CPU");
+                default_f32_kernel()
+            }
+            _ => default_f32_kernel(),
+        };
+        tracing::info!(kernel = kernel.name(), "f32 GEMM kernel");
+        kernel
+    })
+}
+
+fn default_f32_kernel() -> F32Kernel {
+    if HAS_ONEDNN && !cpu_is_intel() {
+        F32Kernel::OneDnn
+    } else {
+        F32Kernel::Mkl
+    }
+}
+
+fn cpu_is_intel() -> bool {
+    #[cfg(target_arch = "x86_64")]
+    {
+        // SAFETY: cpuid leaf 0 exists on every x86-64 CPU.
+        #[allow(unused_unsafe)]
+        let r = unsafe { std::arch::x86_64::__cpuid(0) };
+        let mut vendor = [0u8; 12];
+        for (i, w) in [r.ebx, r.edx, r.ecx].into_iter().enumerate() {
+            vendor[i * 4..i * 4 + 4].copy_from_slice(&w.to_le_bytes());
+        }
+        &vendor == b"GenuineIntel"
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        false
+    }
+}
+
 pub use super::kernels::{bf16_bits, to_bf16};
 
 /// A matrix operand: row-major rows of `cols` values, `ld` apart.
@@ -260,6 +330,25 @@ pub mod mkl {
         if !check_unpacked(m, n, k, &a, &b, b_transposed, c, ldc) {
             return;
         }
+        #[cfg(msg_dnnl)]
+        if super::f32_kernel() == super::F32Kernel::OneDnn {
+            // SAFETY: every operand was bounds-checked above for its row-major extent.
+            return unsafe {
+                crate::model::onednn::sgemm(
+                    m,
+                    n,
+                    k,
+                    a.data.as_ptr(),
+                    a.ld,
+                    b.data.as_ptr(),
+                    b.ld,
+                    b_transposed,
+                    beta,
+                    c.as_mut_ptr(),
+                    ldc,
+                )
+            };
+        }
         let tb = if b_transposed { TRANS } else { NO_TRANS };
         // SAFETY: every operand was bounds-checked above for its row-major extent.
         unsafe {
@@ -288,13 +377,33 @@ pub mod mkl {
     /// A weight B (n x k, row-major, used transposed) in MKL's internal layout for A
     /// operands of up to `m` rows: packed once, so no call re-lays it out.
     pub enum Packed {
-        F32 { data: Vec<f32>, m: usize, n: usize, k: usize },
-        Bf16 { data: Vec<u16>, m: usize, n: usize, k: usize },
+        F32 {
+            data: Vec<f32>,
+            m: usize,
+            n: usize,
+            k: usize,
+        },
+        /// B as given (n x k), for oneDNN, which has no packed-B entry point in its C API.
+        F32Plain {
+            data: Vec<f32>,
+            m: usize,
+            n: usize,
+            k: usize,
+        },
+        Bf16 {
+            data: Vec<u16>,
+            m: usize,
+            n: usize,
+            k: usize,
+        },
     }
 
     impl Packed {
         pub fn f32(m: usize, n: usize, k: usize, b_nk: &[f32]) -> Self {
             assert_eq!(b_nk.len(), n * k);
+            if super::f32_kernel() == super::F32Kernel::OneDnn {
+                return Packed::F32Plain { data: b_nk.to_vec(), m, n, k };
+            }
             // SAFETY: integer-only query.
             let bytes = unsafe { cblas_sgemm_pack_get_size(B_MATRIX, i(m), i(n), i(k)) };
             let mut data = vec![0f32; bytes.div_ceil(4)];
@@ -342,7 +451,9 @@ pub mod mkl {
         /// (max rows, n, k).
         pub fn dims(&self) -> (usize, usize, usize) {
             match *self {
-                Packed::F32 { m, n, k, .. } | Packed::Bf16 { m, n, k, .. } => (m, n, k),
+                Packed::F32 { m, n, k, .. } | Packed::F32Plain { m, n, k, .. } | Packed::Bf16 { m, n, k, .. } => {
+                    (m, n, k)
+                }
             }
         }
 
@@ -406,6 +517,7 @@ pub mod mkl {
                         i(ldc),
                     )
                 },
+                Packed::F32Plain { data, .. } => sgemm(rows, n, k, a, Operand { data, ld: k }, true, beta, c, ldc),
                 Packed::Bf16 { data, .. } => {
                     // Every element is overwritten below: grow without re-zeroing each call.
                     if scratch.len() < rows * k {
@@ -713,7 +825,7 @@ pub fn mlp_rows<'a>(
         }
         let h = project_rows(x, fc1, b1, super::kernels::as_uninit_mut(&mut h[..r * hidden]));
         match &fc2.0 {
-            mkl::Packed::F32 { .. } => {
+            mkl::Packed::F32 { .. } | mkl::Packed::F32Plain { .. } => {
                 match act {
                     Activation::GeluErf => super::kernels::gelu_erf_in_place(h),
                     Activation::Relu => super::kernels::relu_in_place(h),

@@ -36,9 +36,11 @@ pub(crate) fn par_fill(
     out
 }
 
-/// Defines `fn $name` twice over: an AVX-512 build of the body, called where the CPU has
-/// it, and the baseline x86-64 (or other arch) build. The bodies are plain loops that
-/// LLVM vectorises for whichever target it compiles them for.
+/// Defines `fn $name` three times over: an AVX-512 build of the body, an AVX2 build for
+/// the CPUs without AVX-512 (most AMD before Zen 4, Intel client parts), and the baseline
+/// x86-64 (or other arch) build. The bodies are plain loops that LLVM vectorises for
+/// whichever target it compiles them for; Rust never contracts `a * b + c` into an FMA nor
+/// reorders float sums, so the three builds give the same bits.
 macro_rules! multiversion {
     ($(#[$meta:meta])* $vis:vis fn $name:ident($($arg:ident: $ty:ty),* $(,)?) $body:block) => {
         $(#[$meta])*
@@ -55,6 +57,12 @@ macro_rules! multiversion {
                 {
                     // SAFETY: the features `wide` was compiled for were detected just above.
                     return unsafe { wide($($arg),*) };
+                }
+                #[target_feature(enable = "avx2,fma")]
+                unsafe fn avx2($($arg: $ty),*) $body
+                if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                    // SAFETY: the features `avx2` was compiled for were detected just above.
+                    return unsafe { avx2($($arg),*) };
                 }
             }
             $body
@@ -123,6 +131,11 @@ pub(crate) fn scaled_softmax_row_in_place(row: &mut [f32], scale: f32) {
     if std::is_x86_feature_detected!("avx512f") {
         // SAFETY: avx512f was detected just above.
         return unsafe { avx512::scaled_softmax_in_place(row, scale) };
+    }
+    #[cfg(target_arch = "x86_64")]
+    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+        // SAFETY: avx2 and fma were detected just above.
+        return unsafe { avx2::scaled_softmax_in_place(row, scale) };
     }
     scaled_softmax_portable(row, scale)
 }
@@ -202,6 +215,83 @@ mod avx512 {
                 mask,
                 _mm512_mul_ps(_mm512_maskz_loadu_ps(mask, p.add(full * L)), inv),
             );
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+pub(crate) mod avx2 {
+    //! The softmax row in AVX2 + FMA intrinsics for CPUs without AVX-512: the portable
+    //! loop's running sum keeps LLVM from vectorising it.
+    use super::{EXP_LN2_HI, EXP_LN2_LO, EXP_POLY};
+    use std::arch::x86_64::*;
+
+    /// Cephes expf on 8 lanes; 2^n built from n's bits (n is within [-126, 127] after the
+    /// clamp, so the exponent field never wraps).
+    #[inline(always)]
+    unsafe fn exp(x: __m256) -> __m256 {
+        let x = _mm256_min_ps(_mm256_max_ps(x, _mm256_set1_ps(-87.3)), _mm256_set1_ps(88.3));
+        let n = _mm256_round_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(_mm256_mul_ps(
+            x,
+            _mm256_set1_ps(std::f32::consts::LOG2_E),
+        ));
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(EXP_LN2_HI), x);
+        let r = _mm256_fnmadd_ps(n, _mm256_set1_ps(EXP_LN2_LO), r);
+        let mut p = _mm256_set1_ps(EXP_POLY[0]);
+        for c in &EXP_POLY[1..] {
+            p = _mm256_fmadd_ps(p, r, _mm256_set1_ps(*c));
+        }
+        let y = _mm256_add_ps(_mm256_fmadd_ps(p, _mm256_mul_ps(r, r), r), _mm256_set1_ps(1.0));
+        let pow2 = _mm256_slli_epi32::<23>(_mm256_add_epi32(_mm256_cvtps_epi32(n), _mm256_set1_epi32(127)));
+        _mm256_mul_ps(y, _mm256_castsi256_ps(pow2))
+    }
+
+    fn horizontal(v: __m256, f: impl Fn(f32, f32) -> f32) -> f32 {
+        let mut lanes = [0f32; 8];
+        // SAFETY: `lanes` is 8 f32 long.
+        unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), v) };
+        lanes.into_iter().reduce(f).unwrap_or(0.0)
+    }
+
+    /// SAFETY: the CPU must have avx2 and fma.
+    #[target_feature(enable = "avx2,fma")]
+    pub(crate) unsafe fn scaled_softmax_in_place(row: &mut [f32], scale: f32) {
+        const L: usize = 8;
+        let (full, tail) = (row.len() / L, row.len() % L);
+        // Lane i of the tail mask is set (sign bit) where i < tail.
+        let mask = _mm256_cmpgt_epi32(_mm256_set1_epi32(tail as i32), _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7));
+        let p = row.as_mut_ptr();
+        // SAFETY (all loads and stores): lanes i * 8 .. i * 8 + 8 for i < full are in the
+        // row, and the masked tail touches only the `tail` lanes after them.
+        let neg_inf = _mm256_set1_ps(f32::NEG_INFINITY);
+        let mut vmax = neg_inf;
+        for i in 0..full {
+            vmax = _mm256_max_ps(vmax, _mm256_loadu_ps(p.add(i * L)));
+        }
+        if tail > 0 {
+            let t = _mm256_maskload_ps(p.add(full * L), mask);
+            vmax = _mm256_max_ps(vmax, _mm256_blendv_ps(neg_inf, t, _mm256_castsi256_ps(mask)));
+        }
+        let neg_max = _mm256_set1_ps(-horizontal(vmax, f32::max) * scale);
+        let vscale = _mm256_set1_ps(scale);
+        let mut vsum = _mm256_setzero_ps();
+        for i in 0..full {
+            let e = exp(_mm256_fmadd_ps(_mm256_loadu_ps(p.add(i * L)), vscale, neg_max));
+            _mm256_storeu_ps(p.add(i * L), e);
+            vsum = _mm256_add_ps(vsum, e);
+        }
+        if tail > 0 {
+            let e = exp(_mm256_fmadd_ps(_mm256_maskload_ps(p.add(full * L), mask), vscale, neg_max));
+            _mm256_maskstore_ps(p.add(full * L), mask, e);
+            vsum = _mm256_add_ps(vsum, _mm256_and_ps(e, _mm256_castsi256_ps(mask)));
+        }
+        let inv = _mm256_set1_ps(1.0 / horizontal(vsum, |a, b| a + b));
+        for i in 0..full {
+            _mm256_storeu_ps(p.add(i * L), _mm256_mul_ps(_mm256_loadu_ps(p.add(i * L)), inv));
+        }
+        if tail > 0 {
+            let t = _mm256_maskload_ps(p.add(full * L), mask);
+            _mm256_maskstore_ps(p.add(full * L), mask, _mm256_mul_ps(t, inv));
         }
     }
 }

@@ -13,6 +13,8 @@ pub mod fused_layer;
 pub mod gemm;
 pub mod hub;
 pub mod kernels;
+#[cfg(msg_dnnl)]
+mod onednn;
 pub mod ops;
 pub mod preprocess;
 pub mod pth;

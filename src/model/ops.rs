@@ -245,11 +245,19 @@ mod tests {
                 scaled_softmax_row_in_place(&mut fast, scale);
                 let mut portable = row.clone();
                 scaled_softmax_portable(&mut portable, scale);
+                let mut avx2 = row.clone();
+                #[cfg(target_arch = "x86_64")]
+                if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                    // SAFETY: avx2 and fma were detected just above.
+                    unsafe { crate::model::kernels::avx2::scaled_softmax_in_place(&mut avx2, scale) };
+                } else {
+                    avx2.clone_from(&portable);
+                }
                 for (i, want) in e.iter().map(|v| v / sum).enumerate() {
                     // f32 rounds the logit x * scale - max, so relative error grows with its
                     // size; below e^-87.3 exp saturates at f32's smallest normal instead of 0.
                     let tol = 2e-7 * (4.0 + (row[i] * scale).abs() as f64 + max.abs()) * want + 2e-38;
-                    for (which, got) in [("dispatched", fast[i]), ("portable", portable[i])] {
+                    for (which, got) in [("dispatched", fast[i]), ("portable", portable[i]), ("avx2", avx2[i])] {
                         assert!((got as f64 - want).abs() <= tol, "{which} n {n} scale {scale} [{i}]: {got} vs {want}");
                     }
                 }

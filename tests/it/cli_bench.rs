@@ -14,16 +14,19 @@ fn gemm_bench_reports_each_kernel_and_shape() {
     let report: Value = serde_json::from_slice(&out.stdout).unwrap();
     assert_eq!(report["target"], "gemm");
     let rows = report["results"].as_array().unwrap();
-    let mut kernels = vec!["candle-f32"];
+    let mut kernels = vec!["candle-f32".to_string()];
     if msg_server::model::gemm::HAS_MKL {
-        kernels.push("mkl-f32");
+        // The same process-wide choice as the child's: same CPU, same MSG_F32_GEMM.
+        let f32_kernel = msg_server::model::gemm::f32_kernel().name();
+        assert_eq!(report["f32_kernel"], f32_kernel);
+        kernels.push(format!("{f32_kernel}-f32"));
         if msg_server::model::gemm::unavailable_reason(msg_server::model::gemm::GemmPrecision::Bf16).is_none() {
-            kernels.push("mkl-bf16");
+            kernels.push("mkl-bf16".into());
         }
     }
     assert_eq!(rows.len(), 3 * kernels.len(), "{rows:?}");
     for row in rows {
-        assert!(kernels.contains(&row["kernel"].as_str().unwrap()), "{row}");
+        assert!(kernels.iter().any(|k| k == row["kernel"].as_str().unwrap()), "{row}");
         let (m, n, k) = (row["m"].as_f64().unwrap(), row["n"].as_f64().unwrap(), row["k"].as_f64().unwrap());
         let (ms, gflops) = (row["ms"].as_f64().unwrap(), row["gflop_per_s"].as_f64().unwrap());
         assert!(ms > 0.0 && gflops > 0.0);
