@@ -37,8 +37,19 @@ def convert(path):
         def forward(self, pixel_values):
             return self.m(pixel_values=pixel_values).last_hidden_state
 
+    example = torch.randn(1, 3, 224, 224)
     with torch.no_grad():
-        ir = ov.convert_model(Tokens(model), example_input=torch.randn(1, 3, 224, 224), input=[(-1, 3, 224, 224)])
+        if hasattr(torch.jit, "trace"):
+            ir = ov.convert_model(Tokens(model), example_input=example, input=[(-1, 3, 224, 224)])
+        else:
+            # torch without TorchScript (2.16 on): OpenVINO converts a torch.export program,
+            # its batch dimension left dynamic as the traced IR's was.
+            # (A batch-1 example would specialise the batch to 1.)
+            batch = torch.export.Dim("batch", min=1, max=64)
+            program = torch.export.export(
+                Tokens(model), (torch.randn(2, 3, 224, 224),), dynamic_shapes=({0: batch},)
+            )
+            ir = ov.convert_model(program)
     os.makedirs(os.path.dirname(os.path.abspath(path)), exist_ok=True)
     # f32 weights in the file: the bf16 row is the runtime's precision hint, not a compressed IR.
     ov.save_model(ir, path, compress_to_fp16=False)
