@@ -247,15 +247,9 @@ fn bench_gemm(args: &BenchArgs) -> Result<serde_json::Value> {
     let m = 8 * 257;
     let mut precisions = Vec::new();
     if gemm::HAS_MKL {
-        precisions.push((
-            match gemm::f32_kernel() {
-                gemm::F32Kernel::Mkl => "mkl-f32",
-                gemm::F32Kernel::OneDnn => "onednn-f32",
-            },
-            GemmPrecision::F32,
-        ));
+        precisions.push((format!("{}-f32", gemm::f32_kernel().name()), GemmPrecision::F32));
         if gemm::unavailable_reason(GemmPrecision::Bf16).is_none() {
-            precisions.push(("mkl-bf16", GemmPrecision::Bf16));
+            precisions.push(("mkl-bf16".to_string(), GemmPrecision::Bf16));
         }
     }
     let mut rows = Vec::new();
@@ -270,7 +264,8 @@ fn bench_gemm(args: &BenchArgs) -> Result<serde_json::Value> {
         };
         let secs = median_secs(args.iters, candle)?;
         rows.push(serde_json::json!({"kernel": "candle-f32", "m": m, "n": n, "k": k, "ms": secs * 1e3, "gflop_per_s": 2.0 * (m * n * k) as f64 / secs / 1e9}));
-        for &(name, p) in &precisions {
+        for (name, p) in &precisions {
+            let (name, p) = (name.as_str(), *p);
             let dense = Dense::new(&w, None, p)?;
             let secs = median_secs(args.iters, || -> Result<()> {
                 dense.forward(&x)?;

@@ -1,7 +1,8 @@
 //! Row-major GEMM kernels on CPU slices for the ViT's large products, where candle's generic
 //! matmul is slowest: Intel MKL (`cfg(msg_mkl)`, set by build.rs) in f32, or in bf16 with f32 accumulation,
-//! which MKL runs on AMX tiles where the CPU has them. Threading is ours: the M rows are
-//! split across rayon's pool and each part calls sequential MKL.
+//! which MKL runs on AMX tiles where the CPU has them; the f32 products go to oneDNN instead
+//! where it is linked and the CPU is not Intel's ([`f32_kernel`], `onednn.rs`). Threading is
+//! ours: the M rows are split across rayon's pool and each part calls a single-threaded GEMM.
 //!
 //! Without MKL (a portable build) only [`GemmPrecision::F32`] exists in name: callers fall back
 //! to candle's matmul (see `dense.rs`).
