@@ -8,6 +8,8 @@
 #   (bench/openvino_ref.py) in f32 and with OpenVINO's bf16 inference precision.
 #
 #   bench/compare.sh [rounds] [msg-server binary] [msg-server precision for the bf16 rows]
+# Where this CPU has no bf16 (no AVX512-BF16 nor AMX: msg-server refuses it), the bf16 rows
+# compare msg-server's f32 with the other side's bf16 (each side's fastest), and say so.
 # Needs: python with torch + transformers (pip install torch transformers [torchvision]);
 # PYTHON overrides the interpreter. OpenVINO is pip-installed into target/openvino-py when
 # that python lacks it; OPENVINO=0 leaves its rows out. THREADS (default: all cores) is every
@@ -33,6 +35,12 @@ if [ "$ov" != 0 ] && ! "$py" -c "import openvino" 2>/dev/null; then
   fi
 fi
 
+if [ "$ours_bf16" = bf16 ] && ! why=$("$bin" bench --what backbone --batches 1 --precision bf16 --iters 1 2>&1 >/dev/null); then
+  echo "note: msg-server refuses bf16 here (${why#error: }): its bf16 rows run f32" >&2
+  ours_bf16=f32
+fi
+export OURS_BF16=$ours_bf16
+
 for r in $(seq 1 "$rounds"); do
   "$bin" bench --what model --batches 1,8 --precision f32 2>/dev/null > "$tmp/model_ours_f32_$r.json"
   "$py" bench/torch_ref.py --batches 1,8 --precision f32 --threads "$threads" > "$tmp/model_ref_f32_$r.json"
@@ -48,8 +56,9 @@ for r in $(seq 1 "$rounds"); do
 done
 
 "$py" - "$tmp" <<'PY'
-import json, statistics, sys, glob
+import json, os, statistics, sys, glob
 tmp = sys.argv[1]
+ours_bf16 = os.environ["OURS_BF16"]
 def fps(kind):
     out = {}
     for f in sorted(glob.glob(f"{tmp}/{kind}_*.json")):
@@ -59,6 +68,8 @@ def fps(kind):
 # The issue's targets: msg-server / other, median frames/s.
 rows = [("model", "PyTorch", "f32", 1.0), ("model", "PyTorch", "bf16", 1.5),
         ("backbone", "OpenVINO", "f32", 1.05), ("backbone", "OpenVINO", "bf16", 1.1)]
+if ours_bf16 != "bf16":
+    print(f"bf16 rows: msg-server runs {ours_bf16}, the other side bf16")
 print(f"{'work':<10}{'vs':<10}{'precision':<10}{'batch':>6}{'msg-server f/s':>16}{'other f/s':>11}{'ratio':>8}{'target':>8}")
 for work, other, prec, target in rows:
     ours, ref = fps(f"{work}_ours_{prec}"), fps(f"{work}_ref_{prec}")

@@ -15,7 +15,9 @@ bin=${3:-target/release/msg-server}
 iters=${4:-6}
 tmp=$(mktemp -d)
 trap 'rm -rf "$tmp"' EXIT
-RUST_LOG=info "$bin" bench --what backbone --batches "1,$batch" --iters "$iters" --precision "$prec" \
+# oneDNN's GEMMs are JIT code: DNNL_JIT_PROFILE=1 has it write perf's map of their names,
+# else perf sees them as [unknown] and they would count as thread overhead.
+DNNL_JIT_PROFILE=1 RUST_LOG=info "$bin" bench --what backbone --batches "1,$batch" --iters "$iters" --precision "$prec" \
   >"$tmp/bench.json" 2>"$tmp/bench.log" &
 pid=$!
 until grep -q "timed" "$tmp/bench.log" 2>/dev/null; do
@@ -30,7 +32,7 @@ import json, re, sys
 report, bench, prec, batch = sys.argv[1:]
 # First match wins; the patterns are the kernels' symbol names (MKL's internal ones included).
 groups = [
-    ("GEMM (MKL)", r"mkl_|libmkl|gemm_|sgemm|cblas|_amx|avx512_mic|xbf16|bf16_gemm"),
+    ("GEMM (MKL, oneDNN)", r"mkl_|libmkl|gemm_|sgemm|cblas|_amx|avx512_mic|xbf16|bf16_gemm|dnnl|jit_|perf-\d+\.map|\[JIT\]"),
     ("attention softmax", r"softmax"),
     ("layer norm", r"LayerNorm|layer_norm|norm.*rows"),
     ("GELU", r"gelu|erf"),

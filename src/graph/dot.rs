@@ -2,9 +2,10 @@
 //!
 //! [`unit_dot`] fixes the arithmetic of every similarity (16 f32 lanes, products and sums
 //! rounded separately, lanes summed in f64). The batched kernels here compute exactly that
-//! per pair, bit for bit, only faster: on x86-64 with AVX-512 the 16 lanes are one register
-//! (picked at run time; the portable loop is what other machines run) and several rows
-//! share one pass over the query, so its loads and the loop are paid once per 4 rows.
+//! per pair, bit for bit, only faster: on x86-64 the 16 lanes are one AVX-512 register or
+//! two AVX2 ones (picked at run time; the portable loop is what other machines run) and
+//! several rows share one pass over the query, so its loads and the loop are paid once per
+//! 4 rows.
 //!
 //! [`code_dots`] is the integer part of the place prefilter (see
 //! [`crate::graph::place_bank`]): exact i32 sums, so any order of summation gives the same.
@@ -18,9 +19,8 @@ const LANES: usize = 16;
 #[inline]
 pub(crate) fn unit_dot(a: &[f32], b: &[f32]) -> f32 {
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
-        // SAFETY: the CPU has AVX-512F (checked just above).
-        return unsafe { x86::dot1(a, b, &[]) };
+    if let Some(isa) = x86::Isa::detect() {
+        return isa.dot1(a, b, &[]);
     }
     unit_dot_body(a, b)
 }
@@ -66,17 +66,15 @@ pub(crate) fn unit_dot_rows(a: &[f32], rows: &[f32], out: &mut [f32]) {
     let d = a.len();
     assert!(d > 0 && rows.len() == d * out.len(), "rows are {} x {d}", out.len());
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
+    if let Some(isa) = x86::Isa::detect() {
         let mut quads = rows.chunks_exact(4 * d);
         let mut outs = out.chunks_exact_mut(4);
         for (q, o) in (&mut quads).zip(&mut outs) {
             let r: [&[f32]; 4] = std::array::from_fn(|i| &q[i * d..(i + 1) * d]);
-            // SAFETY: the CPU has AVX-512F (checked just above).
-            o.copy_from_slice(&unsafe { x86::dot4(a, r, &[]) });
+            o.copy_from_slice(&isa.dot4(a, r, &[]));
         }
         for (row, o) in quads.remainder().chunks_exact(d).zip(outs.into_remainder()) {
-            // SAFETY: as above.
-            *o = unsafe { x86::dot1(a, row, &[]) };
+            *o = isa.dot1(a, row, &[]);
         }
         return;
     }
@@ -90,17 +88,15 @@ pub(crate) fn unit_dot_rows(a: &[f32], rows: &[f32], out: &mut [f32]) {
 pub(crate) fn unit_dot_queries(queries: &[Vec<f32>], row: &[f32], ahead: &[f32], out: &mut [f32]) {
     assert!(queries.len() == out.len() && queries.iter().all(|q| q.len() == row.len()));
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
+    if let Some(isa) = x86::Isa::detect() {
         let mut quads = queries.chunks_exact(4);
         let mut outs = out.chunks_exact_mut(4);
         for (q, o) in (&mut quads).zip(&mut outs) {
             // unit_dot is symmetric bit for bit (IEEE products commute), so the row can lead.
-            // SAFETY: the CPU has AVX-512F (checked just above).
-            o.copy_from_slice(&unsafe { x86::dot4(row, [&q[0], &q[1], &q[2], &q[3]], ahead) });
+            o.copy_from_slice(&isa.dot4(row, [&q[0], &q[1], &q[2], &q[3]], ahead));
         }
         for (q, o) in quads.remainder().iter().zip(outs.into_remainder()) {
-            // SAFETY: as above.
-            *o = unsafe { x86::dot1(q, row, ahead) };
+            *o = isa.dot1(q, row, ahead);
         }
         return;
     }
@@ -117,11 +113,10 @@ pub(crate) fn unit_dot_selected(a: &[f32], rows: &[f32], selected: &[usize], out
     assert!(d > 0 && selected.len() == out.len() && selected.iter().all(|&j| (j + 1) * d <= rows.len()));
     let row = |j: usize| &rows[j * d..(j + 1) * d];
     #[cfg(target_arch = "x86_64")]
-    if std::arch::is_x86_feature_detected!("avx512f") {
+    if let Some(isa) = x86::Isa::detect() {
         for (i, (&j, o)) in selected.iter().zip(out.iter_mut()).enumerate() {
             let ahead = selected.get(i + 2).map_or(&[][..], |&k| row(k));
-            // SAFETY: the CPU has AVX-512F (checked just above).
-            *o = unsafe { x86::dot1(a, row(j), ahead) };
+            *o = isa.dot1(a, row(j), ahead);
         }
         return;
     }
@@ -145,6 +140,10 @@ pub(crate) fn code_dots(query: &[i8], codes: &[i8], out: &mut [i32]) {
             // SAFETY: the CPU has AVX-512F and AVX-512BW (BW implies F).
             return unsafe { x86::code_dots_avx512(query, codes, out) };
         }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            // SAFETY: the CPU has AVX2.
+            return unsafe { x86::code_dots_avx2(query, codes, out) };
+        }
     }
     code_dots_body(query, codes, out)
 }
@@ -160,24 +159,54 @@ fn code_dots_body(query: &[i8], codes: &[i8], out: &mut [i32]) {
 mod x86 {
     use std::arch::x86_64::*;
 
-    /// [`super::unit_dot_body`] with its 16 lanes in one register: the same multiply, then
-    /// add, per lane (Rust never fuses them), then the same [`super::finish`]. `ahead` (the
-    /// vector the caller reads next, or empty) is prefetched one cache line a step, so
-    /// that rows scattered in memory arrive before they are needed.
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn dot1(a: &[f32], b: &[f32], ahead: &[f32]) -> f32 {
-        let [s] = unsafe { dots::<1>(a, [b], ahead) };
-        s
+    /// The widest f32 kernels this CPU runs; both give [`super::unit_dot_body`]'s bits.
+    #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+    pub(super) enum Isa {
+        /// The 16 lanes in one register.
+        Avx512,
+        /// The 16 lanes in two registers (lanes 0-7 and 8-15): the CPUs without AVX-512.
+        Avx2,
     }
 
-    /// [`dot1`] of `a` with four vectors, in one pass over `a`.
-    #[target_feature(enable = "avx512f")]
-    pub(super) unsafe fn dot4(a: &[f32], b: [&[f32]; 4], ahead: &[f32]) -> [f32; 4] {
-        unsafe { dots::<4>(a, b, ahead) }
+    impl Isa {
+        pub(super) fn detect() -> Option<Isa> {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                Some(Isa::Avx512)
+            } else if std::arch::is_x86_feature_detected!("avx2") {
+                Some(Isa::Avx2)
+            } else {
+                None
+            }
+        }
+
+        /// [`super::unit_dot_body`] of `a` and `b`. `ahead` (the vector the caller reads
+        /// next, or empty) is prefetched one cache line a step, so that rows scattered in
+        /// memory arrive before they are needed.
+        pub(super) fn dot1(self, a: &[f32], b: &[f32], ahead: &[f32]) -> f32 {
+            let [s] = self.dots([b], a, ahead);
+            s
+        }
+
+        /// [`Isa::dot1`] of `a` with four vectors, in one pass over `a`.
+        pub(super) fn dot4(self, a: &[f32], b: [&[f32]; 4], ahead: &[f32]) -> [f32; 4] {
+            self.dots(b, a, ahead)
+        }
+
+        fn dots<const R: usize>(self, b: [&[f32]; R], a: &[f32], ahead: &[f32]) -> [f32; R] {
+            match self {
+                // SAFETY: `detect` found the features each kernel is compiled for, and only
+                // it makes an `Isa` outside this module's tests, which check first too.
+                Isa::Avx512 => unsafe { dots_avx512::<R>(a, b, ahead) },
+                // SAFETY: as above.
+                Isa::Avx2 => unsafe { dots_avx2::<R>(a, b, ahead) },
+            }
+        }
     }
 
-    #[inline(always)]
-    unsafe fn dots<const R: usize>(a: &[f32], b: [&[f32]; R], ahead: &[f32]) -> [f32; R] {
+    /// The same multiply, then add, per lane (Rust never fuses them), then the same
+    /// [`super::finish`], with the 16 lanes in one register.
+    #[target_feature(enable = "avx512f")]
+    unsafe fn dots_avx512<const R: usize>(a: &[f32], b: [&[f32]; R], ahead: &[f32]) -> [f32; R] {
         const LANES: usize = super::LANES;
         let d = a.len();
         let b = b.map(|r| &r[..d]);
@@ -202,11 +231,58 @@ mod x86 {
             // SAFETY: `lanes[r]` holds 16 f32.
             unsafe { _mm512_storeu_ps(lanes[r].as_mut_ptr(), acc[r]) };
         }
-        // super::finish's sums, lane by lane in the same order, with the R rows' chains
-        // interleaved: R sequential chains of 16 dependent adds took as long as the products.
+        finish_rows(&lanes, a, b, body)
+    }
+
+    /// [`dots_avx512`] with lanes 0-7 and 8-15 of each accumulator in two AVX2 registers:
+    /// every lane sees the same products and adds, so the same bits.
+    #[target_feature(enable = "avx2")]
+    unsafe fn dots_avx2<const R: usize>(a: &[f32], b: [&[f32]; R], ahead: &[f32]) -> [f32; R] {
+        const LANES: usize = super::LANES;
+        let d = a.len();
+        let b = b.map(|r| &r[..d]);
+        let body = d - d % LANES;
+        let prefetch = ahead.len() >= d;
+        let ahead = ahead.as_ptr();
+        let mut lo = [_mm256_setzero_ps(); R];
+        let mut hi = [_mm256_setzero_ps(); R];
+        for c in (0..body).step_by(LANES) {
+            if prefetch {
+                // A hint only: it never faults, and `ahead` has d values.
+                _mm_prefetch::<_MM_HINT_T0>(ahead.wrapping_add(c).cast());
+            }
+            // SAFETY: c + LANES <= body <= d, the length of `a` and of every `b[r]`.
+            let (x0, x1) = unsafe { (_mm256_loadu_ps(a.as_ptr().add(c)), _mm256_loadu_ps(a.as_ptr().add(c + 8))) };
+            for r in 0..R {
+                let (y0, y1) =
+                    unsafe { (_mm256_loadu_ps(b[r].as_ptr().add(c)), _mm256_loadu_ps(b[r].as_ptr().add(c + 8))) };
+                lo[r] = _mm256_add_ps(lo[r], _mm256_mul_ps(x0, y0));
+                hi[r] = _mm256_add_ps(hi[r], _mm256_mul_ps(x1, y1));
+            }
+        }
+        let mut lanes = [[0f32; LANES]; R];
+        for r in 0..R {
+            // SAFETY: `lanes[r]` holds 16 f32: 8 from each register.
+            unsafe {
+                _mm256_storeu_ps(lanes[r].as_mut_ptr(), lo[r]);
+                _mm256_storeu_ps(lanes[r].as_mut_ptr().add(8), hi[r]);
+            }
+        }
+        finish_rows(&lanes, a, b, body)
+    }
+
+    /// super::finish's sums, lane by lane in the same order, with the R rows' chains
+    /// interleaved: R sequential chains of 16 dependent adds took as long as the products.
+    #[inline(always)]
+    fn finish_rows<const R: usize>(
+        lanes: &[[f32; super::LANES]; R],
+        a: &[f32],
+        b: [&[f32]; R],
+        body: usize,
+    ) -> [f32; R] {
         let mut sums = [super::sum_start(); R];
         #[allow(clippy::needless_range_loop)] // the lane loop outside is the point: R chains at once
-        for l in 0..LANES {
+        for l in 0..super::LANES {
             for r in 0..R {
                 sums[r] += f64::from(lanes[r][l]);
             }
@@ -272,6 +348,41 @@ mod x86 {
         }
     }
 
+    /// 32 codes a step without AVX-512: the query's signs moved onto the codes
+    /// (`vpsignb`; codes are never -128, so negating cannot wrap), multiplied by its
+    /// magnitudes and summed in pairs to i16 (`vpmaddubsw`: at most 2 * 127 * 127, so it
+    /// never saturates), then in pairs to i32 (`vpmaddwd` by ones). Exact, like the others.
+    #[target_feature(enable = "avx2")]
+    pub(super) unsafe fn code_dots_avx2(query: &[i8], codes: &[i8], out: &mut [i32]) {
+        const STEP: usize = 32;
+        let d = query.len();
+        let body = d - d % STEP;
+        let magnitude: Vec<u8> = query[..body].iter().map(|p| p.unsigned_abs()).collect();
+        let ones = _mm256_set1_epi16(1);
+        for (row, o) in codes.chunks_exact(d).zip(out.iter_mut()) {
+            let mut acc = _mm256_setzero_si256();
+            for c in (0..body).step_by(STEP) {
+                // Four rows ahead, half a line a step; a hint only, which never faults.
+                _mm_prefetch::<_MM_HINT_T0>(row.as_ptr().wrapping_add(4 * d + c).cast());
+                // SAFETY: c + STEP <= body <= d, the length of `row` and of `query`, and
+                // `magnitude` has body bytes.
+                let (codes, signs, p) = unsafe {
+                    (
+                        _mm256_loadu_si256(row.as_ptr().add(c).cast()),
+                        _mm256_loadu_si256(query.as_ptr().add(c).cast()),
+                        _mm256_loadu_si256(magnitude.as_ptr().add(c).cast()),
+                    )
+                };
+                let pairs = _mm256_maddubs_epi16(p, _mm256_sign_epi8(codes, signs));
+                acc = _mm256_add_epi32(acc, _mm256_madd_epi16(pairs, ones));
+            }
+            let half = _mm_add_epi32(_mm256_castsi256_si128(acc), _mm256_extracti128_si256::<1>(acc));
+            let quarter = _mm_add_epi32(half, _mm_unpackhi_epi64(half, half));
+            let sum = _mm_cvtsi128_si32(_mm_add_epi32(quarter, _mm_shuffle_epi32::<0b01>(quarter)));
+            *o = sum + tail_dot(&query[body..], &row[body..]);
+        }
+    }
+
     fn tail_dot(query: &[i8], row: &[i8]) -> i32 {
         row.iter().zip(query).map(|(&c, &p)| i32::from(c) * i32::from(p)).sum()
     }
@@ -292,6 +403,20 @@ pub(crate) fn test_stream(seed: u64) -> impl FnMut() -> f32 {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// The SIMD kernels this CPU can run: AVX2 on every AVX-512 CPU too, so both are tested
+    /// there.
+    #[cfg(target_arch = "x86_64")]
+    fn simd_isas() -> Vec<x86::Isa> {
+        let mut isas = Vec::new();
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            isas.push(x86::Isa::Avx512);
+        }
+        if std::arch::is_x86_feature_detected!("avx2") {
+            isas.push(x86::Isa::Avx2);
+        }
+        isas
+    }
 
     #[test]
     fn batched_kernels_match_unit_dot_bit_for_bit() {
@@ -316,10 +441,24 @@ mod tests {
                     assert_eq!(out[j].to_bits(), want, "rows d {d} n {n} j {j}");
                     assert_eq!(by_query[j].to_bits(), want, "queries d {d} n {n} j {j}");
                 }
-                // The portable body is what machines without AVX-512 run.
+                // The portable body is what machines without AVX2 run.
                 for j in 0..n {
                     let portable = unit_dot_body(&a, &rows[j * d..(j + 1) * d]);
                     assert_eq!(portable.to_bits(), out[j].to_bits(), "portable d {d} n {n} j {j}");
+                }
+                // Both SIMD widths this CPU has, whichever `detect` picked.
+                #[cfg(target_arch = "x86_64")]
+                for isa in simd_isas() {
+                    for (j, row) in rows.chunks_exact(d).enumerate() {
+                        assert_eq!(isa.dot1(&a, row, &[]).to_bits(), out[j].to_bits(), "{isa:?} d {d} n {n} j {j}");
+                    }
+                    for (q, quad) in rows.chunks_exact(4 * d).enumerate() {
+                        let r: [&[f32]; 4] = std::array::from_fn(|i| &quad[i * d..(i + 1) * d]);
+                        let got = isa.dot4(&a, r, &rows);
+                        for i in 0..4 {
+                            assert_eq!(got[i].to_bits(), out[4 * q + i].to_bits(), "{isa:?} dot4 d {d} n {n}");
+                        }
+                    }
                 }
             }
         }
@@ -359,13 +498,25 @@ mod tests {
             let mut want = vec![0i32; n];
             code_dots_body(&query, &codes, &mut want);
             assert_eq!(out, want, "d {d}");
-            // The AVX-512BW path, which CPUs with AVX-512 but no VNNI take.
+            // The AVX-512BW path, which CPUs with AVX-512 but no VNNI take, and the AVX2
+            // one, which CPUs without AVX-512 take.
             #[cfg(target_arch = "x86_64")]
             if std::arch::is_x86_feature_detected!("avx512bw") {
                 let mut bw = vec![0i32; n];
                 // SAFETY: the CPU has AVX-512BW (checked just above).
                 unsafe { x86::code_dots_avx512(&query, &codes, &mut bw) };
                 assert_eq!(bw, want, "bw d {d}");
+            }
+            #[cfg(target_arch = "x86_64")]
+            if std::arch::is_x86_feature_detected!("avx2") {
+                let mut narrow = vec![0i32; n];
+                // SAFETY: the CPU has AVX2 (checked just above).
+                unsafe { x86::code_dots_avx2(&query, &codes, &mut narrow) };
+                assert_eq!(narrow, want, "avx2 d {d}");
+                let mut one = [0i32];
+                // SAFETY: as above.
+                unsafe { x86::code_dots_avx2(&vec![-127i8; d], &vec![-127i8; d], &mut one) };
+                assert_eq!(one[0], 127 * 127 * d as i32, "avx2 extremes d {d}");
             }
             let extreme_q = vec![-127i8; d];
             let extreme_c = vec![-127i8; d];

@@ -489,11 +489,15 @@ fn batch_of_two_matches_single() -> anyhow::Result<()> {
     };
     let a = head.forward(&single)?;
     let b = head.forward(&batch)?;
+    // Not bit-equal: a GEMM library may block a product of twice the rows differently
+    // (oneDNN's sgemm does on AVX2), so sums round in another order; 1e-5 is f32 rounding
+    // through six layers, well under the fixtures' tolerances, and far under any cross-talk
+    // between the two images.
     for i in 0..2 {
         let (max, _) = common::errors(&b.logits.get(i)?, &a.logits.get(0)?);
         assert!(max < 1e-5, "logits row {i}: {max}");
         let (max, _) = common::errors(&b.pred_boxes.get(i)?, &a.pred_boxes.get(0)?);
-        assert!(max < 1e-6, "boxes row {i}: {max}");
+        assert!(max < 1e-5, "boxes row {i}: {max}");
     }
     Ok(())
 }
