@@ -159,9 +159,14 @@ fn code_dots_body(query: &[i8], codes: &[i8], out: &mut [i32]) {
 mod x86 {
     use std::arch::x86_64::*;
 
-    /// The widest f32 kernels this CPU runs; both give [`super::unit_dot_body`]'s bits.
+    /// A SIMD width of the f32 kernels that this CPU runs; both give
+    /// [`super::unit_dot_body`]'s bits. Made only by [`Isa::detect`] and [`Isa::all`],
+    /// which check the CPU, so holding one is the proof that its kernel may run.
     #[derive(Clone, Copy, Debug, PartialEq, Eq)]
-    pub(super) enum Isa {
+    pub(super) struct Isa(Width);
+
+    #[derive(Clone, Copy, Debug, PartialEq, Eq)]
+    enum Width {
         /// The 16 lanes in one register.
         Avx512,
         /// The 16 lanes in two registers (lanes 0-7 and 8-15): the CPUs without AVX-512.
@@ -169,14 +174,29 @@ mod x86 {
     }
 
     impl Isa {
+        /// The widest this CPU has, if any (no allocation: callers ask per vector pair).
+        #[inline]
         pub(super) fn detect() -> Option<Isa> {
             if std::arch::is_x86_feature_detected!("avx512f") {
-                Some(Isa::Avx512)
+                Some(Isa(Width::Avx512))
             } else if std::arch::is_x86_feature_detected!("avx2") {
-                Some(Isa::Avx2)
+                Some(Isa(Width::Avx2))
             } else {
                 None
             }
+        }
+
+        /// Every width this CPU has, widest first (AVX-512 CPUs have AVX2 too), for tests.
+        #[cfg(test)]
+        pub(super) fn all() -> Vec<Isa> {
+            let mut widths = Vec::new();
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                widths.push(Isa(Width::Avx512));
+            }
+            if std::arch::is_x86_feature_detected!("avx2") {
+                widths.push(Isa(Width::Avx2));
+            }
+            widths
         }
 
         /// [`super::unit_dot_body`] of `a` and `b`. `ahead` (the vector the caller reads
@@ -193,12 +213,11 @@ mod x86 {
         }
 
         fn dots<const R: usize>(self, b: [&[f32]; R], a: &[f32], ahead: &[f32]) -> [f32; R] {
-            match self {
-                // SAFETY: `detect` found the features each kernel is compiled for, and only
-                // it makes an `Isa` outside this module's tests, which check first too.
-                Isa::Avx512 => unsafe { dots_avx512::<R>(a, b, ahead) },
+            match self.0 {
+                // SAFETY: an `Isa` exists only for a width the CPU was found to have.
+                Width::Avx512 => unsafe { dots_avx512::<R>(a, b, ahead) },
                 // SAFETY: as above.
-                Isa::Avx2 => unsafe { dots_avx2::<R>(a, b, ahead) },
+                Width::Avx2 => unsafe { dots_avx2::<R>(a, b, ahead) },
             }
         }
     }
@@ -404,20 +423,6 @@ pub(crate) fn test_stream(seed: u64) -> impl FnMut() -> f32 {
 mod tests {
     use super::*;
 
-    /// The SIMD kernels this CPU can run: AVX2 on every AVX-512 CPU too, so both are tested
-    /// there.
-    #[cfg(target_arch = "x86_64")]
-    fn simd_isas() -> Vec<x86::Isa> {
-        let mut isas = Vec::new();
-        if std::arch::is_x86_feature_detected!("avx512f") {
-            isas.push(x86::Isa::Avx512);
-        }
-        if std::arch::is_x86_feature_detected!("avx2") {
-            isas.push(x86::Isa::Avx2);
-        }
-        isas
-    }
-
     #[test]
     fn batched_kernels_match_unit_dot_bit_for_bit() {
         let mut next = test_stream(7);
@@ -446,9 +451,9 @@ mod tests {
                     let portable = unit_dot_body(&a, &rows[j * d..(j + 1) * d]);
                     assert_eq!(portable.to_bits(), out[j].to_bits(), "portable d {d} n {n} j {j}");
                 }
-                // Both SIMD widths this CPU has, whichever `detect` picked.
+                // Every SIMD width this CPU has, whichever `detect` picked.
                 #[cfg(target_arch = "x86_64")]
-                for isa in simd_isas() {
+                for isa in x86::Isa::all() {
                     for (j, row) in rows.chunks_exact(d).enumerate() {
                         assert_eq!(isa.dot1(&a, row, &[]).to_bits(), out[j].to_bits(), "{isa:?} d {d} n {n} j {j}");
                     }
