@@ -173,30 +173,28 @@ mod x86 {
         Avx2,
     }
 
+    impl Width {
+        const WIDEST_FIRST: [Width; 2] = [Width::Avx512, Width::Avx2];
+
+        fn on_this_cpu(self) -> bool {
+            match self {
+                Width::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
+                Width::Avx2 => std::arch::is_x86_feature_detected!("avx2"),
+            }
+        }
+    }
+
     impl Isa {
         /// The widest this CPU has, if any (no allocation: callers ask per vector pair).
         #[inline]
         pub(super) fn detect() -> Option<Isa> {
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                Some(Isa(Width::Avx512))
-            } else if std::arch::is_x86_feature_detected!("avx2") {
-                Some(Isa(Width::Avx2))
-            } else {
-                None
-            }
+            Width::WIDEST_FIRST.into_iter().find(|w| w.on_this_cpu()).map(Isa)
         }
 
         /// Every width this CPU has, widest first (AVX-512 CPUs have AVX2 too), for tests.
         #[cfg(test)]
         pub(super) fn all() -> Vec<Isa> {
-            let mut widths = Vec::new();
-            if std::arch::is_x86_feature_detected!("avx512f") {
-                widths.push(Isa(Width::Avx512));
-            }
-            if std::arch::is_x86_feature_detected!("avx2") {
-                widths.push(Isa(Width::Avx2));
-            }
-            widths
+            Width::WIDEST_FIRST.into_iter().filter(|w| w.on_this_cpu()).map(Isa).collect()
         }
 
         /// [`super::unit_dot_body`] of `a` and `b`. `ahead` (the vector the caller reads
