@@ -7,7 +7,8 @@
 //! - `place_bank`: the mapper's stored place rows and the coded search for a new place's
 //!   edges; `object_bank`: the objects' unit rows and a frame's similarities to them;
 //!   `bank_reads`: a frame's reads of both, in pieces on `parallel`'s two threads; `dot`:
-//!   the bit-exact similarity kernels they use.
+//!   the bit-exact similarity kernels they use; `row_buffer`: the banks' buffers, on huge
+//!   pages where the kernel has them.
 //! - [`localize`]: a query image's nearest places and objects, read-only.
 //! - [`subgraph`]: the places and objects within k hops of a node.
 //! - [`scene_graph`]: exports of a mapper state (node-link JSON, the published
@@ -22,6 +23,7 @@ pub mod mapper;
 mod object_bank;
 mod parallel;
 mod place_bank;
+mod row_buffer;
 pub mod scene_graph;
 pub mod subgraph;
 

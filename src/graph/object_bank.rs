@@ -7,11 +7,12 @@
 use std::ops::Range;
 
 use crate::graph::dot::unit_dot_queries;
+use crate::graph::row_buffer::RowBuffer;
 
 #[derive(Debug, Clone, Default)]
 pub(crate) struct ObjectBank {
     dim: usize,
-    units: Vec<f32>,
+    units: RowBuffer<f32>,
 }
 
 impl ObjectBank {

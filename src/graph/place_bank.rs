@@ -18,6 +18,7 @@
 use std::ops::Range;
 
 use crate::graph::dot::{code_dots, unit_dot_rows, unit_dot_selected};
+use crate::graph::row_buffer::RowBuffer;
 
 /// Codes are in [-127, 127]; their i32 dot products (and [`code_dots`]'s partial sums of
 /// magnitudes up to 255) must not overflow.
@@ -30,8 +31,8 @@ const UNDERFLOW: f64 = 1e-12;
 #[derive(Debug, Clone, Default)]
 pub(crate) struct PlaceBank {
     dim: usize,
-    units: Vec<f32>,
-    codes: Vec<i8>,
+    units: RowBuffer<f32>,
+    codes: RowBuffer<i8>,
     rows: Vec<RowCode>,
 }
 
