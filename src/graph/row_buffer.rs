@@ -4,8 +4,8 @@
 //! one 4 KB page a row at 1,024 f32 values, 40 MB at 10,000 places), so with 4 KB pages
 //! nearly every such row costs a TLB miss and a page walk. The kernel's default on most
 //! distributions is to back memory with 2 MB pages only where asked (`madvise`), so the
-//! buffer asks, for every allocation it grows into. Where the kernel has no huge pages the advice is
-//! refused and the buffer is an ordinary one: the contents never depend on it.
+//! buffer asks, for every allocation it grows into. Where the kernel has no huge pages the
+//! advice is refused and the buffer is an ordinary one: the contents never depend on it.
 
 use std::ops::{Deref, DerefMut};
 
@@ -109,7 +109,7 @@ mod tests {
         for _ in 0..2048 {
             buffer.extend_from_slice(&[1.0; 4096]);
         }
-        let middle = buffer.as_ptr() as usize + buffer.len() * 2;
+        let middle = buffer.as_ptr() as usize + buffer.len() * std::mem::size_of::<f32>() / 2;
         let smaps = std::fs::read_to_string("/proc/self/smaps").expect("smaps is readable");
         let mut in_mapping = false;
         let mut flags = None;
