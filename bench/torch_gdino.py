@@ -3,9 +3,13 @@
 random weights, on the same inputs as `msg-server bench --what detector`: one 800x1066 and
 one 480x640 frame, the 44-token ARKitScenes prompt (placeholder word ids, same separators).
 
-    python3 bench/torch_gdino.py [--runs 2] [--threads 2]
+    python3 bench/torch_gdino.py [--runs 2] [--threads 2] [--bf16]
+
+--bf16 runs under torch.autocast("cpu", dtype=torch.bfloat16) (linears, matmuls and convs in
+bf16, PyTorch's own mixed precision).
 """
 import argparse
+import contextlib
 import resource
 import time
 
@@ -16,6 +20,7 @@ p = argparse.ArgumentParser()
 p.add_argument("--runs", type=int, default=2)
 p.add_argument("--threads", type=int, default=2)
 p.add_argument("--sizes", default="800x1066,480x640")
+p.add_argument("--bf16", action="store_true", help="bf16 autocast")
 p.add_argument("--json", action="store_true", help="one JSON report on stdout (for bench/compare_detector.sh)")
 args = p.parse_args()
 torch.set_num_threads(args.threads)
@@ -72,7 +77,8 @@ for size in args.sizes.split(","):
     totals = []
     for i in range(args.runs + 1):
         t = time.perf_counter()
-        with torch.no_grad():
+        autocast = torch.autocast("cpu", dtype=torch.bfloat16) if args.bf16 else contextlib.nullcontext()
+        with torch.no_grad(), autocast:
             model(pixel_values=pixels, pixel_mask=mask, input_ids=input_ids, attention_mask=torch.ones_like(input_ids))
         wall = time.perf_counter() - t
         rest = wall - sum(stages[k] for k in ("swin", "bert", "encoder", "decoder"))
@@ -94,4 +100,4 @@ for size in args.sizes.split(","):
 
 if args.json:
     import json
-    print(json.dumps({"target": "detector", "results": results, "peak_rss_mib": rss_mib()}))
+    print(json.dumps({"target": "detector", "bf16_autocast": args.bf16, "results": results, "peak_rss_mib": rss_mib()}))

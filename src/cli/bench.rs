@@ -324,7 +324,8 @@ pub fn run_with(args: BenchArgs, server: ServerBench<'_>) -> Result<()> {
         BenchTarget::Mapper => bench_mapper(&args)?,
         BenchTarget::Gemm => bench_gemm(&args)?,
         BenchTarget::Detector => {
-            super::bench_detector::bench_detector(&super::bench_detector::parse_sizes(&args.sizes)?, args.iters)?
+            let gemm = args.compute.precision.numerics_on(&candle_core::Device::Cpu)?.gemm;
+            super::bench_detector::bench_detector(&super::bench_detector::parse_sizes(&args.sizes)?, args.iters, gemm)?
         }
     };
     println!("{}", serde_json::to_string_pretty(&report)?);

@@ -14,6 +14,7 @@ use crate::model::detector::config::GroundingDinoConfig;
 use crate::model::detector::model::{GroundingDino, StageTimes};
 use crate::model::detector::preprocess::ImageProcessorConfig;
 use crate::model::detector::text::{Prompt, TextBatch};
+use crate::model::gemm::GemmPrecision;
 
 /// Random weights of the asked shape: norms' weights 1, biases 0, the rest N(0, 0.02).
 struct RandomWeights;
@@ -81,11 +82,12 @@ fn secs(d: Duration) -> f64 {
     d.as_secs_f64()
 }
 
-pub fn bench_detector(sizes: &[(usize, usize)], iters: usize) -> Result<serde_json::Value> {
+/// `gemm`: the projections' arithmetic (`--precision`; bf16 only where the CPU has it).
+pub fn bench_detector(sizes: &[(usize, usize)], iters: usize, gemm: GemmPrecision) -> Result<serde_json::Value> {
     let dev = Device::Cpu;
     let cfg = GroundingDinoConfig::default();
     let vb = VarBuilder::from_backend(Box::new(RandomWeights), DType::F32, dev.clone());
-    let model = GroundingDino::new(vb, cfg, ImageProcessorConfig::default(), None)?;
+    let model = GroundingDino::new(vb, cfg, ImageProcessorConfig::default(), None, gemm)?;
     let text = TextBatch::new(vec![arkit_prompt()], &dev)?;
     let mut rows = Vec::new();
     for &(h, w) in sizes {
@@ -112,6 +114,7 @@ pub fn bench_detector(sizes: &[(usize, usize)], iters: usize) -> Result<serde_js
     }
     Ok(serde_json::json!({
         "target": "detector", "architecture": "grounding-dino-tiny (random weights)", "prompt_tokens": 44,
+        "gemm": format!("{gemm:?}").to_lowercase(),
         "threads": rayon::current_num_threads(), "results": rows, "peak_rss_mib": peak_rss_mib(),
     }))
 }

@@ -136,8 +136,8 @@ pub fn detect_files(
 
 pub fn run(args: DetectArgs) -> Result<()> {
     let settings = args.prompt.settings();
-    let (device, _) = args.compute.resolve()?;
-    let detector = load_detector(&args.detector, &device, args.prompt.detector_size)?;
+    let (device, numerics) = args.compute.resolve()?;
+    let detector = load_detector(&args.detector, &device, args.prompt.detector_size, numerics)?;
     // Refuses a bad prompt or threshold before any image is read.
     detector.phrases(&settings)?;
     let report = detect_files(&detector, &args.images, &settings, args.batch)?;

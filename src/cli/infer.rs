@@ -62,11 +62,12 @@ pub fn prediction_file(dir: &std::path::Path, video: &str) -> Result<PathBuf> {
 }
 
 pub fn run(args: InferArgs) -> Result<()> {
-    let (embedder, device) = args.model.load_on_device()?;
+    let (device, numerics) = args.model.compute.resolve()?;
+    let embedder = args.model.load(&device, numerics)?;
     let settings = args.prompt.settings();
     let detector = match &args.detector {
         Some(spec) => {
-            let d = load_detector(spec, &device, args.prompt.detector_size)?;
+            let d = load_detector(spec, &device, args.prompt.detector_size, numerics)?;
             // A bad prompt or threshold is refused before any video runs.
             d.phrases(&settings)?;
             Some(d)

@@ -179,8 +179,15 @@ impl PromptArgs {
 }
 
 /// Resolves a detector spec (local folder or Hugging Face id, fetched once into the cache)
-/// and loads it.
-pub fn load_detector(spec: &str, device: &Device, shortest_edge: usize) -> anyhow::Result<Detector> {
+/// and loads it with `numerics`' GEMM arithmetic: `--precision bf16` on the CPU gives the
+/// detector's projections bf16 operands as it does the model's (PyTorch's bf16 autocast runs
+/// `nn.Linear` so); elsewhere the detector stays f32.
+pub fn load_detector(
+    spec: &str,
+    device: &Device,
+    shortest_edge: usize,
+    numerics: Numerics,
+) -> anyhow::Result<Detector> {
     if shortest_edge < 32 {
         anyhow::bail!("--detector-size {shortest_edge}: must be at least 32 pixels");
     }
@@ -188,8 +195,8 @@ pub fn load_detector(spec: &str, device: &Device, shortest_edge: usize) -> anyho
     // The published file (by size or hub cache folder) must have the manifest's digest.
     super::weights::verify_if_published(&dir.join("model.safetensors"))?;
     let started = std::time::Instant::now();
-    let detector = Detector::load(&dir, device, shortest_edge)?;
-    tracing::info!(detector = %dir.display(), ms = started.elapsed().as_millis() as u64, "detector loaded");
+    let detector = Detector::load(&dir, device, shortest_edge, numerics.gemm)?;
+    tracing::info!(detector = %dir.display(), gemm = ?numerics.gemm, ms = started.elapsed().as_millis() as u64, "detector loaded");
     Ok(detector)
 }
 

@@ -50,10 +50,10 @@ pub fn detector_loader(args: &ServeArgs) -> anyhow::Result<Option<DetectorLoader
     let settings = args.prompt.settings();
     crate::model::detector::model::check_thresholds(&settings.thresholds())
         .map_err(|e| anyhow::anyhow!("--box-threshold / --text-threshold: {e}"))?;
-    let (device, _) = args.model.compute.resolve()?;
+    let (device, numerics) = args.model.compute.resolve()?;
     let (spec, size) = (spec.to_string(), args.prompt.detector_size);
     Ok(Some(Box::new(move || {
-        let detector = load_detector(&spec, &device, size)?;
+        let detector = load_detector(&spec, &device, size, numerics)?;
         // The sessions' default prompt must be usable: refused here, not at their first frame.
         detector.phrases(&settings).map_err(|e| anyhow::anyhow!("--prompt: {e}"))?;
         Ok(detector)

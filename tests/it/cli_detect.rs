@@ -224,7 +224,12 @@ fn the_published_detector_file_is_checked_against_the_manifest() {
         std::fs::write(dir.join(name), "{}").unwrap();
     }
     std::fs::write(dir.join("model.safetensors"), b"not the published weights").unwrap();
-    let err = match msg_server::model::spec::load_detector(dir.to_str().unwrap(), &candle_core::Device::Cpu, 800) {
+    let err = match msg_server::model::spec::load_detector(
+        dir.to_str().unwrap(),
+        &candle_core::Device::Cpu,
+        800,
+        msg_server::model::gemm::Numerics::from(candle_core::DType::F32),
+    ) {
         Ok(_) => panic!("a corrupt copy of the published detector loaded"),
         Err(e) => format!("{e:#}"),
     };

@@ -114,4 +114,17 @@ fn bf16_without_mkl_is_refused_up_front() {
     ]);
     assert!(!ok, "serve must not start: {err}");
     assert!(last_line(&err).contains("built without MKL"), "{err}");
+    // The detector's projections follow --precision too.
+    let image = d.path().join("frame.png");
+    let (ok, err) = run(&[
+        "detect",
+        "--precision",
+        "bf16",
+        "--detector",
+        d.path().to_str().unwrap(),
+        "--images",
+        image.to_str().unwrap(),
+    ]);
+    assert!(!ok, "detect must refuse bf16: {err}");
+    assert!(last_line(&err).contains("built without MKL"), "{err}");
 }

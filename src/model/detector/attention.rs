@@ -5,6 +5,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use super::linear::{linear, Linear};
+use crate::model::gemm::GemmPrecision;
 
 /// `GroundingDinoMultiheadAttention` (nn.MultiheadAttention, batch first, additive mask).
 #[derive(Clone, Debug)]
@@ -18,15 +19,15 @@ pub struct MultiheadAttention {
 }
 
 impl MultiheadAttention {
-    pub fn new(vb: VarBuilder, d_model: usize, num_heads: usize) -> Result<Self> {
+    pub fn new(vb: VarBuilder, d_model: usize, num_heads: usize, gemm: GemmPrecision) -> Result<Self> {
         if !d_model.is_multiple_of(num_heads) {
             candle_core::bail!("d_model {d_model} not divisible by {num_heads} heads");
         }
         Ok(Self {
-            query: linear(d_model, d_model, vb.pp("query"))?,
-            key: linear(d_model, d_model, vb.pp("key"))?,
-            value: linear(d_model, d_model, vb.pp("value"))?,
-            out_proj: linear(d_model, d_model, vb.pp("out_proj"))?,
+            query: linear(d_model, d_model, vb.pp("query"), gemm)?,
+            key: linear(d_model, d_model, vb.pp("key"), gemm)?,
+            value: linear(d_model, d_model, vb.pp("value"), gemm)?,
+            out_proj: linear(d_model, d_model, vb.pp("out_proj"), gemm)?,
             num_heads,
             head_dim: d_model / num_heads,
         })

@@ -6,6 +6,7 @@ use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{embedding, layer_norm, Embedding, LayerNorm, VarBuilder};
 
 use super::linear::{linear, Linear};
+use crate::model::gemm::GemmPrecision;
 
 struct BertEmbeddings {
     word: Embedding,
@@ -46,17 +47,17 @@ struct BertLayer {
 }
 
 impl BertLayer {
-    fn new(vb: VarBuilder, cfg: &BertConfig) -> Result<Self> {
+    fn new(vb: VarBuilder, cfg: &BertConfig, gemm: GemmPrecision) -> Result<Self> {
         let h = cfg.hidden_size;
         let att = vb.pp("attention");
         Ok(Self {
-            query: linear(h, h, att.pp("self.query"))?,
-            key: linear(h, h, att.pp("self.key"))?,
-            value: linear(h, h, att.pp("self.value"))?,
-            attn_out: linear(h, h, att.pp("output.dense"))?,
+            query: linear(h, h, att.pp("self.query"), gemm)?,
+            key: linear(h, h, att.pp("self.key"), gemm)?,
+            value: linear(h, h, att.pp("self.value"), gemm)?,
+            attn_out: linear(h, h, att.pp("output.dense"), gemm)?,
             attn_norm: layer_norm(h, cfg.layer_norm_eps, att.pp("output.LayerNorm"))?,
-            intermediate: linear(h, cfg.intermediate_size, vb.pp("intermediate.dense"))?,
-            output: linear(cfg.intermediate_size, h, vb.pp("output.dense"))?,
+            intermediate: linear(h, cfg.intermediate_size, vb.pp("intermediate.dense"), gemm)?,
+            output: linear(cfg.intermediate_size, h, vb.pp("output.dense"), gemm)?,
             out_norm: layer_norm(h, cfg.layer_norm_eps, vb.pp("output.LayerNorm"))?,
             num_heads: cfg.num_attention_heads,
             head_dim: h / cfg.num_attention_heads,
@@ -88,10 +89,10 @@ pub struct BertModel {
 
 impl BertModel {
     /// `vb` at the backbone's prefix (`vb.pp("model").pp("text_backbone")`).
-    pub fn new(vb: VarBuilder, cfg: &BertConfig) -> Result<Self> {
+    pub fn new(vb: VarBuilder, cfg: &BertConfig, gemm: GemmPrecision) -> Result<Self> {
         let embeddings = BertEmbeddings::new(vb.pp("embeddings"), cfg)?;
         let layers = (0..cfg.num_hidden_layers)
-            .map(|i| BertLayer::new(vb.pp(format!("encoder.layer.{i}")), cfg))
+            .map(|i| BertLayer::new(vb.pp(format!("encoder.layer.{i}")), cfg, gemm))
             .collect::<Result<Vec<_>>>()?;
         Ok(Self { embeddings, layers })
     }
@@ -124,8 +125,8 @@ pub struct TextProjection {
 
 impl TextProjection {
     /// `vb` at `model.text_projection`.
-    pub fn new(vb: VarBuilder, text_hidden: usize, d_model: usize) -> Result<Self> {
-        Ok(Self { proj: linear(text_hidden, d_model, vb)? })
+    pub fn new(vb: VarBuilder, text_hidden: usize, d_model: usize, gemm: GemmPrecision) -> Result<Self> {
+        Ok(Self { proj: linear(text_hidden, d_model, vb, gemm)? })
     }
 
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {

@@ -7,7 +7,7 @@ use candle_nn::VarBuilder;
 
 use super::ffn::FeedForward;
 use super::norm::{layer_norm, LayerNorm};
-use crate::model::gemm::Activation;
+use crate::model::gemm::{Activation, GemmPrecision};
 
 use crate::model::detector::attention::MultiheadAttention;
 use crate::model::detector::config::GroundingDinoConfig;
@@ -50,12 +50,12 @@ pub struct DecoderLayer {
 }
 
 impl DecoderLayer {
-    pub fn new(vb: VarBuilder, cfg: &GroundingDinoConfig) -> Result<Self> {
+    pub fn new(vb: VarBuilder, cfg: &GroundingDinoConfig, gemm: GemmPrecision) -> Result<Self> {
         let (d, eps, heads) = (cfg.d_model, cfg.layer_norm_eps, cfg.decoder_attention_heads);
         Ok(Self {
-            self_attn: MultiheadAttention::new(vb.pp("self_attn"), d, heads)?,
+            self_attn: MultiheadAttention::new(vb.pp("self_attn"), d, heads, gemm)?,
             self_attn_layer_norm: layer_norm(d, eps, vb.pp("self_attn_layer_norm"))?,
-            encoder_attn_text: MultiheadAttention::new(vb.pp("encoder_attn_text"), d, heads)?,
+            encoder_attn_text: MultiheadAttention::new(vb.pp("encoder_attn_text"), d, heads, gemm)?,
             encoder_attn_text_layer_norm: layer_norm(d, eps, vb.pp("encoder_attn_text_layer_norm"))?,
             encoder_attn: MultiscaleDeformableAttention::new(
                 vb.pp("encoder_attn"),
@@ -63,9 +63,10 @@ impl DecoderLayer {
                 heads,
                 cfg.num_feature_levels,
                 cfg.decoder_n_points,
+                gemm,
             )?,
             encoder_attn_layer_norm: layer_norm(d, eps, vb.pp("encoder_attn_layer_norm"))?,
-            ffn: FeedForward::new(vb.pp("fc1"), vb.pp("fc2"), d, cfg.decoder_ffn_dim, Activation::Relu)?,
+            ffn: FeedForward::new(vb.pp("fc1"), vb.pp("fc2"), d, cfg.decoder_ffn_dim, Activation::Relu, gemm)?,
             final_layer_norm: layer_norm(d, eps, vb.pp("final_layer_norm"))?,
         })
     }
@@ -129,16 +130,17 @@ pub struct Decoder {
 impl Decoder {
     /// `root` is the checkpoint root: the decoder lives at `model.decoder.*`, the box heads at
     /// `bbox_embed.*` (resolved by [`BoxHeads`]).
-    pub fn new(root: VarBuilder, cfg: &GroundingDinoConfig) -> Result<Self> {
+    pub fn new(root: VarBuilder, cfg: &GroundingDinoConfig, gemm: GemmPrecision) -> Result<Self> {
         let vb = root.pp("model").pp("decoder");
-        let layers =
-            (0..cfg.decoder_layers).map(|i| DecoderLayer::new(vb.pp("layers").pp(i), cfg)).collect::<Result<_>>()?;
+        let layers = (0..cfg.decoder_layers)
+            .map(|i| DecoderLayer::new(vb.pp("layers").pp(i), cfg, gemm))
+            .collect::<Result<_>>()?;
         let d = cfg.d_model;
         Ok(Self {
             layers,
             layer_norm: layer_norm(d, cfg.layer_norm_eps, vb.pp("layer_norm"))?,
-            reference_points_head: MlpHead::new(vb.pp("reference_points_head"), cfg.query_dim / 2 * d, d, d, 2)?,
-            bbox_heads: BoxHeads::new(root, cfg)?,
+            reference_points_head: MlpHead::new(vb.pp("reference_points_head"), cfg.query_dim / 2 * d, d, d, 2, gemm)?,
+            bbox_heads: BoxHeads::new(root, cfg, gemm)?,
             d_model: d,
             max_text_len: cfg.max_text_len,
         })
@@ -245,8 +247,11 @@ pub struct DetectionHead {
 
 impl DetectionHead {
     /// `root` is the checkpoint root VarBuilder.
-    pub fn new(root: VarBuilder, cfg: &GroundingDinoConfig) -> Result<Self> {
-        Ok(Self { query_selection: QuerySelection::new(root.clone(), cfg)?, decoder: Decoder::new(root, cfg)? })
+    pub fn new(root: VarBuilder, cfg: &GroundingDinoConfig, gemm: GemmPrecision) -> Result<Self> {
+        Ok(Self {
+            query_selection: QuerySelection::new(root.clone(), cfg, gemm)?,
+            decoder: Decoder::new(root, cfg, gemm)?,
+        })
     }
 
     pub fn forward(&self, mem: &Memory) -> Result<DetectionOutput> {

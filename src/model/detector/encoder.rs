@@ -11,7 +11,7 @@ use candle_nn::VarBuilder;
 
 use super::ffn::FeedForward;
 use super::norm::{layer_norm, LayerNorm};
-use crate::model::gemm::Activation;
+use crate::model::gemm::{Activation, GemmPrecision};
 use crate::model::ops::{add, add_scaled};
 
 use super::linear::{linear, Linear};
@@ -54,7 +54,7 @@ struct BiMultiHeadAttention {
 }
 
 impl BiMultiHeadAttention {
-    fn new(vb: VarBuilder, cfg: &GroundingDinoConfig) -> Result<Self> {
+    fn new(vb: VarBuilder, cfg: &GroundingDinoConfig, gemm: GemmPrecision) -> Result<Self> {
         let d = cfg.d_model;
         let embed = cfg.encoder_ffn_dim / 2;
         let num_heads = cfg.encoder_attention_heads / 2;
@@ -66,14 +66,14 @@ impl BiMultiHeadAttention {
         let scale = ((embed / num_heads) as f64).powf(-0.5);
         let vp = vb.pp("vision_proj");
         let vision_proj =
-            Linear::new((vp.get((embed, d), "weight")? * scale)?, Some((vp.get(embed, "bias")? * scale)?))?;
+            Linear::new((vp.get((embed, d), "weight")? * scale)?, Some((vp.get(embed, "bias")? * scale)?), gemm)?;
         Ok(Self {
             vision_proj,
-            text_proj: linear(d, embed, vb.pp("text_proj"))?,
-            values_vision_proj: linear(d, embed, vb.pp("values_vision_proj"))?,
-            values_text_proj: linear(d, embed, vb.pp("values_text_proj"))?,
-            out_vision_proj: linear(embed, d, vb.pp("out_vision_proj"))?,
-            out_text_proj: linear(embed, d, vb.pp("out_text_proj"))?,
+            text_proj: linear(d, embed, vb.pp("text_proj"), gemm)?,
+            values_vision_proj: linear(d, embed, vb.pp("values_vision_proj"), gemm)?,
+            values_text_proj: linear(d, embed, vb.pp("values_text_proj"), gemm)?,
+            out_vision_proj: linear(embed, d, vb.pp("out_vision_proj"), gemm)?,
+            out_text_proj: linear(embed, d, vb.pp("out_text_proj"), gemm)?,
             num_heads,
         })
     }
@@ -152,12 +152,12 @@ struct FusionLayer {
 }
 
 impl FusionLayer {
-    fn new(vb: VarBuilder, cfg: &GroundingDinoConfig) -> Result<Self> {
+    fn new(vb: VarBuilder, cfg: &GroundingDinoConfig, gemm: GemmPrecision) -> Result<Self> {
         let d = cfg.d_model;
         Ok(Self {
             layer_norm_vision: layer_norm(d, cfg.layer_norm_eps, vb.pp("layer_norm_vision"))?,
             layer_norm_text: layer_norm(d, cfg.layer_norm_eps, vb.pp("layer_norm_text"))?,
-            attn: BiMultiHeadAttention::new(vb.pp("attn"), cfg)?,
+            attn: BiMultiHeadAttention::new(vb.pp("attn"), cfg, gemm)?,
             vision_param: vb.get(d, "vision_param")?,
             text_param: vb.get(d, "text_param")?,
         })
@@ -189,12 +189,12 @@ struct TextEnhancerLayer {
 }
 
 impl TextEnhancerLayer {
-    fn new(vb: VarBuilder, cfg: &GroundingDinoConfig) -> Result<Self> {
+    fn new(vb: VarBuilder, cfg: &GroundingDinoConfig, gemm: GemmPrecision) -> Result<Self> {
         let d = cfg.d_model;
         let ffn = cfg.encoder_ffn_dim / 2;
         Ok(Self {
-            self_attn: MultiheadAttention::new(vb.pp("self_attn"), d, cfg.encoder_attention_heads / 2)?,
-            ffn: FeedForward::new(vb.pp("fc1"), vb.pp("fc2"), d, ffn, Activation::Relu)?,
+            self_attn: MultiheadAttention::new(vb.pp("self_attn"), d, cfg.encoder_attention_heads / 2, gemm)?,
+            ffn: FeedForward::new(vb.pp("fc1"), vb.pp("fc2"), d, ffn, Activation::Relu, gemm)?,
             layer_norm_before: layer_norm(d, cfg.layer_norm_eps, vb.pp("layer_norm_before"))?,
             layer_norm_after: layer_norm(d, cfg.layer_norm_eps, vb.pp("layer_norm_after"))?,
         })
@@ -219,7 +219,7 @@ struct DeformableLayer {
 }
 
 impl DeformableLayer {
-    fn new(vb: VarBuilder, cfg: &GroundingDinoConfig) -> Result<Self> {
+    fn new(vb: VarBuilder, cfg: &GroundingDinoConfig, gemm: GemmPrecision) -> Result<Self> {
         let d = cfg.d_model;
         Ok(Self {
             self_attn: MultiscaleDeformableAttention::new(
@@ -228,9 +228,10 @@ impl DeformableLayer {
                 cfg.encoder_attention_heads,
                 cfg.num_feature_levels,
                 cfg.encoder_n_points,
+                gemm,
             )?,
             self_attn_layer_norm: layer_norm(d, cfg.layer_norm_eps, vb.pp("self_attn_layer_norm"))?,
-            ffn: FeedForward::new(vb.pp("fc1"), vb.pp("fc2"), d, cfg.encoder_ffn_dim, Activation::Relu)?,
+            ffn: FeedForward::new(vb.pp("fc1"), vb.pp("fc2"), d, cfg.encoder_ffn_dim, Activation::Relu, gemm)?,
             final_layer_norm: layer_norm(d, cfg.layer_norm_eps, vb.pp("final_layer_norm"))?,
         })
     }
@@ -271,11 +272,11 @@ struct LayerInputs<'a> {
 }
 
 impl EncoderLayer {
-    fn new(vb: VarBuilder, cfg: &GroundingDinoConfig) -> Result<Self> {
+    fn new(vb: VarBuilder, cfg: &GroundingDinoConfig, gemm: GemmPrecision) -> Result<Self> {
         Ok(Self {
-            fusion_layer: FusionLayer::new(vb.pp("fusion_layer"), cfg)?,
-            text_enhancer_layer: TextEnhancerLayer::new(vb.pp("text_enhancer_layer"), cfg)?,
-            deformable_layer: DeformableLayer::new(vb.pp("deformable_layer"), cfg)?,
+            fusion_layer: FusionLayer::new(vb.pp("fusion_layer"), cfg, gemm)?,
+            text_enhancer_layer: TextEnhancerLayer::new(vb.pp("text_enhancer_layer"), cfg, gemm)?,
+            deformable_layer: DeformableLayer::new(vb.pp("deformable_layer"), cfg, gemm)?,
         })
     }
 
@@ -301,9 +302,9 @@ pub struct Encoder {
 impl Encoder {
     /// `vb` at `model.encoder`. `level_embed` lives beside it (`model.level_embed`), so it is read from the parent
     /// of `vb`'s prefix.
-    pub fn new(vb: VarBuilder, cfg: &GroundingDinoConfig) -> Result<Self> {
+    pub fn new(vb: VarBuilder, cfg: &GroundingDinoConfig, gemm: GemmPrecision) -> Result<Self> {
         let layers = (0..cfg.encoder_layers)
-            .map(|i| EncoderLayer::new(vb.pp("layers").pp(i), cfg))
+            .map(|i| EncoderLayer::new(vb.pp("layers").pp(i), cfg, gemm))
             .collect::<Result<Vec<_>>>()?;
         let prefix = vb.prefix();
         let parent = match prefix.rsplit_once('.') {

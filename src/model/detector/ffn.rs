@@ -17,11 +17,18 @@ pub struct FeedForward(Arc<Mlp>);
 
 impl FeedForward {
     /// `nn.Linear(dim, hidden)` under `fc1`, `nn.Linear(hidden, dim)` under `fc2`.
-    pub fn new(fc1: VarBuilder, fc2: VarBuilder, dim: usize, hidden: usize, act: Activation) -> Result<Self> {
+    pub fn new(
+        fc1: VarBuilder,
+        fc2: VarBuilder,
+        dim: usize,
+        hidden: usize,
+        act: Activation,
+        gemm: GemmPrecision,
+    ) -> Result<Self> {
         Ok(Self(Arc::new(Mlp {
-            fc1: Dense::linear(fc1, dim, hidden, GemmPrecision::F32)?,
+            fc1: Dense::linear(fc1, dim, hidden, gemm)?,
             act,
-            fc2: Dense::linear(fc2, hidden, dim, GemmPrecision::F32)?,
+            fc2: Dense::linear(fc2, hidden, dim, gemm)?,
         })))
     }
 

@@ -2,6 +2,7 @@
 //! class head (`GroundingDinoContrastiveEmbedding`), plus the resolver that finds the tied box
 //! head under whichever name a checkpoint stores it.
 
+use crate::model::gemm::GemmPrecision;
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
@@ -23,19 +24,20 @@ impl MlpHead {
         hidden_dim: usize,
         output_dim: usize,
         num_layers: usize,
+        gemm: GemmPrecision,
     ) -> Result<Self> {
         let mut layers = Vec::with_capacity(num_layers);
         for i in 0..num_layers {
             let n_in = if i == 0 { input_dim } else { hidden_dim };
             let n_out = if i + 1 == num_layers { output_dim } else { hidden_dim };
-            layers.push(linear(n_in, n_out, vb.pp("layers").pp(i))?);
+            layers.push(linear(n_in, n_out, vb.pp("layers").pp(i), gemm)?);
         }
         Ok(Self { layers })
     }
 
     /// The d_model -> d_model -> d_model -> 4 box head.
-    pub fn new_box_head(vb: VarBuilder, d_model: usize) -> Result<Self> {
-        Self::new(vb, d_model, d_model, 4, 3)
+    pub fn new_box_head(vb: VarBuilder, d_model: usize, gemm: GemmPrecision) -> Result<Self> {
+        Self::new(vb, d_model, d_model, 4, 3, gemm)
     }
 }
 
@@ -106,7 +108,7 @@ pub struct BoxHeads {
 
 impl BoxHeads {
     /// `root` is the checkpoint root (not `vb.pp("model")`): the heads live outside `model.`.
-    pub fn new(root: VarBuilder, cfg: &GroundingDinoConfig) -> Result<Self> {
+    pub fn new(root: VarBuilder, cfg: &GroundingDinoConfig, gemm: GemmPrecision) -> Result<Self> {
         let mut heads = Vec::with_capacity(cfg.decoder_layers);
         let mut first: Option<(String, MlpHead)> = None;
         for layer in 0..cfg.decoder_layers {
@@ -114,7 +116,7 @@ impl BoxHeads {
             // Reuse the already-loaded tensors when a tied head resolves to the same storage.
             let head = match &first {
                 Some((p, h)) if *p == prefix => h.clone(),
-                _ => MlpHead::new_box_head(root.pp(&prefix), cfg.d_model)?,
+                _ => MlpHead::new_box_head(root.pp(&prefix), cfg.d_model, gemm)?,
             };
             if first.is_none() {
                 first = Some((prefix, head.clone()));
@@ -139,13 +141,13 @@ impl BoxHeads {
 
 /// `model.encoder_output_bbox_embed` (two-stage box head). When `two_stage_bbox_embed_share` ties it
 /// to the decoder's head and the checkpoint omits it, falls back to the decoder's layer-0 head.
-pub fn encoder_box_head(root: VarBuilder, cfg: &GroundingDinoConfig) -> Result<MlpHead> {
+pub fn encoder_box_head(root: VarBuilder, cfg: &GroundingDinoConfig, gemm: GemmPrecision) -> Result<MlpHead> {
     let own = root.pp("model.encoder_output_bbox_embed");
     if own.contains_tensor(PROBE) || !(cfg.two_stage_bbox_embed_share && cfg.decoder_bbox_embed_share) {
-        return MlpHead::new_box_head(own, cfg.d_model);
+        return MlpHead::new_box_head(own, cfg.d_model, gemm);
     }
     let prefix = resolve_box_head_prefix(&root, 0, true)?;
-    MlpHead::new_box_head(root.pp(prefix), cfg.d_model)
+    MlpHead::new_box_head(root.pp(prefix), cfg.d_model, gemm)
 }
 
 /// `torch.special.logit(x, eps)`: log(x / (1 - x)) with x clamped to [eps, 1 - eps].

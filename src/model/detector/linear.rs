@@ -1,7 +1,8 @@
 //! The detector's `nn.Linear`: candle_nn's `linear` / `linear_no_bias` / `Linear::new` with the
-//! same checkpoint names and shapes, run by [`Dense`], so an MKL build's f32 CPU projections
-//! use MKL's packed-weight GEMMs (as the backbone does) instead of candle's matmul, and other
-//! devices keep candle's.
+//! same checkpoint names and shapes, run by [`Dense`], so an MKL build's CPU projections
+//! use the packed-weight GEMMs (as the backbone does) instead of candle's matmul, in f32 or
+//! with bf16 operands (`--precision bf16`, as PyTorch's bf16 autocast runs `nn.Linear`), and
+//! other devices keep candle's f32.
 //!
 //! The detector's GEMMs are almost all projections (Swin's q|k|v and MLPs, the deformable
 //! layers' value, offset and weight projections, the fusion and FFN layers), and candle's
@@ -21,9 +22,9 @@ use crate::model::gemm::GemmPrecision;
 pub struct Linear(Arc<Dense>);
 
 impl Linear {
-    /// `weight` (out, in) as PyTorch stores it, optional bias (out).
-    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Result<Self> {
-        Ok(Self(Arc::new(Dense::new(&weight, bias.as_ref(), GemmPrecision::F32)?)))
+    /// `weight` (out, in) as PyTorch stores it, optional bias (out), its products in `gemm`.
+    pub fn new(weight: Tensor, bias: Option<Tensor>, gemm: GemmPrecision) -> Result<Self> {
+        Ok(Self(Arc::new(Dense::new(&weight, bias.as_ref(), gemm)?)))
     }
 }
 
@@ -40,13 +41,13 @@ impl Module for Linear {
 }
 
 /// `weight` (out, in) and `bias` (out) under `vb`.
-pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
-    Ok(Linear(Arc::new(Dense::linear(vb, in_dim, out_dim, GemmPrecision::F32)?)))
+pub fn linear(in_dim: usize, out_dim: usize, vb: VarBuilder, gemm: GemmPrecision) -> Result<Linear> {
+    Ok(Linear(Arc::new(Dense::linear(vb, in_dim, out_dim, gemm)?)))
 }
 
 /// `weight` (out, in) under `vb`, no bias.
-pub fn linear_no_bias(in_dim: usize, out_dim: usize, vb: VarBuilder) -> Result<Linear> {
-    Linear::new(vb.get((out_dim, in_dim), "weight")?, None)
+pub fn linear_no_bias(in_dim: usize, out_dim: usize, vb: VarBuilder, gemm: GemmPrecision) -> Result<Linear> {
+    Linear::new(vb.get((out_dim, in_dim), "weight")?, None, gemm)
 }
 
 #[cfg(test)]
@@ -61,15 +62,15 @@ mod tests {
         let b = Tensor::arange(0f32, 7.0, &dev)?.affine(0.5, -1.0)?;
         let x = Tensor::arange(0f32, 2.0 * 3.0 * 5.0, &dev)?.reshape((2, 3, 5))?.affine(0.1, -1.0)?;
         for bias in [Some(b.clone()), None] {
-            let ours = Linear::new(w.clone(), bias.clone())?.forward(&x)?;
+            let ours = Linear::new(w.clone(), bias.clone(), GemmPrecision::F32)?.forward(&x)?;
             let theirs = candle_nn::Linear::new(w.clone(), bias).forward(&x)?;
             assert_eq!(ours.dims(), &[2, 3, 7]);
             let err = (ours - theirs)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
             assert!(err < 1e-5, "error {err}");
         }
         let vb = VarBuilder::zeros(DType::F32, &dev);
-        assert_eq!(linear(5, 7, vb.clone())?.forward(&x)?.dims(), &[2, 3, 7]);
-        assert_eq!(linear_no_bias(5, 7, vb)?.forward(&x)?.dims(), &[2, 3, 7]);
+        assert_eq!(linear(5, 7, vb.clone(), GemmPrecision::F32)?.forward(&x)?.dims(), &[2, 3, 7]);
+        assert_eq!(linear_no_bias(5, 7, vb, GemmPrecision::F32)?.forward(&x)?.dims(), &[2, 3, 7]);
         Ok(())
     }
 }

@@ -41,6 +41,7 @@ use candle_core::Device;
 pub use model::{DetectError, FrameDetections, GroundingDino, LoadError};
 pub use postprocess::{Detection, Thresholds};
 
+use crate::model::gemm::GemmPrecision;
 use crate::model::preprocess::RgbFrame;
 
 /// The paper's ARKitScenes classes, the prompt its "w/ GDino" results use.
@@ -82,9 +83,10 @@ pub struct Detector {
 
 impl Detector {
     /// Loads a Hugging Face GroundingDINO folder (`config.json`, `model.safetensors`,
-    /// `tokenizer.json`); `shortest_edge` overrides the processor's (speed against accuracy).
-    pub fn load(dir: &Path, device: &Device, shortest_edge: usize) -> Result<Detector, LoadError> {
-        let mut model = GroundingDino::load(dir, device)?;
+    /// `tokenizer.json`); `shortest_edge` overrides the processor's (speed against accuracy);
+    /// `gemm` is the projections' arithmetic.
+    pub fn load(dir: &Path, device: &Device, shortest_edge: usize, gemm: GemmPrecision) -> Result<Detector, LoadError> {
+        let mut model = GroundingDino::load(dir, device, gemm)?;
         model.set_shortest_edge(shortest_edge);
         Ok(Detector { model })
     }

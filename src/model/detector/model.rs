@@ -20,6 +20,7 @@ use crate::model::detector::postprocess::{detections_with, wordpiece_decode, Det
 use crate::model::detector::preprocess::{preprocess, ImageProcessorConfig, PixelBatch, Rgb8};
 use crate::model::detector::swin::SwinBackbone;
 use crate::model::detector::text::{Prompt, TextBatch, TextError, TextTokenizer, MAX_TEXT_LEN};
+use crate::model::gemm::GemmPrecision;
 
 /// Header entries (dtypes) that can be loaded as f32 weights.
 const FLOAT_DTYPES: [&str; 4] = ["F32", "F16", "BF16", "F64"];
@@ -570,8 +571,9 @@ pub struct GroundingDino {
 impl GroundingDino {
     /// Loads a Hugging Face folder: `config.json`, `model.safetensors`, `tokenizer.json` and
     /// (optional) `preprocessor_config.json`. The checkpoint header is checked against the config
-    /// first: one error lists every missing or mis-shaped tensor.
-    pub fn load(dir: &Path, device: &Device) -> Result<Self, LoadError> {
+    /// first: one error lists every missing or mis-shaped tensor. `gemm` is the projections'
+    /// arithmetic (callers check [`crate::model::gemm::unavailable_reason`] for bf16).
+    pub fn load(dir: &Path, device: &Device, gemm: GemmPrecision) -> Result<Self, LoadError> {
         let cfg: GroundingDinoConfig = read_json(&dir.join("config.json"))?;
         check_config(&cfg)?;
         let weights = dir.join("model.safetensors");
@@ -584,7 +586,7 @@ impl GroundingDino {
         let tokenizer = TextTokenizer::from_file(&dir.join("tokenizer.json"))?;
         // SAFETY: the checkpoint is mapped read-only; it must not be modified while loaded.
         let vb = unsafe { VarBuilder::from_mmaped_safetensors(&[&weights], DType::F32, device)? };
-        Ok(Self::new(vb, cfg, image_cfg, Some(tokenizer))?)
+        Ok(Self::new(vb, cfg, image_cfg, Some(tokenizer), gemm)?)
     }
 
     /// Builds from any `VarBuilder` at the checkpoint root (tensor names as in the hub file). A
@@ -594,15 +596,17 @@ impl GroundingDino {
         cfg: GroundingDinoConfig,
         image_cfg: ImageProcessorConfig,
         tokenizer: Option<TextTokenizer>,
+        gemm: GemmPrecision,
     ) -> candle_core::Result<Self> {
         let m = vb.pp("model");
-        let backbone = SwinBackbone::new(m.pp("backbone.conv_encoder.model"), &cfg.backbone_config)?;
+        let backbone = SwinBackbone::new(m.pp("backbone.conv_encoder.model"), &cfg.backbone_config, gemm)?;
         let neck =
             VisionNeck::new(m.pp("input_proj_vision"), backbone.out_channels(), cfg.d_model, cfg.num_feature_levels)?;
-        let bert = BertModel::new(m.pp("text_backbone"), &cfg.text_config)?;
-        let text_projection = TextProjection::new(m.pp("text_projection"), cfg.text_config.hidden_size, cfg.d_model)?;
-        let encoder = Encoder::new(m.pp("encoder"), &cfg)?;
-        let head = DetectionHead::new(vb.clone(), &cfg)?;
+        let bert = BertModel::new(m.pp("text_backbone"), &cfg.text_config, gemm)?;
+        let text_projection =
+            TextProjection::new(m.pp("text_projection"), cfg.text_config.hidden_size, cfg.d_model, gemm)?;
+        let encoder = Encoder::new(m.pp("encoder"), &cfg, gemm)?;
+        let head = DetectionHead::new(vb.clone(), &cfg, gemm)?;
         Ok(Self {
             device: vb.device().clone(),
             cfg,

@@ -8,6 +8,7 @@ use candle_core::{DType, Device, Module, Result, Storage, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::linear::{linear, Linear};
+use crate::model::gemm::GemmPrecision;
 use crate::model::kernels::scaled_softmax_row_in_place;
 use rayon::prelude::*;
 
@@ -289,15 +290,22 @@ pub struct MultiscaleDeformableAttention {
 }
 
 impl MultiscaleDeformableAttention {
-    pub fn new(vb: VarBuilder, d_model: usize, n_heads: usize, n_levels: usize, n_points: usize) -> Result<Self> {
+    pub fn new(
+        vb: VarBuilder,
+        d_model: usize,
+        n_heads: usize,
+        n_levels: usize,
+        n_points: usize,
+        gemm: GemmPrecision,
+    ) -> Result<Self> {
         if n_heads == 0 || !d_model.is_multiple_of(n_heads) {
             candle_core::bail!("d_model {d_model} not divisible by n_heads {n_heads}");
         }
         Ok(Self {
-            sampling_offsets: linear(d_model, n_heads * n_levels * n_points * 2, vb.pp("sampling_offsets"))?,
-            attention_weights: linear(d_model, n_heads * n_levels * n_points, vb.pp("attention_weights"))?,
-            value_proj: linear(d_model, d_model, vb.pp("value_proj"))?,
-            output_proj: linear(d_model, d_model, vb.pp("output_proj"))?,
+            sampling_offsets: linear(d_model, n_heads * n_levels * n_points * 2, vb.pp("sampling_offsets"), gemm)?,
+            attention_weights: linear(d_model, n_heads * n_levels * n_points, vb.pp("attention_weights"), gemm)?,
+            value_proj: linear(d_model, d_model, vb.pp("value_proj"), gemm)?,
+            output_proj: linear(d_model, d_model, vb.pp("output_proj"), gemm)?,
             d_model,
             n_heads,
             n_levels,

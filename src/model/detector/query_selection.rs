@@ -2,6 +2,7 @@
 //! per encoder cell, scored against the text, the top `num_queries` become the decoder's reference
 //! boxes; the content queries are the learned `query_position_embeddings`.
 
+use crate::model::gemm::GemmPrecision;
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
@@ -123,15 +124,15 @@ pub struct QuerySelection {
 
 impl QuerySelection {
     /// `root` is the checkpoint root (tensor names start with `model.`).
-    pub fn new(root: VarBuilder, cfg: &GroundingDinoConfig) -> Result<Self> {
+    pub fn new(root: VarBuilder, cfg: &GroundingDinoConfig, gemm: GemmPrecision) -> Result<Self> {
         if !cfg.two_stage {
             candle_core::bail!("only two-stage GroundingDINO is supported");
         }
         let m = root.pp("model");
         let d = cfg.d_model;
-        let enc_output = linear(d, d, m.pp("enc_output"))?;
+        let enc_output = linear(d, d, m.pp("enc_output"), gemm)?;
         let enc_output_norm = layer_norm(d, cfg.layer_norm_eps, m.pp("enc_output_norm"))?;
-        let bbox_head = encoder_box_head(root.clone(), cfg)?;
+        let bbox_head = encoder_box_head(root.clone(), cfg, gemm)?;
         let query_embed = if cfg.embedding_init_target {
             Some(m.pp("query_position_embeddings").get((cfg.num_queries, d), "weight")?)
         } else {

@@ -15,6 +15,7 @@ use super::norm::{layer_norm, LayerNorm};
 use super::window_attention::window_attention;
 use super::windows::{gather, scatter_add, WindowGrid};
 use crate::model::gemm::Activation;
+use crate::model::gemm::GemmPrecision;
 
 use crate::model::detector::config::SwinConfig;
 
@@ -109,7 +110,7 @@ struct WindowAttention {
 }
 
 impl WindowAttention {
-    fn new(vb: VarBuilder, dim: usize, heads: usize, ws: usize, qkv_bias: bool) -> Result<Self> {
+    fn new(vb: VarBuilder, dim: usize, heads: usize, ws: usize, qkv_bias: bool, gemm: GemmPrecision) -> Result<Self> {
         let head_dim = dim / heads;
         if head_dim * heads != dim {
             candle_core::bail!("swin: dim {dim} not divisible by {heads} heads");
@@ -129,8 +130,8 @@ impl WindowAttention {
             (Some(q), Some(k), Some(v)) => Some(Tensor::cat(&[&(q * scale)?, &k, &v], 0)?),
             _ => None,
         };
-        let qkv = Linear::new(weight, bias)?;
-        let proj = linear(dim, dim, vb.pp("output").pp("dense"))?;
+        let qkv = Linear::new(weight, bias, gemm)?;
+        let proj = linear(dim, dim, vb.pp("output").pp("dense"), gemm)?;
 
         let n = ws * ws;
         let table = sv.get(((2 * ws - 1) * (2 * ws - 1), heads), "relative_position_bias_table")?;
@@ -192,12 +193,19 @@ struct SwinBlock {
 }
 
 impl SwinBlock {
-    fn new(vb: VarBuilder, cfg: &SwinConfig, dim: usize, heads: usize, shift: usize) -> Result<Self> {
+    fn new(
+        vb: VarBuilder,
+        cfg: &SwinConfig,
+        dim: usize,
+        heads: usize,
+        shift: usize,
+        gemm: GemmPrecision,
+    ) -> Result<Self> {
         let eps = cfg.layer_norm_eps;
         let hidden = (cfg.mlp_ratio * dim as f64) as usize;
         Ok(Self {
             norm_before: layer_norm(dim, eps, vb.pp("layernorm_before"))?,
-            attention: WindowAttention::new(vb.pp("attention"), dim, heads, cfg.window_size, cfg.qkv_bias)?,
+            attention: WindowAttention::new(vb.pp("attention"), dim, heads, cfg.window_size, cfg.qkv_bias, gemm)?,
             norm_after: layer_norm(dim, eps, vb.pp("layernorm_after"))?,
             mlp: FeedForward::new(
                 vb.pp("intermediate").pp("dense"),
@@ -205,6 +213,7 @@ impl SwinBlock {
                 dim,
                 hidden,
                 Activation::GeluErf,
+                gemm,
             )?,
             window: cfg.window_size,
             shift,
@@ -260,10 +269,10 @@ struct PatchMerging {
 }
 
 impl PatchMerging {
-    fn new(vb: VarBuilder, dim: usize) -> Result<Self> {
+    fn new(vb: VarBuilder, dim: usize, gemm: GemmPrecision) -> Result<Self> {
         Ok(Self {
             norm: layer_norm(4 * dim, TORCH_LN_EPS, vb.pp("norm"))?,
-            reduction: linear_no_bias(4 * dim, 2 * dim, vb.pp("reduction"))?,
+            reduction: linear_no_bias(4 * dim, 2 * dim, vb.pp("reduction"), gemm)?,
         })
     }
 
@@ -324,7 +333,8 @@ pub struct SwinBackbone {
 }
 
 impl SwinBackbone {
-    pub fn new(vb: VarBuilder, cfg: &SwinConfig) -> Result<Self> {
+    /// `gemm`: the arithmetic of every projection (the patch embedding, q|k|v, MLPs, merges).
+    pub fn new(vb: VarBuilder, cfg: &SwinConfig, gemm: GemmPrecision) -> Result<Self> {
         let (p, cin, embed) = (cfg.patch_size, cfg.num_channels, cfg.embed_dim);
         let num_layers = cfg.depths.len();
         if cfg.num_heads.len() != num_layers {
@@ -336,7 +346,7 @@ impl SwinBackbone {
         let ev = vb.pp("embeddings");
         let pv = ev.pp("patch_embeddings").pp("projection");
         let w = pv.get((embed, cin, p, p), "weight")?.reshape((embed, cin * p * p))?;
-        let patch_embed = Linear::new(w, Some(pv.get(embed, "bias")?))?;
+        let patch_embed = Linear::new(w, Some(pv.get(embed, "bias")?), gemm)?;
         let embed_norm = layer_norm(embed, TORCH_LN_EPS, ev.pp("norm"))?;
 
         let shift = cfg.window_size / 2;
@@ -345,9 +355,12 @@ impl SwinBackbone {
             let dim = embed << i;
             let lv = vb.pp("encoder").pp("layers").pp(i);
             let blocks = (0..depth)
-                .map(|j| SwinBlock::new(lv.pp("blocks").pp(j), cfg, dim, heads, if j % 2 == 0 { 0 } else { shift }))
+                .map(|j| {
+                    SwinBlock::new(lv.pp("blocks").pp(j), cfg, dim, heads, if j % 2 == 0 { 0 } else { shift }, gemm)
+                })
                 .collect::<Result<Vec<_>>>()?;
-            let downsample = if i + 1 < num_layers { Some(PatchMerging::new(lv.pp("downsample"), dim)?) } else { None };
+            let downsample =
+                if i + 1 < num_layers { Some(PatchMerging::new(lv.pp("downsample"), dim, gemm)?) } else { None };
             stages.push(SwinStage { blocks, downsample, window: cfg.window_size, shift });
         }
 

@@ -7,6 +7,7 @@ use candle_nn::VarBuilder;
 use msg_server::model::detector::config::GroundingDinoConfig;
 use msg_server::model::detector::neck::VisionNeck;
 use msg_server::model::detector::swin::SwinBackbone;
+use msg_server::model::gemm::GemmPrecision;
 use std::collections::HashMap;
 
 const MEAN: [f32; 3] = [0.485, 0.456, 0.406];
@@ -40,7 +41,8 @@ fn load() -> Model {
         VarBuilder::from_mmaped_safetensors(&[dir.join("model.safetensors")], DType::F32, &Device::Cpu)
             .expect("weights")
     };
-    let swin = SwinBackbone::new(vb.pp("model.backbone.conv_encoder.model"), &cfg.backbone_config).expect("swin");
+    let swin = SwinBackbone::new(vb.pp("model.backbone.conv_encoder.model"), &cfg.backbone_config, GemmPrecision::F32)
+        .expect("swin");
     let neck =
         VisionNeck::new(vb.pp("model.input_proj_vision"), swin.out_channels(), cfg.d_model, cfg.num_feature_levels)
             .expect("neck");

@@ -12,6 +12,7 @@ use msg_server::model::detector::decoder::{Decoder, DetectionHead, Memory};
 use msg_server::model::detector::heads::{encoder_box_head, resolve_box_head_prefix, BoxHeads};
 use msg_server::model::detector::postprocess::{detections, detections_with, PromptTokens, Thresholds};
 use msg_server::model::detector::query_selection::{flatten_masks, valid_ratios, QuerySelection};
+use msg_server::model::gemm::GemmPrecision;
 
 const CASE: &str = "41069025_589.877";
 const MAX_TOL: f32 = 1e-3;
@@ -78,7 +79,7 @@ fn query_selection_matches_fixture() -> anyhow::Result<()> {
     let cfg = cfg();
     let exp = common::expected(CASE);
     let (shapes, masks) = levels(&exp);
-    let qs = QuerySelection::new(vb_from(&weights_path()), &cfg)?;
+    let qs = QuerySelection::new(vb_from(&weights_path()), &cfg, GemmPrecision::F32)?;
     let mask_flatten = flatten_masks(&masks)?;
     let out = qs.forward(
         &exp["encoder_last_hidden_state_vision"],
@@ -173,7 +174,7 @@ fn decoder_matches_fixture() -> anyhow::Result<()> {
     let exp = common::expected(CASE);
     let (shapes, mask_flatten, vr) = memory_inputs(&exp);
     let vb = vb_from(&weights_path());
-    let decoder = Decoder::new(vb.clone(), &cfg)?;
+    let decoder = Decoder::new(vb.clone(), &cfg, GemmPrecision::F32)?;
     let target =
         vb.pp("model.query_position_embeddings").get((cfg.num_queries, cfg.d_model), "weight")?.unsqueeze(0)?;
     let mem = Memory {
@@ -201,7 +202,7 @@ fn decoder_matches_fixture() -> anyhow::Result<()> {
 
     // Query selection + decoder + heads end to end from the encoder outputs. Queries whose rank
     // is decided by a near-tie (see check_topk_order) are left out of the comparison.
-    let head = DetectionHead::new(vb, &cfg)?;
+    let head = DetectionHead::new(vb, &cfg, GemmPrecision::F32)?;
     let t0 = std::time::Instant::now();
     let full = head.forward(&mem)?;
     println!("query selection + decoder + heads: {:?}", t0.elapsed());
@@ -276,7 +277,7 @@ fn box_head_forms_load_identically() -> anyhow::Result<()> {
         return Ok(());
     }
     let cfg = cfg();
-    let reference = BoxHeads::new(vb_from(&weights_path()), &cfg)?;
+    let reference = BoxHeads::new(vb_from(&weights_path()), &cfg, GemmPrecision::F32)?;
     let x = Tensor::randn(0f32, 1.0, (2, 7, cfg.d_model), &Device::Cpu)?;
     let want: Vec<Tensor> = (0..cfg.decoder_layers).map(|i| reference.layer(i).unwrap().forward(&x).unwrap()).collect();
     let n = cfg.decoder_layers;
@@ -297,26 +298,26 @@ fn box_head_forms_load_identically() -> anyhow::Result<()> {
     for (tag, map) in forms {
         let path = rewrite_box_heads(tag, map)?;
         let vb = vb_from(&path);
-        let heads = BoxHeads::new(vb.clone(), &cfg)?;
+        let heads = BoxHeads::new(vb.clone(), &cfg, GemmPrecision::F32)?;
         for (i, w) in want.iter().enumerate() {
             let (max, _) = common::errors(&heads.layer(i)?.forward(&x)?, w);
             assert_eq!(max, 0.0, "{tag}: layer {i}");
         }
         // Whole decoder loads from every form too.
-        Decoder::new(vb, &cfg)?;
+        Decoder::new(vb, &cfg, GemmPrecision::F32)?;
         println!("box head form {tag}: ok ({})", resolve_box_head_prefix(&vb_from(&path), 1, true)?);
         std::fs::remove_file(&path)?;
     }
     // No box head at all: a clear error, not a panic.
     let path = rewrite_box_heads("none", |_| vec![])?;
-    assert!(BoxHeads::new(vb_from(&path), &cfg).is_err());
+    assert!(BoxHeads::new(vb_from(&path), &cfg, GemmPrecision::F32).is_err());
     // Untied heads must not borrow layer 0's.
     let mut untied = cfg.clone();
     untied.decoder_bbox_embed_share = false;
     let once = rewrite_box_heads("once", |r| vec![format!("bbox_embed.0.{r}")])?;
-    assert!(BoxHeads::new(vb_from(&once), &untied).is_err());
+    assert!(BoxHeads::new(vb_from(&once), &untied, GemmPrecision::F32).is_err());
     // Encoder head: its own tensors, or (when tied) the decoder's.
-    let enc = encoder_box_head(vb_from(&weights_path()), &cfg)?;
+    let enc = encoder_box_head(vb_from(&weights_path()), &cfg, GemmPrecision::F32)?;
     let own = vb_from(&weights_path()).pp("model.encoder_output_bbox_embed");
     assert!(own.contains_tensor("layers.2.bias"));
     let _ = enc.forward(&x)?;
@@ -330,10 +331,10 @@ fn box_head_forms_load_identically() -> anyhow::Result<()> {
         safetensors::serialize_to_file(keep, None, &p)?;
         p
     };
-    let enc_tied = encoder_box_head(vb_from(&no_enc), &tied)?;
+    let enc_tied = encoder_box_head(vb_from(&no_enc), &tied, GemmPrecision::F32)?;
     let (max, _) = common::errors(&enc_tied.forward(&x)?, &want[0]);
     assert_eq!(max, 0.0);
-    assert!(encoder_box_head(vb_from(&no_enc), &cfg).is_err());
+    assert!(encoder_box_head(vb_from(&no_enc), &cfg, GemmPrecision::F32).is_err());
     for p in [path, once, no_enc] {
         std::fs::remove_file(p)?;
     }
@@ -462,7 +463,7 @@ fn batch_of_two_matches_single() -> anyhow::Result<()> {
     let cfg = cfg();
     let exp = common::expected(CASE);
     let (shapes, mask_flatten, vr) = memory_inputs(&exp);
-    let head = DetectionHead::new(vb_from(&weights_path()), &cfg)?;
+    let head = DetectionHead::new(vb_from(&weights_path()), &cfg, GemmPrecision::F32)?;
     let two = |t: &Tensor| Tensor::cat(&[t, t], 0).unwrap();
     let single = Memory {
         vision: &exp["encoder_last_hidden_state_vision"],

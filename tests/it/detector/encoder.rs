@@ -6,6 +6,7 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
 use msg_server::model::detector::config::GroundingDinoConfig;
 use msg_server::model::detector::encoder::Encoder;
+use msg_server::model::gemm::GemmPrecision;
 
 /// `F.interpolate(mask[None].float(), size=(h, w))` (mode "nearest"): source index floor(dst * in / out) in f32.
 fn nearest_mask(mask: &Tensor, h: usize, w: usize) -> anyhow::Result<Tensor> {
@@ -46,7 +47,7 @@ fn encoder_matches_fixture() -> anyhow::Result<()> {
     let proj = candle_nn::linear(cfg.text_config.hidden_size, cfg.d_model, vb.pp("model.text_projection"))?;
     let text = proj.forward(&get("text_backbone_last_hidden_state"))?;
 
-    let encoder = Encoder::new(vb.pp("model.encoder"), &cfg)?;
+    let encoder = Encoder::new(vb.pp("model.encoder"), &cfg, GemmPrecision::F32)?;
     let t0 = std::time::Instant::now();
     let out = encoder.forward(
         &features,

@@ -17,6 +17,7 @@ use msg_server::model::detector::model::{
 use msg_server::model::detector::postprocess::Thresholds;
 use msg_server::model::detector::preprocess::{ImageProcessorConfig, Rgb8};
 use msg_server::model::detector::text::TextBatch;
+use msg_server::model::gemm::GemmPrecision;
 
 const MAX_TOL: f32 = 1e-3;
 const MEAN_TOL: f32 = 5e-5;
@@ -38,7 +39,7 @@ fn thresholds(run: &serde_json::Value) -> Thresholds {
 }
 
 /// `inputs/...` lives in the fixture dir; bare frame names somewhere under the video's folder.
-fn image_path(name: &str) -> PathBuf {
+pub(super) fn image_path(name: &str) -> PathBuf {
     if name.starts_with("inputs/") {
         return common::fixtures().join(name);
     }
@@ -56,14 +57,14 @@ fn image_path(name: &str) -> PathBuf {
     find(&root, name).unwrap_or_else(|| panic!("image {name} not found under {}", root.display()))
 }
 
-fn load_rgb(path: &Path) -> Rgb8 {
+pub(super) fn load_rgb(path: &Path) -> Rgb8 {
     let img = image::open(path).expect("decode").to_rgb8();
     let (w, h) = img.dimensions();
     Rgb8::new(w as usize, h as usize, img.into_raw()).expect("rgb")
 }
 
 fn model() -> GroundingDino {
-    GroundingDino::load(&common::model_dir(), &Device::Cpu).expect("load")
+    GroundingDino::load(&common::model_dir(), &Device::Cpu, GemmPrecision::F32).expect("load")
 }
 
 fn check(name: &str, got: &Tensor, want: &Tensor, failures: &mut Vec<String>) {
@@ -622,7 +623,7 @@ fn box_head_layouts_and_int64_buffers_load_identically() {
         };
         let header = read_safetensors_header(&dir.join("model.safetensors")).unwrap();
         let n_i64 = header.values().filter(|h| h.dtype == "I64").count();
-        let m = GroundingDino::load(&dir, &Device::Cpu).unwrap_or_else(|e| panic!("{layout}: {e}"));
+        let m = GroundingDino::load(&dir, &Device::Cpu, GemmPrecision::F32).unwrap_or_else(|e| panic!("{layout}: {e}"));
         let (logits, boxes) = run(&m);
         let (ml, _) = common::errors(&logits, &want_logits);
         let (mb, _) = common::errors(&boxes, &want_boxes);
@@ -654,7 +655,7 @@ fn missing_and_misshaped_tensors_are_all_named() {
         |n| if n == missing || n == misshaped || n == missing2 { vec![] } else { vec![n.to_string()] },
         &extra,
     );
-    let err = match GroundingDino::load(&dir, &Device::Cpu) {
+    let err = match GroundingDino::load(&dir, &Device::Cpu, GemmPrecision::F32) {
         Ok(_) => panic!("a broken checkpoint loaded"),
         Err(e) => e,
     };
@@ -728,7 +729,7 @@ fn expected_tensor_list_matches_constructors_and_checkpoint() {
     let seen = std::sync::Arc::new(Mutex::new(Vec::new()));
     let rec = Recorder { present: header.keys().cloned().collect(), seen: seen.clone() };
     let vb = VarBuilder::from_backend(Box::new(rec), DType::F32, Device::Cpu);
-    GroundingDino::new(vb, cfg.clone(), ImageProcessorConfig::default(), None).expect("build");
+    GroundingDino::new(vb, cfg.clone(), ImageProcessorConfig::default(), None, GemmPrecision::F32).expect("build");
     let mut got: Vec<(String, Vec<usize>)> = seen.lock().unwrap().clone();
     got.sort();
     got.dedup();

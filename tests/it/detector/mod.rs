@@ -3,6 +3,7 @@
 #![allow(dead_code)]
 
 mod backbone;
+mod bf16_agreement;
 mod common;
 mod decoder;
 mod encoder;

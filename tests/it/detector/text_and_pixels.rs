@@ -10,6 +10,7 @@ use msg_server::model::detector::preprocess::{
     preprocess, resize_bilinear_u8, target_size, ImageProcessorConfig, Rgb8,
 };
 use msg_server::model::detector::text::{normalize_caption, TextBatch, TextError, TextTokenizer};
+use msg_server::model::gemm::GemmPrecision;
 use std::path::PathBuf;
 
 const CASES: [&str; 4] = ["41069025_589.877", "41069025_689.353", "large", "batch"];
@@ -224,9 +225,14 @@ fn bert_matches_fixture() {
     let vb = unsafe {
         VarBuilder::from_mmaped_safetensors(&[dir.join("model.safetensors")], DType::F32, &Device::Cpu).expect("vb")
     };
-    let bert = BertModel::new(vb.pp("model").pp("text_backbone"), &cfg.text_config).expect("bert");
-    let proj = TextProjection::new(vb.pp("model").pp("text_projection"), cfg.text_config.hidden_size, cfg.d_model)
-        .expect("proj");
+    let bert = BertModel::new(vb.pp("model").pp("text_backbone"), &cfg.text_config, GemmPrecision::F32).expect("bert");
+    let proj = TextProjection::new(
+        vb.pp("model").pp("text_projection"),
+        cfg.text_config.hidden_size,
+        cfg.d_model,
+        GemmPrecision::F32,
+    )
+    .expect("proj");
 
     let run = run_json();
     let p = tokenizer().encode(run["prompt"].as_str().expect("prompt")).expect("encode");

@@ -90,7 +90,12 @@ impl TestServer {
         };
         let detector_loader = opts.detector.clone().map(|dir| -> msg_server::engine::DetectorLoader {
             Box::new(move || {
-                msg_server::model::spec::load_detector(&dir.display().to_string(), &candle_core::Device::Cpu, 800)
+                msg_server::model::spec::load_detector(
+                    &dir.display().to_string(),
+                    &candle_core::Device::Cpu,
+                    800,
+                    msg_server::model::gemm::Numerics::from(candle_core::DType::F32),
+                )
             })
         });
         let engine =
