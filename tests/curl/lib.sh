@@ -91,8 +91,14 @@ expect_error() {
     local status rc=0
     # A refused upload may be answered before the server has read all of it, which then
     # closes the connection: curl exits non-zero (55/56) although the answer arrived. Under
-    # `set -e` that ended the script without a word; the answer is what is checked.
-    status="$(curl -s -o "$WORK/error.json" -w '%{http_code}' "$@")" || rc=$?
+    # `set -e` that ended the script without a word; the answer is what is checked. When the
+    # close cuts curl's send short it reports status 000 even so: the status line it received
+    # is then read from the dumped headers.
+    rm -f "$WORK/error.headers"
+    status="$(curl -s -D "$WORK/error.headers" -o "$WORK/error.json" -w '%{http_code}' "$@")" || rc=$?
+    if [ "$status" = "000" ] && [ -s "$WORK/error.headers" ]; then
+        status="$(awk '{ sub(/\r$/, "") } toupper($1) ~ /^HTTP\// { code = $2 } END { print code }' "$WORK/error.headers")"
+    fi
     [ "$status" = "$want_status" ] || fail "expected $want_status $want_type, got $status (curl exit $rc): $(cat "$WORK/error.json")"
     python3 - "$WORK/error.json" "$want_type" <<'PY' || fail "bad error body for $want_type: $(cat "$WORK/error.json")"
 import json, sys
