@@ -15,7 +15,7 @@ use msg_server::model::detector::text::TextBatch;
 use msg_server::model::gemm::{GemmPrecision, HAS_MKL};
 
 use super::common;
-use super::end_to_end::{image_path, load_rgb};
+use super::end_to_end::{image_path, load_rgb, run_json};
 
 /// PyTorch 2.16 bf16 autocast on the same three frames (`bench/torch_gdino_bf16_drift.py`):
 /// vision 0.022-0.036, text 0.009-0.011. msg-server may drift at most twice as far.
@@ -47,8 +47,7 @@ fn bf16_encoder_states_stay_within_twice_pytorchs_drift() {
     }
     let f32_model = GroundingDino::load(&dir, &Device::Cpu, GemmPrecision::F32).expect("f32 detector");
     let bf16_model = GroundingDino::load(&dir, &Device::Cpu, GemmPrecision::Bf16).expect("bf16 detector");
-    let run: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(common::fixtures().join("expected/run.json")).unwrap()).unwrap();
+    let run = run_json();
     let prompt = f32_model.prompt(run["prompt"].as_str().expect("prompt")).expect("prompt");
     let text = TextBatch::new(vec![prompt], &Device::Cpu).expect("text batch");
     let mut cases = 0;

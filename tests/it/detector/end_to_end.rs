@@ -26,7 +26,7 @@ const MEAN_TOL: f32 = 5e-5;
 /// padded batch) by more.
 const NEAR_TIE: f32 = MAX_TOL;
 
-fn run_json() -> serde_json::Value {
+pub(super) fn run_json() -> serde_json::Value {
     let text = std::fs::read_to_string(common::fixtures().join("expected/run.json")).expect("run.json");
     serde_json::from_str(&text).expect("run.json parses")
 }
