@@ -27,7 +27,11 @@ use serde_json::{json, Value};
 const VIDEO: &str = "41069025";
 /// Every 8th frame keeps the browser-side layout quick while covering the whole video.
 const FRAME_STRIDE: usize = 8;
-const CHROMIUM_TIMEOUT: Duration = Duration::from_secs(30);
+/// A guard against a hung browser, not a speed limit (the tests that time the page measure
+/// it at the server). A `--virtual-time-budget` run ends when the page goes idle, which takes
+/// longer in real time on a slow machine: with the million-edge session under CI's parallel
+/// tests on a 2-vCPU machine running at half its usual speed, 30 s was once not enough.
+const CHROMIUM_TIMEOUT: Duration = Duration::from_secs(120);
 
 fn find_chromium() -> Option<PathBuf> {
     let candidates: Vec<PathBuf> = match std::env::var_os("MSG_CHROMIUM") {
