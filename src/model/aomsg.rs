@@ -5,8 +5,8 @@
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::{LayerNorm, Linear, VarBuilder};
 
-use super::dense::Dense;
-use super::gemm::GemmPrecision;
+use super::kernels::dense::Dense;
+use super::kernels::gemm::GemmPrecision;
 use super::preprocess::MODEL_SIZE;
 
 /// Decoder dimensions. Everything but `num_heads` is read off the tensor shapes; the
@@ -143,7 +143,7 @@ impl DecoderLayer {
     fn forward(&self, x: &Tensor, memory: &Tensor, query_bias: &Tensor) -> Result<Tensor> {
         let x = self.norm1.forward(&(x + self.self_attn.forward(x, x, Some(query_bias))?)?)?;
         let x = self.norm2.forward(&(&x + self.cross_attn.forward(&x, memory, None)?)?)?;
-        let ff = self.linear2.forward(&super::ops::gelu_erf(&self.linear1.forward(&x)?)?)?;
+        let ff = self.linear2.forward(&super::kernels::ops::gelu_erf(&self.linear1.forward(&x)?)?)?;
         self.norm3.forward(&(x + ff)?)
     }
 }

@@ -6,9 +6,9 @@
 use candle_core::{DType, Device, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
-use super::dense::{Dense, Mlp, SelfAttention};
-use super::gemm::GemmPrecision;
-use super::ops::{add_scaled, LayerNorm};
+use super::kernels::dense::{Dense, Mlp, SelfAttention};
+use super::kernels::gemm::GemmPrecision;
+use super::kernels::ops::{add_scaled, LayerNorm};
 use std::collections::HashMap;
 use std::sync::Mutex;
 
@@ -251,7 +251,7 @@ impl Ffn {
             let hidden = cfg.mlp_hidden();
             Ok(Ffn::Mlp(Mlp {
                 fc1: Dense::linear(vb.pp("fc1"), d, hidden, gemm)?,
-                act: super::gemm::Activation::GeluErf,
+                act: super::kernels::gemm::Activation::GeluErf,
                 fc2: Dense::linear(vb.pp("fc2"), hidden, d, gemm)?,
             }))
         }
@@ -312,11 +312,11 @@ impl Layer {
 
     /// This layer's parameters for the fused slice kernel, when every part runs on MKL.
     #[cfg(msg_mkl)]
-    fn fused(&self) -> Option<super::fused_layer::LayerParts<'_>> {
+    fn fused(&self) -> Option<super::kernels::fused_layer::LayerParts<'_>> {
         let Ffn::Mlp(mlp) = &self.ffn else { return None };
         let (scale1, scale2) = self.scales_f32.as_ref()?;
         let core = &self.attention.core;
-        Some(super::fused_layer::LayerParts {
+        Some(super::kernels::fused_layer::LayerParts {
             norm1: &self.norm1,
             qkv: self.attention.qkv.mkl_projection()?,
             heads: core.heads,
@@ -436,7 +436,7 @@ impl Dinov2 {
     }
 
     /// The encoder layers; with `fuse`, fused per layer where this build and the weights
-    /// allow (same arithmetic, fewer passes over memory: `fused_layer.rs`).
+    /// allow (same arithmetic, fewer passes over memory: `kernels/fused_layer.rs`).
     fn encode(&self, mut hidden: Tensor, fuse: bool) -> Result<Tensor> {
         #[cfg(msg_mkl)]
         if fuse && hidden.device().is_cpu() && hidden.dtype() == DType::F32 {
@@ -444,7 +444,7 @@ impl Dinov2 {
                 let (b, n, d) = hidden.dims3()?;
                 let mut h: Vec<f32> = hidden.flatten_all()?.to_vec1()?;
                 for p in &parts {
-                    h = super::fused_layer::forward(&h, b, n, p);
+                    h = super::kernels::fused_layer::forward(&h, b, n, p);
                 }
                 return Tensor::from_vec(h, (b, n, d), hidden.device());
             }
@@ -482,7 +482,7 @@ mod tests {
         // 3 images of 1 + 8 x 8 tokens: 195 rows, one block per thread, the last one short.
         let hidden = Tensor::randn(0f32, 1.0, (3, 65, 64), &Device::Cpu).unwrap();
         for (gemm, tol) in [(GemmPrecision::F32, 0.0f32), (GemmPrecision::Bf16, 1e-6)] {
-            if super::super::gemm::unavailable_reason(gemm).is_some() {
+            if super::super::kernels::gemm::unavailable_reason(gemm).is_some() {
                 continue;
             }
             let model = random_model(gemm);

@@ -251,7 +251,7 @@ impl Embedder {
         dinov2_dir: &std::path::Path,
         aomsg_file: Option<&std::path::Path>,
         device: &Device,
-        numerics: impl Into<super::gemm::Numerics>,
+        numerics: impl Into<super::kernels::gemm::Numerics>,
     ) -> std::result::Result<Self, super::weights::WeightsError> {
         use super::weights::{dinov2_weights_file, load_aomsg, load_dinov2, WeightsError};
         let numerics = numerics.into();

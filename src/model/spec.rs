@@ -7,8 +7,8 @@ use candle_core::{DType, Device};
 
 use super::detector::{self, Detector, DetectorSettings};
 use super::embedder::{Embedder, Mode};
-use super::gemm::{self, GemmPrecision, Numerics};
-use super::hub::{self, DEFAULT_AOMSG, DEFAULT_DINOV2};
+use super::kernels::gemm::{self, GemmPrecision, Numerics};
+use super::weights::hub::{self, DEFAULT_AOMSG, DEFAULT_DINOV2};
 
 /// Numeric precision of the model weights and activations.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]

@@ -5,8 +5,8 @@ use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::linear::{linear, Linear};
-use crate::model::dense::SelfAttention;
-use crate::model::gemm::GemmPrecision;
+use crate::model::kernels::dense::SelfAttention;
+use crate::model::kernels::gemm::GemmPrecision;
 
 /// `GroundingDinoMultiheadAttention` (nn.MultiheadAttention, batch first, additive mask).
 #[derive(Clone, Debug)]

@@ -6,7 +6,7 @@ use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{embedding, layer_norm, Embedding, LayerNorm, VarBuilder};
 
 use super::linear::{linear, Linear};
-use crate::model::gemm::GemmPrecision;
+use crate::model::kernels::gemm::GemmPrecision;
 
 struct BertEmbeddings {
     word: Embedding,

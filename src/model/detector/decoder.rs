@@ -7,7 +7,7 @@ use candle_nn::VarBuilder;
 
 use super::ffn::FeedForward;
 use super::norm::{layer_norm, LayerNorm};
-use crate::model::gemm::{Activation, GemmPrecision};
+use crate::model::kernels::gemm::{Activation, GemmPrecision};
 
 use crate::model::detector::attention::MultiheadAttention;
 use crate::model::detector::config::GroundingDinoConfig;

@@ -11,8 +11,8 @@ use candle_nn::VarBuilder;
 
 use super::ffn::FeedForward;
 use super::norm::{layer_norm, LayerNorm};
-use crate::model::gemm::{Activation, GemmPrecision};
-use crate::model::ops::{add, add_scaled};
+use crate::model::kernels::gemm::{Activation, GemmPrecision};
+use crate::model::kernels::ops::{add, add_scaled};
 
 use super::linear::{linear, Linear};
 

@@ -8,8 +8,8 @@ use std::sync::Arc;
 use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::model::dense::{Dense, Mlp};
-use crate::model::gemm::{Activation, GemmPrecision};
+use crate::model::kernels::dense::{Dense, Mlp};
+use crate::model::kernels::gemm::{Activation, GemmPrecision};
 
 /// Shared, so the layers that hold one stay `Clone`.
 #[derive(Clone)]

@@ -10,9 +10,9 @@ use candle_core::{Result, Tensor};
 use rayon::prelude::*;
 
 use super::ms_deform_attn::with_f32_slice;
-use crate::model::gemm::mkl::sgemm;
-use crate::model::gemm::Operand;
-use crate::model::kernels::scaled_softmax_row_in_place;
+use crate::model::kernels::gemm::mkl::sgemm;
+use crate::model::kernels::gemm::Operand;
+use crate::model::kernels::rows::scaled_softmax_row_in_place;
 
 /// Rows of one product task: enough for MKL's blocking, small enough to spread ~18k image
 /// tokens over the pool.

@@ -2,7 +2,7 @@
 //! class head (`GroundingDinoContrastiveEmbedding`), plus the resolver that finds the tied box
 //! head under whichever name a checkpoint stores it.
 
-use crate::model::gemm::GemmPrecision;
+use crate::model::kernels::gemm::GemmPrecision;
 use candle_core::{Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 

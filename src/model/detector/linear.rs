@@ -13,8 +13,8 @@ use std::sync::Arc;
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::model::dense::Dense;
-use crate::model::gemm::GemmPrecision;
+use crate::model::kernels::dense::Dense;
+use crate::model::kernels::gemm::GemmPrecision;
 
 /// Shared, so the layers that hold one stay `Clone` as with candle_nn's (whose tensors are
 /// shared too).

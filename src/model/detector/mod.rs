@@ -41,7 +41,7 @@ use candle_core::Device;
 pub use model::{DetectError, FrameDetections, GroundingDino, LoadError};
 pub use postprocess::{Detection, Thresholds};
 
-use crate::model::gemm::GemmPrecision;
+use crate::model::kernels::gemm::GemmPrecision;
 use crate::model::preprocess::RgbFrame;
 
 /// The paper's ARKitScenes classes, the prompt its "w/ GDino" results use.

@@ -13,14 +13,14 @@ use candle_nn::VarBuilder;
 
 use crate::model::detector::bert::{BertModel, TextProjection};
 use crate::model::detector::config::GroundingDinoConfig;
-use crate::model::detector::decoder::{DetectionHead, Memory};
+use crate::model::detector::decoder::{DetectionHead, DetectionOutput, Memory};
 use crate::model::detector::encoder::{Encoder, EncoderOutput};
 use crate::model::detector::neck::VisionNeck;
 use crate::model::detector::postprocess::{detections_with, wordpiece_decode, Detection, PromptTokens, Thresholds};
 use crate::model::detector::preprocess::{preprocess, ImageProcessorConfig, PixelBatch, Rgb8};
 use crate::model::detector::swin::SwinBackbone;
 use crate::model::detector::text::{Prompt, TextBatch, TextError, TextTokenizer, MAX_TEXT_LEN};
-use crate::model::gemm::GemmPrecision;
+use crate::model::kernels::gemm::GemmPrecision;
 
 /// Header entries (dtypes) that can be loaded as f32 weights.
 const FLOAT_DTYPES: [&str; 4] = ["F32", "F16", "BF16", "F64"];
@@ -524,20 +524,8 @@ impl Encoded {
 /// `GroundingDinoObjectDetectionOutput` (fixture names) plus the encoder-side intermediates.
 #[derive(Clone, Debug)]
 pub struct ModelOutput {
-    /// [B, Q, 256], -inf where no token.
-    pub logits: Tensor,
-    /// [B, Q, 4] cxcywh in [0, 1].
-    pub pred_boxes: Tensor,
-    /// [B, Q, d].
-    pub last_hidden_state: Tensor,
-    /// [B, Q, 4].
-    pub init_reference_points: Tensor,
-    /// [B, layers, Q, 4].
-    pub intermediate_reference_points: Tensor,
-    /// [B, layers, Q, d].
-    pub intermediate_hidden_states: Tensor,
-    /// [B, Q] u32 selected proposal indices into the flattened encoder tokens.
-    pub topk_proposals: Tensor,
+    /// The decoder's and heads' outputs (logits, boxes, reference points, hidden states).
+    pub detection: DetectionOutput,
     /// [B, S, d].
     pub encoder_last_hidden_state_vision: Tensor,
     /// [B, T, d].
@@ -572,7 +560,7 @@ impl GroundingDino {
     /// Loads a Hugging Face folder: `config.json`, `model.safetensors`, `tokenizer.json` and
     /// (optional) `preprocessor_config.json`. The checkpoint header is checked against the config
     /// first: one error lists every missing or mis-shaped tensor. `gemm` is the projections'
-    /// arithmetic (callers check [`crate::model::gemm::unavailable_reason`] for bf16).
+    /// arithmetic (callers check [`crate::model::kernels::gemm::unavailable_reason`] for bf16).
     pub fn load(dir: &Path, device: &Device, gemm: GemmPrecision) -> Result<Self, LoadError> {
         let cfg: GroundingDinoConfig = read_json(&dir.join("config.json"))?;
         check_config(&cfg)?;
@@ -711,13 +699,7 @@ impl GroundingDino {
         let out = self.head.forward(&encoded.memory())?;
         times.decoder = t.elapsed();
         Ok(ModelOutput {
-            logits: out.logits,
-            pred_boxes: out.pred_boxes,
-            last_hidden_state: out.last_hidden_state,
-            init_reference_points: out.init_reference_points,
-            intermediate_reference_points: out.intermediate_reference_points,
-            intermediate_hidden_states: out.intermediate_hidden_states,
-            topk_proposals: out.topk_proposals,
+            detection: out,
             encoder_last_hidden_state_vision: encoded.encoder.vision.clone(),
             encoder_last_hidden_state_text: encoded.encoder.text.clone(),
             encoded,
@@ -834,7 +816,7 @@ impl GroundingDino {
         let pixels = self.preprocess(images)?;
         let text = TextBatch::new(vec![prompt.clone(); images.len()], &self.device)?;
         let out = self.forward(&pixels.pixel_values, &pixels.pixel_mask, &text)?;
-        self.postprocess(&out.logits, &out.pred_boxes, prompt, &pixels.original_sizes, th)
+        self.postprocess(&out.detection.logits, &out.detection.pred_boxes, prompt, &pixels.original_sizes, th)
     }
 }
 

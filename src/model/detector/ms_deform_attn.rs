@@ -8,8 +8,8 @@ use candle_core::{DType, Device, Module, Result, Storage, Tensor, D};
 use candle_nn::VarBuilder;
 
 use super::linear::{linear, Linear};
-use crate::model::gemm::GemmPrecision;
-use crate::model::kernels::scaled_softmax_row_in_place;
+use crate::model::kernels::gemm::GemmPrecision;
+use crate::model::kernels::rows::scaled_softmax_row_in_place;
 use rayon::prelude::*;
 
 /// Runs `f` on the contiguous f32 data of a CPU tensor without copying it.
@@ -35,7 +35,7 @@ struct ValueMap<'a> {
     head_dim: usize,
 }
 
-crate::model::kernels::multiversion! {
+crate::model::kernels::rows::multiversion! {
     /// One query's output (`out`, `H * Dh`): for each head, the attention-weighted bilinear
     /// samples of its `L * P` points. `loc` is `[H, L, P, 2]` in grid_sample's [0, 1] convention
     /// (align_corners=False, zero padding), `weights` `[H, L, P]`.

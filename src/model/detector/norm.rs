@@ -1,11 +1,11 @@
 //! The detector's `nn.LayerNorm`: candle_nn's `layer_norm` checkpoint names (`weight`, `bias`)
-//! run by the project's row-parallel kernel ([`crate::model::ops::LayerNorm`]), which the
+//! run by the project's row-parallel kernel ([`crate::model::kernels::ops::LayerNorm`]), which the
 //! backbone uses too, on f32 CPU tensors; other devices and dtypes keep candle_nn's.
 
 use candle_core::Result;
 use candle_nn::VarBuilder;
 
-pub use crate::model::ops::LayerNorm;
+pub use crate::model::kernels::ops::LayerNorm;
 
 /// `weight` and `bias` (both `dim`) under `vb`.
 pub fn layer_norm(dim: usize, eps: f64, vb: VarBuilder) -> Result<LayerNorm> {

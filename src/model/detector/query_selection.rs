@@ -2,7 +2,7 @@
 //! per encoder cell, scored against the text, the top `num_queries` become the decoder's reference
 //! boxes; the content queries are the learned `query_position_embeddings`.
 
-use crate::model::gemm::GemmPrecision;
+use crate::model::kernels::gemm::GemmPrecision;
 use candle_core::{DType, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 

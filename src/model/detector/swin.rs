@@ -14,8 +14,8 @@ use super::ms_deform_attn::with_f32_slice;
 use super::norm::{layer_norm, LayerNorm};
 use super::window_attention::window_attention;
 use super::windows::{gather, scatter_add, WindowGrid};
-use crate::model::gemm::Activation;
-use crate::model::gemm::GemmPrecision;
+use crate::model::kernels::gemm::Activation;
+use crate::model::kernels::gemm::GemmPrecision;
 
 use crate::model::detector::config::SwinConfig;
 
@@ -234,7 +234,7 @@ impl SwinBlock {
         } else {
             self.attend_with_tensor_ops(x, mask)?
         };
-        crate::model::ops::add(&x, &self.mlp.forward(&self.norm_after.forward(&x)?)?)
+        crate::model::kernels::ops::add(&x, &self.mlp.forward(&self.norm_after.forward(&x)?)?)
     }
 
     /// The same as the CPU path's gather, attention and scatter, for other devices.

@@ -9,7 +9,7 @@
 
 use rayon::prelude::*;
 
-use crate::model::kernels::scaled_softmax_row_in_place;
+use crate::model::kernels::rows::scaled_softmax_row_in_place;
 
 /// The attention of `windows` windows of `n` tokens, from `qkv` rows of `3 * heads * hd`
 /// values (q already scaled by 1/sqrt(hd)): `bias` is `[heads, n, n]`, `mask` (shifted
@@ -48,7 +48,7 @@ struct Scratch {
     ctx: Vec<f32>,
 }
 
-crate::model::kernels::multiversion! {
+crate::model::kernels::rows::multiversion! {
     /// One window: `qkv` its `[n, 3c]` rows, `out` its `[n, c]` context.
     fn attend_window(qkv: &[f32], heads: usize, bias: &[f32], mask: Option<&[f32]>, scratch: &mut Scratch, out: &mut [f32]) {
         let Scratch { k_t, row, ctx } = scratch;

@@ -6,7 +6,7 @@
 
 use rayon::prelude::*;
 
-use crate::model::ops::LayerNorm;
+use crate::model::kernels::ops::LayerNorm;
 
 /// One block's windows over a `[b, h, w, c]` map: `ws` x `ws` windows over the map padded
 /// to whole windows, after rolling it by `-shift` on both axes.

@@ -13,7 +13,7 @@ const CHUNK: usize = 1 << 14;
 
 use std::mem::MaybeUninit;
 
-use super::kernels::{
+use super::rows::{
     add_scaled_rows, assume_init_mut, gelu_erf_slice, layer_norm_row, par_fill, scaled_softmax_row_in_place,
 };
 
@@ -130,8 +130,8 @@ impl LayerNorm {
         );
         row.resize(d, 0.0);
         for (o, x) in out.chunks_mut(d).zip(x.chunks(d)) {
-            layer_norm_row(x, &self.weight, &self.bias, self.eps, super::kernels::as_uninit_mut(row));
-            super::kernels::to_bf16(row, o);
+            layer_norm_row(x, &self.weight, &self.bias, self.eps, super::rows::as_uninit_mut(row));
+            super::rows::to_bf16(row, o);
         }
     }
 
@@ -219,7 +219,7 @@ impl candle_core::CustomOp2 for AddScaled {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::model::kernels::{erf_f32, exp_f32, scaled_softmax_portable};
+    use crate::model::kernels::rows::{erf_f32, exp_f32, scaled_softmax_portable};
     use candle_core::Device;
 
     #[test]
@@ -247,9 +247,9 @@ mod tests {
                 scaled_softmax_portable(&mut portable, scale);
                 let mut avx2 = row.clone();
                 #[cfg(target_arch = "x86_64")]
-                if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                if crate::model::kernels::cpu::has_avx2_fma() {
                     // SAFETY: avx2 and fma were detected just above.
-                    unsafe { crate::model::kernels::avx2::scaled_softmax_in_place(&mut avx2, scale) };
+                    unsafe { crate::model::kernels::rows::avx2::scaled_softmax_in_place(&mut avx2, scale) };
                 } else {
                     avx2.clone_from(&portable);
                 }

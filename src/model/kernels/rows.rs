@@ -49,18 +49,13 @@ macro_rules! multiversion {
             {
                 #[target_feature(enable = "avx512f,avx512bw,avx512dq,avx512vl,avx2,fma")]
                 unsafe fn wide($($arg: $ty),*) $body
-                if std::is_x86_feature_detected!("avx512f")
-                    && std::is_x86_feature_detected!("avx512bw")
-                    && std::is_x86_feature_detected!("avx512dq")
-                    && std::is_x86_feature_detected!("avx512vl")
-                    && std::is_x86_feature_detected!("fma")
-                {
+                if $crate::model::kernels::cpu::has_avx512() {
                     // SAFETY: the features `wide` was compiled for were detected just above.
                     return unsafe { wide($($arg),*) };
                 }
                 #[target_feature(enable = "avx2,fma")]
                 unsafe fn avx2($($arg: $ty),*) $body
-                if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+                if $crate::model::kernels::cpu::has_avx2_fma() {
                     // SAFETY: the features `avx2` was compiled for were detected just above.
                     return unsafe { avx2($($arg),*) };
                 }
@@ -128,12 +123,12 @@ const EXP_POLY: [f32; 6] = [1.987_569_1e-4, 1.398_199_9e-3, 8.333_452e-3, 4.166_
 /// masked tail) where the CPU has it, else a portable loop with the same polynomial.
 pub(crate) fn scaled_softmax_row_in_place(row: &mut [f32], scale: f32) {
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx512f") {
+    if super::cpu::has_avx512f() {
         // SAFETY: avx512f was detected just above.
         return unsafe { avx512::scaled_softmax_in_place(row, scale) };
     }
     #[cfg(target_arch = "x86_64")]
-    if std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma") {
+    if super::cpu::has_avx2_fma() {
         // SAFETY: avx2 and fma were detected just above.
         return unsafe { avx2::scaled_softmax_in_place(row, scale) };
     }

@@ -2,7 +2,7 @@
 //! (`cfg(msg_dnnl)`). MKL dispatches its AVX-512 kernels on Intel CPUs only: on an AMD CPU
 //! with AVX-512 it runs its AVX2 "zen" kernels at under half of oneDNN's rate (75 vs 200
 //! GFLOP/s per core on the 6400 x 2048 x 256 encoder FFN product). Which library runs the
-//! f32 products is chosen once per process by [`crate::model::gemm::f32_kernel`].
+//! f32 products is chosen once per process by [`crate::model::kernels::gemm::f32_kernel`].
 
 use std::ffi::{c_char, c_void};
 

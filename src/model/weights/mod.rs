@@ -1,8 +1,11 @@
 //! Finding, verifying and loading weights: `.safetensors` (memory-mapped), the published
-//! nested `.pth` checkpoint (read directly, see `pth.rs`), and DINOv2 from a Hugging Face
+//! nested `.pth` checkpoint (read directly, see `weights/pth.rs`), and DINOv2 from a Hugging Face
 //! layout folder. Every failure is a typed error naming the file and what is wrong; a
 //! checkpoint is checked against the full list of tensors the model needs, so all missing
 //! or mis-shaped tensors are reported at once.
+
+pub mod hub;
+pub mod pth;
 
 use candle_core::{DType, Device, Tensor};
 use candle_nn::VarBuilder;
@@ -15,8 +18,7 @@ use std::time::SystemTime;
 
 use super::aomsg::{self, Aomsg, AomsgConfig};
 use super::dinov2::{self, Dinov2, Dinov2Config};
-use super::gemm::Numerics;
-use super::pth;
+use super::kernels::gemm::Numerics;
 
 #[derive(Debug, thiserror::Error)]
 pub enum WeightsError {
@@ -92,7 +94,8 @@ impl Manifest {
     pub fn published() -> &'static Manifest {
         static M: std::sync::OnceLock<Manifest> = std::sync::OnceLock::new();
         M.get_or_init(|| {
-            serde_json::from_str(include_str!("../../weights/manifest.json")).expect("weights/manifest.json is valid")
+            serde_json::from_str(include_str!("../../../weights/manifest.json"))
+                .expect("weights/manifest.json is valid")
         })
     }
 

@@ -14,8 +14,8 @@
 use rayon::prelude::*;
 
 use super::gemm::{self, block_rows, GemmPrecision, PackedWeight};
-use super::kernels::{add_biased_scaled_rows, add_scaled_rows, as_uninit_mut, bias_to_bf16_rows};
 use super::ops::LayerNorm;
+use super::rows::{add_biased_scaled_rows, add_scaled_rows, as_uninit_mut, bias_to_bf16_rows};
 
 /// A projection `x W' + bias` with MKL-packed weights.
 #[derive(Clone, Copy)]
@@ -121,71 +121,67 @@ fn residual(h: &[f32], a: &[f32], bias: Option<&[f32]>, scale: &[f32], out: &mut
 
 /// Pass 3: `h1 = h + ls1 * (ctx Wo' + bo)`, then `h1 + ls2 * mlp(norm2(h1))`, per row block.
 fn finish(h: &[f32], ctx: &[f32], m: usize, d: usize, p: &LayerParts) -> Vec<f32> {
-    if p.precision == GemmPrecision::Bf16 {
-        return finish_bf16(h, ctx, m, d, p);
-    }
     let rows = block_rows(m);
     let mut y: Vec<f32> = Vec::with_capacity(m * d);
     y.spare_capacity_mut()[..m * d]
         .par_chunks_mut(rows * d)
         .zip(h.par_chunks(rows * d).zip(ctx.par_chunks(rows * d)))
         .for_each(|(block, (h, ctx))| {
-            SCRATCH.with_borrow_mut(|s| {
-                let n = h.len();
-                let projected = grown(&mut s.projected, n);
-                gemm::project_rows(ctx, p.out.weight, p.out.bias, as_uninit_mut(projected));
-                let residual = grown(&mut s.residual, n);
-                add_scaled_rows(h, projected, p.scale1, as_uninit_mut(residual));
-                let normed = grown(&mut s.normed, n);
-                p.norm2.rows(residual, as_uninit_mut(normed));
-                gemm::mlp_rows(
-                    normed,
-                    p.fc1.weight,
-                    p.fc1.bias,
-                    gemm::Activation::GeluErf,
-                    p.fc2.weight,
-                    p.fc2.bias,
-                    as_uninit_mut(projected),
-                );
-                add_scaled_rows(residual, projected, p.scale2, block);
+            SCRATCH.with_borrow_mut(|s| match p.precision {
+                GemmPrecision::F32 => finish_block(s, h, ctx, p, block),
+                GemmPrecision::Bf16 => finish_block_bf16(s, h, ctx, p, block),
             });
         });
-    // SAFETY: the blocks cover all m * d elements, each written by add_scaled_rows.
+    // SAFETY: the blocks cover all m * d elements, each written by its block's last residual.
     unsafe { y.set_len(m * d) };
     y
 }
 
-/// Pass 3 with bf16 GEMMs: each GEMM's A rows are rounded once (the context here, norm2's
-/// output by the norm itself) and each bias goes into the pass after its product (the
-/// residual, or fc1's GELU), so no output is filled with a bias first.
-fn finish_bf16(h: &[f32], ctx: &[f32], m: usize, d: usize, p: &LayerParts) -> Vec<f32> {
-    let rows = block_rows(m);
-    let mut y: Vec<f32> = Vec::with_capacity(m * d);
-    y.spare_capacity_mut()[..m * d]
-        .par_chunks_mut(rows * d)
-        .zip(h.par_chunks(rows * d).zip(ctx.par_chunks(rows * d)))
-        .for_each(|(block, (h, ctx))| {
-            SCRATCH.with_borrow_mut(|s| {
-                let n = h.len();
-                let rounded = grown(&mut s.rounded, n);
-                gemm::to_bf16(ctx, rounded);
-                let projected = grown(&mut s.projected, n);
-                gemm::product_bf16_rows(rounded, p.out.weight, projected);
-                let h1 = grown(&mut s.residual, n);
-                residual(h, projected, p.out.bias, p.scale1, as_uninit_mut(h1));
-                p.norm2.rows_bf16(h1, &mut s.row, rounded);
-                gemm::mlp_bf16_rows(
-                    rounded,
-                    p.fc1.weight,
-                    p.fc1.bias,
-                    gemm::Activation::GeluErf,
-                    p.fc2.weight,
-                    projected,
-                );
-                residual(h1, projected, p.fc2.bias, p.scale2, block);
-            });
-        });
-    // SAFETY: the blocks cover all m * d elements, each written by `residual`.
-    unsafe { y.set_len(m * d) };
-    y
+/// Pass 3 on one row block with f32 GEMMs (biases added by the products).
+fn finish_block(
+    s: &mut BlockScratch,
+    h: &[f32],
+    ctx: &[f32],
+    p: &LayerParts,
+    block: &mut [std::mem::MaybeUninit<f32>],
+) {
+    let n = h.len();
+    let projected = grown(&mut s.projected, n);
+    gemm::project_rows(ctx, p.out.weight, p.out.bias, as_uninit_mut(projected));
+    let residual = grown(&mut s.residual, n);
+    add_scaled_rows(h, projected, p.scale1, as_uninit_mut(residual));
+    let normed = grown(&mut s.normed, n);
+    p.norm2.rows(residual, as_uninit_mut(normed));
+    gemm::mlp_rows(
+        normed,
+        p.fc1.weight,
+        p.fc1.bias,
+        gemm::Activation::GeluErf,
+        p.fc2.weight,
+        p.fc2.bias,
+        as_uninit_mut(projected),
+    );
+    add_scaled_rows(residual, projected, p.scale2, block);
+}
+
+/// Pass 3 on one row block with bf16 GEMMs: each GEMM's A rows are rounded once (the
+/// context here, norm2's output by the norm itself) and each bias goes into the pass after
+/// its product (the residual, or fc1's GELU), so no output is filled with a bias first.
+fn finish_block_bf16(
+    s: &mut BlockScratch,
+    h: &[f32],
+    ctx: &[f32],
+    p: &LayerParts,
+    block: &mut [std::mem::MaybeUninit<f32>],
+) {
+    let n = h.len();
+    let rounded = grown(&mut s.rounded, n);
+    gemm::to_bf16(ctx, rounded);
+    let projected = grown(&mut s.projected, n);
+    gemm::product_bf16_rows(rounded, p.out.weight, projected);
+    let h1 = grown(&mut s.residual, n);
+    residual(h, projected, p.out.bias, p.scale1, as_uninit_mut(h1));
+    p.norm2.rows_bf16(h1, &mut s.row, rounded);
+    gemm::mlp_bf16_rows(rounded, p.fc1.weight, p.fc1.bias, gemm::Activation::GeluErf, p.fc2.weight, projected);
+    residual(h1, projected, p.fc2.bias, p.scale2, block);
 }

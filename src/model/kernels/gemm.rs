@@ -46,29 +46,21 @@ impl From<candle_core::DType> for Numerics {
 
 /// Why a precision cannot run in this build on this CPU, if it cannot.
 pub fn unavailable_reason(p: GemmPrecision) -> Option<String> {
+    refusal(p, cfg!(msg_mkl), super::cpu::has_bf16())
+}
+
+/// Why `p` cannot run given what the build and the CPU have: a function of its inputs, so
+/// every build's refusal is unit-tested in every build (CI builds only the MKL one).
+fn refusal(p: GemmPrecision, built_with_mkl: bool, cpu_bf16: bool) -> Option<String> {
     match p {
         GemmPrecision::F32 => None,
-        GemmPrecision::Bf16 if !cfg!(msg_mkl) => {
-            Some("bf16 on the CPU needs MKL's bf16 GEMM, and this binary was built without MKL (MSG_NO_MKL, or MKL could not be found or fetched: see the build's warning and README, Performance)".into())
+        GemmPrecision::Bf16 if !built_with_mkl => {
+            Some("bf16 on the CPU needs MKL's bf16 GEMM, and this binary was built without MKL (MSG_NO_MKL, or MKL could not be found or fetched: see the build's warning and docs/performance.md)".into())
         }
-        GemmPrecision::Bf16 if !cpu_has_bf16() => {
+        GemmPrecision::Bf16 if !cpu_bf16 => {
             Some("bf16 on the CPU needs AVX512-BF16 or AMX-BF16 (this CPU has neither)".into())
         }
         GemmPrecision::Bf16 => None,
-    }
-}
-
-fn cpu_has_bf16() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        // std has no stable detection for amx-bf16; avx512bf16 ships on every AMX CPU.
-        std::fs::read_to_string("/proc/cpuinfo")
-            .map(|s| s.contains(" avx512_bf16") || s.contains(" amx_bf16"))
-            .unwrap_or(false)
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
     }
 }
 
@@ -120,32 +112,14 @@ pub fn f32_kernel() -> F32Kernel {
 }
 
 fn default_f32_kernel() -> F32Kernel {
-    if HAS_ONEDNN && !cpu_is_intel() {
+    if HAS_ONEDNN && !super::cpu::is_intel() {
         F32Kernel::OneDnn
     } else {
         F32Kernel::Mkl
     }
 }
 
-fn cpu_is_intel() -> bool {
-    #[cfg(target_arch = "x86_64")]
-    {
-        // SAFETY: cpuid leaf 0 exists on every x86-64 CPU.
-        #[allow(unused_unsafe)]
-        let r = unsafe { std::arch::x86_64::__cpuid(0) };
-        let mut vendor = [0u8; 12];
-        for (i, w) in [r.ebx, r.edx, r.ecx].into_iter().enumerate() {
-            vendor[i * 4..i * 4 + 4].copy_from_slice(&w.to_le_bytes());
-        }
-        &vendor == b"GenuineIntel"
-    }
-    #[cfg(not(target_arch = "x86_64"))]
-    {
-        false
-    }
-}
-
-pub use super::kernels::{bf16_bits, to_bf16};
+pub use super::rows::{bf16_bits, to_bf16};
 
 /// A matrix operand: row-major rows of `cols` values, `ld` apart.
 #[derive(Clone, Copy)]
@@ -335,7 +309,7 @@ pub mod mkl {
         if super::f32_kernel() == super::F32Kernel::OneDnn {
             // SAFETY: every operand was bounds-checked above for its row-major extent.
             return unsafe {
-                crate::model::onednn::sgemm(
+                crate::model::kernels::onednn::sgemm(
                     m,
                     n,
                     k,
@@ -680,7 +654,7 @@ pub fn project_rows<'a>(
         let out = fill_rows(out, n, None);
         BF16_SCRATCH.with_borrow_mut(|scratch| w.0.gemm(x.len() / k, Operand { data: x, ld: k }, scratch, 0.0, out, n));
         if let Some(b) = bias {
-            super::kernels::add_bias_rows_in_place(out, b);
+            super::rows::add_bias_rows_in_place(out, b);
         }
         return out;
     }
@@ -728,13 +702,13 @@ pub fn mlp_bf16_rows(
         let (h, hb) = (&mut h[..r * hidden], &mut hb[..r * hidden]);
         product_bf16_rows(x, fc1, h);
         match (act, b1) {
-            (Activation::GeluErf, Some(b)) => super::kernels::gelu_erf_bias_to_bf16_rows(h, b, hb),
-            (Activation::GeluErf, None) => super::kernels::gelu_erf_to_bf16(h, hb),
+            (Activation::GeluErf, Some(b)) => super::rows::gelu_erf_bias_to_bf16_rows(h, b, hb),
+            (Activation::GeluErf, None) => super::rows::gelu_erf_to_bf16(h, hb),
             (Activation::Relu, b) => {
                 if let Some(b) = b {
-                    super::kernels::add_bias_rows_in_place(h, b);
+                    super::rows::add_bias_rows_in_place(h, b);
                 }
-                super::kernels::relu_in_place(h);
+                super::rows::relu_in_place(h);
                 to_bf16(h, hb);
             }
         }
@@ -755,7 +729,7 @@ fn fill_rows<'a>(block: &'a mut [std::mem::MaybeUninit<f32>], n: usize, bias: Op
         }
     }
     // SAFETY: every element was written just above.
-    unsafe { super::kernels::assume_init_mut(block) }
+    unsafe { super::rows::assume_init_mut(block) }
 }
 
 #[cfg(msg_mkl)]
@@ -816,7 +790,7 @@ pub fn mlp_rows<'a>(
             mlp_bf16_rows(xb, fc1, b1, act, fc2, out);
         });
         if let Some(b) = b2 {
-            super::kernels::add_bias_rows_in_place(out, b);
+            super::rows::add_bias_rows_in_place(out, b);
         }
         return out;
     }
@@ -824,12 +798,12 @@ pub fn mlp_rows<'a>(
         if h.len() < r * hidden {
             h.resize(r * hidden, 0.0);
         }
-        let h = project_rows(x, fc1, b1, super::kernels::as_uninit_mut(&mut h[..r * hidden]));
+        let h = project_rows(x, fc1, b1, super::rows::as_uninit_mut(&mut h[..r * hidden]));
         match &fc2.0 {
             mkl::Packed::F32 { .. } | mkl::Packed::F32Plain { .. } => {
                 match act {
-                    Activation::GeluErf => super::kernels::gelu_erf_in_place(h),
-                    Activation::Relu => super::kernels::relu_in_place(h),
+                    Activation::GeluErf => super::rows::gelu_erf_in_place(h),
+                    Activation::Relu => super::rows::relu_in_place(h),
                 }
                 project_rows(h, fc2, b2, out)
             }
@@ -934,7 +908,7 @@ pub fn attention(qkv: QkvRows, b: usize, n: usize, heads: usize, head_dim: usize
                     let at = |off: usize| Operand { data: &qkv[base + off..], ld: row };
                     mkl::sgemm(n, n, head_dim, at(0), at(d), true, 0.0, &mut s.scores, n);
                     for r in s.scores.chunks_mut(n) {
-                        super::kernels::scaled_softmax_row_in_place(r, scale);
+                        super::rows::scaled_softmax_row_in_place(r, scale);
                     }
                     mkl::sgemm(
                         n,
@@ -953,7 +927,7 @@ pub fn attention(qkv: QkvRows, b: usize, n: usize, heads: usize, head_dim: usize
                     mkl::gemm_bf16(n, n, head_dim, at(0), at(d), true, 0.0, &mut s.scores, n);
                     s.probs_bf16.resize(n * n, 0);
                     for (pb, r) in s.probs_bf16.chunks_mut(n).zip(s.scores.chunks_mut(n)) {
-                        super::kernels::scaled_softmax_row_in_place(r, scale);
+                        super::rows::scaled_softmax_row_in_place(r, scale);
                         to_bf16(r, pb);
                     }
                     mkl::gemm_bf16(
@@ -1040,6 +1014,20 @@ mod tests {
             assert!(unavailable_reason(GemmPrecision::Bf16).unwrap().contains("built without MKL"));
         }
         assert!(unavailable_reason(GemmPrecision::F32).is_none());
+    }
+
+    #[test]
+    fn bf16_refusal_names_what_is_missing() {
+        for (mkl, cpu) in [(false, false), (false, true), (true, false), (true, true)] {
+            assert_eq!(refusal(GemmPrecision::F32, mkl, cpu), None, "f32 always runs");
+            let why = refusal(GemmPrecision::Bf16, mkl, cpu);
+            match (mkl, cpu) {
+                // Without MKL the build is the reason, whatever the CPU has.
+                (false, _) => assert!(why.unwrap().contains("built without MKL")),
+                (true, false) => assert!(why.unwrap().contains("AVX512-BF16 or AMX-BF16")),
+                (true, true) => assert_eq!(why, None),
+            }
+        }
     }
 
     #[cfg(msg_mkl)]
