@@ -1,20 +1,31 @@
 # msg-server: multi-stage build. The build command is the one .ci/run runs, so CI proves it.
 #   docker build -t msg-server .
-#   docker run -p 8080:8080 -v msg-hf:/data/hf -v msg-sessions:/data/sessions msg-server
+#   docker run -d -p 8080:8080 --read-only --tmpfs /tmp \
+#     -v msg-hf:/data/hf -v msg-sessions:/data/sessions msg-server
 # Weights come from the Hugging Face hub on first start (cached in the volume), or mount
-# local ones and pass --dinov2 /weights/dinov2-base --aomsg /weights/aomsg-s-4.pth.
+# local ones read-only and pass --dinov2 /weights/dinov2-base --aomsg /weights/aomsg-s-4.pth.
+# It runs as uid/gid 10001 and writes only to the two volumes and /tmp (tests/docker/run.sh
+# runs it so). Where no registry is reachable, deploy/local-base-images.sh makes the two
+# base images locally.
 
 FROM rust:1-bookworm AS build
 WORKDIR /src
 # build.rs fetches Intel MKL from PyPI with python3 (build/fetch_mkl.py) into $CARGO_HOME, in
-# the dependency layer below, so code changes neither fetch nor rebuild it again. The image
+# its own layer below, so code changes neither fetch nor rebuild it again. The image
 # is the MKL build: a build that cannot get MKL fails here instead of shipping the slow one.
 # oneDNN (Debian's libdnnl-dev) runs the f32 GEMMs where MKL would not use AVX-512 (AMD CPUs).
 RUN apt-get update && apt-get install -y --no-install-recommends python3 libdnnl-dev \
     && rm -rf /var/lib/apt/lists/*
 ENV MSG_REQUIRE_MKL=1 MSG_REQUIRE_DNNL=1
-# Dependencies first, with placeholder sources, so code changes do not rebuild them.
-COPY Cargo.toml Cargo.lock build.rs ./
+# Dependencies first, with placeholder sources and build script, so neither code nor
+# build.rs changes rebuild them.
+COPY Cargo.toml Cargo.lock ./
+RUN mkdir src && echo 'fn main() {}' > src/main.rs && touch src/lib.rs && echo 'fn main() {}' > build.rs \
+    && cargo build --release --locked \
+    && rm -rf src build.rs target/release/msg-server target/release/deps/msg_server* target/release/deps/libmsg_server* \
+        target/release/.fingerprint/msg-server-* target/release/build/msg-server-*
+# The build script, which fetches MKL (once per build.rs change) and checks oneDNN.
+COPY build.rs ./
 COPY build ./build
 RUN mkdir src && echo 'fn main() {}' > src/main.rs && touch src/lib.rs \
     && cargo build --release --locked \
@@ -29,7 +40,7 @@ FROM debian:bookworm-slim
 RUN apt-get update \
     && apt-get install -y --no-install-recommends ca-certificates curl libdnnl2 \
     && rm -rf /var/lib/apt/lists/* \
-    && useradd --system --create-home --uid 10001 msg \
+    && groupadd --system --gid 10001 msg && useradd --system --create-home --uid 10001 --gid msg msg \
     && mkdir -p /data/hf /data/sessions && chown msg /data/hf /data/sessions
 COPY --from=build /src/target/release/msg-server /usr/local/bin/msg-server
 ENV HF_HOME=/data/hf \

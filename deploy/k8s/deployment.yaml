@@ -1,5 +1,14 @@
-# msg-server replicas on one PostgreSQL database (the msg-store secret). Each pod advertises
-# its own IP, so a replica can pass a request for a session to the pod holding its lease.
+# msg-server replicas on one PostgreSQL database (the msg-store secret's url). Each pod
+# advertises its own IP, so a replica can pass a request for a session to the pod holding
+# its lease.
+#
+# The image is the one `docker build -t msg-server .` makes; no registry is assumed, so
+# imagePullPolicy is IfNotPresent and the image must be on the nodes or in a registry:
+#   kind load docker-image msg-server:latest            (kind)
+#   minikube image load msg-server:latest               (minikube)
+#   docker save msg-server:latest | sudo k3s ctr images import -   (k3s)
+#   docker tag msg-server REGISTRY/msg-server:TAG && docker push REGISTRY/msg-server:TAG
+#     and set `image:` below to it (a new tag per build: IfNotPresent keeps an old :latest)
 apiVersion: apps/v1
 kind: Deployment
 metadata:
@@ -18,9 +27,16 @@ spec:
     spec:
       # SIGTERM: open requests finish, then the leases are released (others take over at once).
       terminationGracePeriodSeconds: 60
+      securityContext:
+        # The image's user; fsGroup makes the cache volume writable for it.
+        runAsNonRoot: true
+        runAsUser: 10001
+        runAsGroup: 10001
+        fsGroup: 10001
       containers:
         - name: msg-server
           image: msg-server:latest
+          imagePullPolicy: IfNotPresent
           args: ["serve"]
           ports:
             - name: http
@@ -41,10 +57,18 @@ spec:
               value: 10s
             - name: HF_HOME
               value: /data/hf
+          securityContext:
+            readOnlyRootFilesystem: true
+            allowPrivilegeEscalation: false
+            capabilities:
+              drop: ["ALL"]
           volumeMounts:
             - name: hf-cache
               mountPath: /data/hf
-          # Traffic only once the model is loaded and warmed up.
+            - name: tmp
+              mountPath: /tmp
+          # Traffic only once the model is loaded and warmed up (the first start downloads
+          # the weights first: no liveness failure meanwhile, /health answers throughout).
           readinessProbe:
             httpGet:
               path: /ready
@@ -57,10 +81,19 @@ spec:
               port: http
             initialDelaySeconds: 10
             periodSeconds: 10
+            timeoutSeconds: 5
+            failureThreshold: 3
           resources:
             requests:
               cpu: "2"
               memory: 4Gi
+            limits:
+              memory: 8Gi
       volumes:
         - name: hf-cache
-          emptyDir: {}
+          persistentVolumeClaim:
+            claimName: msg-hf-cache
+        - name: tmp
+          emptyDir:
+            medium: Memory
+            sizeLimit: 64Mi

@@ -190,8 +190,11 @@ impl ApiError {
         }
     }
 
-    /// Seconds a client should wait before retrying (`Retry-After`), where that is known:
-    /// a session between two replicas is served again once its lease has been taken over.
+    /// Seconds a client should wait before retrying (`Retry-After`), on every answer that a
+    /// retry can cure: a session between two replicas is served again once its lease has
+    /// been taken over; a full queue drains in about a batch's time; a loading model or a
+    /// database that is down is worth asking again shortly; sessions free up only when one
+    /// is deleted or expires, so that wait is longer.
     pub fn retry_after_s(&self) -> Option<u64> {
         let service = match self {
             ApiError::Service(s) | ApiError::Viewer(ViewerError::Service(s)) => s,
@@ -199,7 +202,9 @@ impl ApiError {
         };
         match service {
             ServiceError::OwnedElsewhere { retry_after_ms, .. } => Some(retry_after_ms.div_ceil(1000).max(1)),
-            ServiceError::Store(StoreError::LeaseLost(_)) => Some(1),
+            ServiceError::Store(StoreError::LeaseLost(_) | StoreError::Database(_)) => Some(1),
+            ServiceError::Overloaded(_) | ServiceError::NotReady(_) => Some(1),
+            ServiceError::SessionLimit(_) => Some(10),
             _ => None,
         }
     }
@@ -251,5 +256,31 @@ impl IntoResponse for ViewerError {
 impl IntoResponse for ServiceError {
     fn into_response(self) -> Response {
         ApiError::Service(self).into_response()
+    }
+}
+
+#[cfg(test)]
+mod retry_after_tests {
+    use super::*;
+
+    fn header(e: ApiError) -> Option<String> {
+        let r = e.into_response();
+        r.headers().get(axum::http::header::RETRY_AFTER).map(|v| v.to_str().unwrap().to_string())
+    }
+
+    #[test]
+    fn every_429_and_every_retryable_503_says_when_to_retry() {
+        let full = ApiError::Service(ServiceError::Overloaded("queue full".into()));
+        assert_eq!(full.status(), StatusCode::TOO_MANY_REQUESTS);
+        assert_eq!(header(full).as_deref(), Some("1"));
+        let limit = ApiError::Service(ServiceError::SessionLimit(4));
+        assert_eq!(limit.status(), StatusCode::TOO_MANY_REQUESTS);
+        assert_eq!(header(limit).as_deref(), Some("10"));
+        let loading = ApiError::Service(ServiceError::NotReady("loading".into()));
+        assert_eq!(loading.status(), StatusCode::SERVICE_UNAVAILABLE);
+        assert_eq!(header(loading).as_deref(), Some("1"));
+        // A refusal no retry cures says nothing of retrying.
+        assert_eq!(header(ApiError::Service(ServiceError::DuplicateFrame("f".into()))), None);
+        assert_eq!(header(ApiError::MethodNotAllowed), None);
     }
 }

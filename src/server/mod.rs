@@ -11,6 +11,7 @@ pub mod frame_stream;
 pub mod listener;
 pub mod metrics;
 pub mod openapi;
+pub mod router;
 pub mod routes;
 pub mod state;
 pub mod viewer_backend;
@@ -24,7 +25,7 @@ use anyhow::Context;
 use tokio::net::TcpListener;
 
 pub use config::ServeArgs;
-pub use routes::router;
+pub use router::router;
 pub use state::{AppState, HttpLimits, ModelSpecs, ServerOptions, SharedState};
 
 use crate::engine::{DetectorLoader, Engine, EngineConfig, Loader};

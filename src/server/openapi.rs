@@ -2,6 +2,8 @@
 //! committed `api/openapi.json` is this document; a test fails when it is stale
 //! (`UPDATE_OPENAPI=1 cargo test --test server_openapi` rewrites it).
 
+use axum::http::header::CONTENT_TYPE;
+use axum::response::{IntoResponse, Response};
 use utoipa::openapi::Required;
 use utoipa::{Modify, OpenApi};
 
@@ -21,7 +23,7 @@ use crate::server::viewer_openapi;
         system::ready,
         system::info,
         system::prometheus,
-        system::openapi_json,
+        openapi_json,
         sessions::create_session,
         sessions::list_sessions,
         sessions::get_session,
@@ -106,4 +108,10 @@ pub fn document_json() -> String {
         .unwrap_or_else(|e| format!("{{\"error\": \"{e}\"}}"));
     s.push('\n');
     s
+}
+
+/// This API's OpenAPI document (the same as `api/openapi.json`).
+#[utoipa::path(get, path = "/v1/openapi.json", tag = "system", responses((status = 200, description = "OpenAPI 3.1 document", body = Object)))]
+pub async fn openapi_json() -> Response {
+    ([(CONTENT_TYPE, "application/json")], document_json()).into_response()
 }

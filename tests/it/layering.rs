@@ -9,7 +9,7 @@ use std::path::{Path, PathBuf};
 /// What each top-level module may import.
 const ALLOWED: &[(&str, &[&str])] = &[
     ("main", &["cli", "server", "model"]),
-    ("cli", &["eval", "graph", "model", "pipeline", "engine"]),
+    ("cli", &["eval", "graph", "model", "pipeline", "engine", "store"]),
     ("server", &["viewer", "service", "engine", "model", "graph", "store", "pipeline"]),
     ("viewer", &["service", "graph", "model", "pipeline"]),
     ("service", &["engine", "model", "graph", "store", "pipeline"]),
@@ -17,7 +17,8 @@ const ALLOWED: &[(&str, &[&str])] = &[
     ("store", &["graph"]),
     ("pipeline", &["graph", "model"]),
     ("eval", &["graph", "model"]),
-    ("graph", &[]),
+    // Only the CPU-feature check of model::kernels (narrowed below).
+    ("graph", &["model"]),
     ("model", &[]),
     ("lib", &[]),
 ];
@@ -46,12 +47,94 @@ fn code_of(path: &Path) -> String {
         .join("\n")
 }
 
-/// Identifiers following `prefix` in `code` (`crate::graph::x` -> `graph`).
+/// Identifiers following `prefix` in `code` (`crate::graph::x` -> `graph`): paths written
+/// inline in expressions and types.
 fn names_after(code: &str, prefix: &str) -> BTreeSet<String> {
     code.match_indices(prefix)
         .map(|(i, _)| code[i + prefix.len()..].chars().take_while(|c| c.is_alphanumeric() || *c == '_').collect())
         .filter(|n: &String| !n.is_empty())
         .collect()
+}
+
+/// Every path a `use` declaration of `code` brings in, braces expanded:
+/// `use crate::server::{metrics, openapi::{self, Doc}};` gives `crate::server::metrics`,
+/// `crate::server::openapi::self` and `crate::server::openapi::Doc`.
+fn use_paths(code: &str) -> Vec<Vec<String>> {
+    let mut out = Vec::new();
+    let bytes = code.as_bytes();
+    for (i, _) in code.match_indices("use ") {
+        let boundary = i == 0 || !(bytes[i - 1].is_ascii_alphanumeric() || bytes[i - 1] == b'_');
+        let Some(end) = code[i..].find(';') else { continue };
+        if !boundary {
+            continue;
+        }
+        // `x as y` keeps only `x`: the rename is marked before the spaces go.
+        let tree = code[i + 4..i + end].split_whitespace().collect::<Vec<_>>().join(" ").replace(" as ", "@");
+        let tree: String = tree.chars().filter(|c| !c.is_whitespace()).collect();
+        expand_use_tree(&tree, &mut Vec::new(), &mut out);
+    }
+    out
+}
+
+/// Appends the paths of one use tree (`a::b::{c, d::e}`) under `prefix` to `out`.
+fn expand_use_tree(tree: &str, prefix: &mut Vec<String>, out: &mut Vec<Vec<String>>) {
+    let depth = prefix.len();
+    let mut rest = tree;
+    loop {
+        if let Some(inner) = rest.strip_prefix('{') {
+            let inner = inner.strip_suffix('}').unwrap_or(inner);
+            for item in split_top_level(inner) {
+                expand_use_tree(item, prefix, out);
+            }
+            break;
+        }
+        match rest.find("::") {
+            Some(j) => {
+                prefix.push(rest[..j].to_string());
+                rest = &rest[j + 2..];
+            }
+            None => {
+                let name = rest.split('@').next().unwrap_or(rest);
+                if !name.is_empty() {
+                    let mut path = prefix.clone();
+                    path.push(name.to_string());
+                    out.push(path);
+                }
+                break;
+            }
+        }
+    }
+    prefix.truncate(depth);
+}
+
+/// `a, b::{c, d}, e` split at the commas outside braces.
+fn split_top_level(s: &str) -> Vec<&str> {
+    let (mut parts, mut depth, mut start) = (Vec::new(), 0i32, 0);
+    for (i, c) in s.char_indices() {
+        match c {
+            '{' => depth += 1,
+            '}' => depth -= 1,
+            ',' if depth == 0 => {
+                parts.push(&s[start..i]);
+                start = i + 1;
+            }
+            _ => {}
+        }
+    }
+    parts.push(&s[start..]);
+    parts.into_iter().filter(|p| !p.is_empty()).collect()
+}
+
+/// The modules `code` names below `root` (`["crate"]` gives top-level modules,
+/// `["crate", "server"]` the files of `server`), through `use` trees and inline paths alike.
+fn modules_named(code: &str, root: &[&str]) -> BTreeSet<String> {
+    let mut names: BTreeSet<String> = use_paths(code)
+        .into_iter()
+        .filter(|p| p.len() > root.len() && p.iter().zip(root).all(|(a, b)| a == b))
+        .map(|p| p[root.len()].clone())
+        .collect();
+    names.extend(names_after(code, &format!("{}::", root.join("::"))));
+    names
 }
 
 struct Source {
@@ -92,8 +175,8 @@ fn top_level_modules_import_only_the_layers_below() {
             bad.push(format!("src/{}: a top-level module this test does not know; add it to ALLOWED", s.top));
             continue;
         };
-        let mut used = names_after(&s.code, "crate::");
-        used.extend(names_after(&s.code, "msg_server::"));
+        let mut used = modules_named(&s.code, &["crate"]);
+        used.extend(modules_named(&s.code, &["msg_server"]));
         for m in used {
             if m != s.top && allowed.contains_key(m.as_str()) && !ok.contains(&m.as_str()) {
                 bad.push(format!("{} ({:?}) imports {m}", s.top, s.sub));
@@ -152,8 +235,8 @@ fn no_import_cycles_between_the_files_of_a_module() {
         let mut edges: BTreeMap<String, BTreeSet<String>> = BTreeMap::new();
         for f in &files {
             let me = f.sub.clone().unwrap_or_default();
-            let mut used = names_after(&f.code, &format!("crate::{top}::"));
-            used.extend(names_after(&f.code, "super::"));
+            let mut used = modules_named(&f.code, &["crate", &top]);
+            used.extend(modules_named(&f.code, &["super"]));
             let targets = edges.entry(me.clone()).or_default();
             targets.extend(used.into_iter().filter(|u| *u != me && subs.contains(u)));
         }
@@ -170,4 +253,82 @@ fn the_cycle_finder_finds_cycles() {
     assert_eq!(find_cycle(&cyclic).map(|c| c.len()), Some(4));
     let acyclic: BTreeMap<_, _> = [edge("a", "b"), edge("b", "c")].into_iter().collect();
     assert_eq!(find_cycle(&acyclic), None);
+}
+
+/// Where the table above lets a layer import a module only in part: (layer, module, the
+/// one path inside it that it may use).
+const NARROWED: &[(&str, &str, &str)] = &[("graph", "model", "kernels::cpu")];
+
+/// The rooms of `src/model/` and what each may import of the others: the kernels know no
+/// network and no checkpoint; the weight readers build the networks they load.
+const MODEL_ROOMS: &[(&str, &[&str])] = &[("kernels", &[]), ("weights", &["kernels", "aomsg", "dinov2"])];
+
+/// Every `crate::model::...` path a file names, as the text after `crate::model::`.
+fn model_paths(code: &str) -> BTreeSet<String> {
+    let mut paths: BTreeSet<String> = use_paths(code)
+        .into_iter()
+        .filter(|p| p.len() > 2 && p[0] == "crate" && p[1] == "model")
+        .map(|p| p[2..].join("::"))
+        .collect();
+    paths.extend(code.match_indices("crate::model::").map(|(i, _)| {
+        code[i + "crate::model::".len()..]
+            .chars()
+            .take_while(|c| c.is_alphanumeric() || *c == '_' || *c == ':')
+            .collect()
+    }));
+    paths.into_iter().filter(|p| !p.is_empty()).collect()
+}
+
+#[test]
+fn narrowed_imports_stay_inside_their_one_path() {
+    let mut bad = Vec::new();
+    for s in sources() {
+        for (layer, module, only) in NARROWED {
+            if s.top != *layer {
+                continue;
+            }
+            assert_eq!(*module, "model", "model_paths reads crate::model:: paths only");
+            for path in model_paths(&s.code) {
+                if !path.starts_with(only) {
+                    bad.push(format!(
+                        "src/{} ({:?}) uses {module}::{path}; only {module}::{only} is allowed",
+                        s.top, s.sub
+                    ));
+                }
+            }
+        }
+    }
+    assert!(bad.is_empty(), "{}", bad.join("\n"));
+}
+
+#[test]
+fn model_rooms_import_only_what_their_row_allows() {
+    let rooms: BTreeMap<&str, &[&str]> = MODEL_ROOMS.iter().copied().collect();
+    let mut bad = Vec::new();
+    let mut seen = BTreeSet::new();
+    for s in sources().into_iter().filter(|s| s.top == "model") {
+        let Some(room) = s.sub.as_deref() else { continue };
+        let Some(ok) = rooms.get(room) else { continue };
+        seen.insert(room.to_string());
+        for path in model_paths(&s.code) {
+            let first = path.split("::").next().unwrap_or_default();
+            if first != room && !ok.contains(&first) {
+                bad.push(format!("src/model/{room}: imports model::{path}"));
+            }
+        }
+    }
+    assert_eq!(seen.len(), MODEL_ROOMS.len(), "rooms found: {seen:?}");
+    assert!(bad.is_empty(), "{}", bad.join("\n"));
+}
+
+#[test]
+fn braced_and_nested_imports_are_seen() {
+    let code = "use crate::{graph::Mapper, model};\npub(crate) use crate::server::{metrics, openapi::{self, Doc as D}};\nfn f() { crate::store::open(); }\nlet reuse = 1;";
+    assert_eq!(
+        modules_named(code, &["crate"]),
+        BTreeSet::from(["graph", "model", "server", "store"].map(String::from))
+    );
+    assert_eq!(modules_named(code, &["crate", "server"]), BTreeSet::from(["metrics", "openapi"].map(String::from)));
+    let paths = use_paths(code);
+    assert!(paths.contains(&vec!["crate".into(), "server".into(), "openapi".into(), "Doc".into()]), "{paths:?}");
 }

@@ -16,6 +16,7 @@ mod cli_errors;
 mod cli_infer;
 mod detector;
 mod detector_service;
+mod docs_links;
 mod eval_metrics;
 mod expiry_memory;
 mod graph_mapper;

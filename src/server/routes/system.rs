@@ -1,4 +1,4 @@
-//! Liveness, readiness, model info, Prometheus metrics, the OpenAPI document.
+//! Liveness, readiness, model info, Prometheus metrics.
 
 use axum::extract::State;
 use axum::http::header::CONTENT_TYPE;
@@ -10,7 +10,7 @@ use crate::engine::DetectorStatus;
 use crate::engine::EngineStatus;
 use crate::server::dto::{DetectorModelOut, DetectorOut, Health, Info, LimitsOut, ModelOut, Ready};
 use crate::server::state::SharedState;
-use crate::server::{metrics, openapi};
+use crate::server::metrics;
 
 /// Liveness: 200 while the process serves HTTP (also while the model loads).
 #[utoipa::path(get, path = "/health", tag = "system", responses((status = 200, body = Health)))]
@@ -106,10 +106,4 @@ pub async fn info(State(state): State<SharedState>) -> Json<Info> {
 pub async fn prometheus(State(state): State<SharedState>) -> Response {
     ([(CONTENT_TYPE, "text/plain; version=0.0.4; charset=utf-8")], metrics::render(&state.metrics, &state.service))
         .into_response()
-}
-
-/// This API's OpenAPI document (the same as `api/openapi.json`).
-#[utoipa::path(get, path = "/v1/openapi.json", tag = "system", responses((status = 200, description = "OpenAPI 3.1 document", body = Object)))]
-pub async fn openapi_json() -> Response {
-    ([(CONTENT_TYPE, "application/json")], openapi::document_json()).into_response()
 }
