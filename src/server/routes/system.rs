@@ -9,8 +9,8 @@ use axum::Json;
 use crate::engine::DetectorStatus;
 use crate::engine::EngineStatus;
 use crate::server::dto::{DetectorModelOut, DetectorOut, Health, Info, LimitsOut, ModelOut, Ready};
-use crate::server::state::SharedState;
 use crate::server::metrics;
+use crate::server::state::SharedState;
 
 /// Liveness: 200 while the process serves HTTP (also while the model loads).
 #[utoipa::path(get, path = "/health", tag = "system", responses((status = 200, body = Health)))]
