@@ -16,7 +16,7 @@
 //!
 //! With MKL it also links oneDNN where the system has it (Debian's libdnnl-dev, or
 //! `DNNL_ROOT`), setting `cfg(msg_dnnl)`: MKL keeps AVX-512 for Intel CPUs, oneDNN does not
-//! (see src/model/onednn.rs). `MSG_NO_DNNL=1` leaves it out; a build without it warns, or
+//! (see src/model/kernels/onednn.rs). `MSG_NO_DNNL=1` leaves it out; a build without it warns, or
 //! fails with `MSG_REQUIRE_DNNL=1` (CI, the Dockerfile).
 
 use std::path::{Path, PathBuf};
@@ -150,7 +150,7 @@ fn link(lib: &Path) {
 }
 
 /// Where oneDNN's shared library is: `DNNL_ROOT/lib`, else the system's library folders
-/// (Debian's libdnnl-dev). Only its `dnnl_sgemm` is used (see src/model/onednn.rs).
+/// (Debian's libdnnl-dev). Only its `dnnl_sgemm` is used (see src/model/kernels/onednn.rs).
 fn find_dnnl() -> Result<(PathBuf, String), String> {
     if env_flag("MSG_NO_DNNL") {
         return Err("MSG_NO_DNNL is set".into());

@@ -47,7 +47,7 @@ fn main() {
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
         .with_writer(std::io::stderr)
         .init();
-    msg_server::model::alloc::keep_large_blocks();
+    msg_server::model::kernels::alloc::keep_large_blocks();
     let result = match Cli::parse().command {
         Command::Serve(a) => tokio::runtime::Builder::new_multi_thread()
             .enable_all()

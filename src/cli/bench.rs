@@ -242,8 +242,8 @@ fn bench_mapper(args: &BenchArgs) -> Result<serde_json::Value> {
 }
 
 fn bench_gemm(args: &BenchArgs) -> Result<serde_json::Value> {
-    use crate::model::dense::Dense;
-    use crate::model::gemm::{self, GemmPrecision};
+    use crate::model::kernels::dense::Dense;
+    use crate::model::kernels::gemm::{self, GemmPrecision};
     let m = 8 * 257;
     let mut precisions = Vec::new();
     if gemm::HAS_MKL {

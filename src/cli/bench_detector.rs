@@ -14,7 +14,7 @@ use crate::model::detector::config::GroundingDinoConfig;
 use crate::model::detector::model::{GroundingDino, StageTimes};
 use crate::model::detector::preprocess::ImageProcessorConfig;
 use crate::model::detector::text::{Prompt, TextBatch};
-use crate::model::gemm::GemmPrecision;
+use crate::model::kernels::gemm::GemmPrecision;
 
 /// Random weights of the asked shape: norms' weights 1, biases 0, the rest N(0, 0.02).
 struct RandomWeights;

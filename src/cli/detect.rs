@@ -8,9 +8,9 @@ use anyhow::{Context, Result};
 use serde::Serialize;
 
 use crate::model::detector::{Detector, DetectorSettings, FrameDetections};
-use crate::model::hub::DEFAULT_DETECTOR;
 use crate::model::preprocess::{decode_image, RgbFrame};
 use crate::model::spec::{load_detector, ComputeArgs, PromptArgs};
+use crate::model::weights::hub::DEFAULT_DETECTOR;
 
 /// Largest image `detect` decodes, in pixels (the service's default limit).
 const MAX_PIXELS: u64 = 4096 * 4096;

@@ -132,15 +132,15 @@ pub(crate) fn code_dots(query: &[i8], codes: &[i8], out: &mut [i32]) {
     assert!(!query.is_empty() && codes.len() == query.len() * out.len());
     #[cfg(target_arch = "x86_64")]
     {
-        if std::arch::is_x86_feature_detected!("avx512bw") && std::arch::is_x86_feature_detected!("avx512vnni") {
+        if crate::model::kernels::cpu::has_avx512_vnni() {
             // SAFETY: the CPU has AVX-512F, BW and VNNI (BW implies F).
             return unsafe { x86::code_dots_vnni(query, codes, out) };
         }
-        if std::arch::is_x86_feature_detected!("avx512bw") {
+        if crate::model::kernels::cpu::has_avx512bw() {
             // SAFETY: the CPU has AVX-512F and AVX-512BW (BW implies F).
             return unsafe { x86::code_dots_avx512(query, codes, out) };
         }
-        if std::arch::is_x86_feature_detected!("avx2") {
+        if crate::model::kernels::cpu::has_avx2() {
             // SAFETY: the CPU has AVX2.
             return unsafe { x86::code_dots_avx2(query, codes, out) };
         }
@@ -178,8 +178,8 @@ mod x86 {
 
         fn on_this_cpu(self) -> bool {
             match self {
-                Width::Avx512 => std::arch::is_x86_feature_detected!("avx512f"),
-                Width::Avx2 => std::arch::is_x86_feature_detected!("avx2"),
+                Width::Avx512 => crate::model::kernels::cpu::has_avx512f(),
+                Width::Avx2 => crate::model::kernels::cpu::has_avx2(),
             }
         }
     }
@@ -504,14 +504,14 @@ mod tests {
             // The AVX-512BW path, which CPUs with AVX-512 but no VNNI take, and the AVX2
             // one, which CPUs without AVX-512 take.
             #[cfg(target_arch = "x86_64")]
-            if std::arch::is_x86_feature_detected!("avx512bw") {
+            if crate::model::kernels::cpu::has_avx512bw() {
                 let mut bw = vec![0i32; n];
                 // SAFETY: the CPU has AVX-512BW (checked just above).
                 unsafe { x86::code_dots_avx512(&query, &codes, &mut bw) };
                 assert_eq!(bw, want, "bw d {d}");
             }
             #[cfg(target_arch = "x86_64")]
-            if std::arch::is_x86_feature_detected!("avx2") {
+            if crate::model::kernels::cpu::has_avx2() {
                 let mut narrow = vec![0i32; n];
                 // SAFETY: the CPU has AVX2 (checked just above).
                 unsafe { x86::code_dots_avx2(&query, &codes, &mut narrow) };

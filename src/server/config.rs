@@ -5,8 +5,8 @@ use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::time::Duration;
 
-use crate::model::hub::DEFAULT_DETECTOR;
 use crate::model::spec::{ModelArgs, PromptArgs};
+use crate::model::weights::hub::DEFAULT_DETECTOR;
 use crate::server::state::{
     HttpLimits, DEFAULT_BODY_MIN_RATE, DEFAULT_BODY_TIMEOUT, DEFAULT_HEADER_TIMEOUT, DEFAULT_IDLE_TIMEOUT,
     DEFAULT_MAX_BODY_BYTES, DEFAULT_MAX_CONNECTIONS,

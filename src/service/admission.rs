@@ -3,7 +3,7 @@
 //! 3 bytes per pixel (48 MiB at 4096x4096) against a few kB on the wire, so decodes running
 //! at once must be bounded; and they run on the pool's own few threads rather than on
 //! tokio's blocking pool, whose hundreds of threads would each leave freed frames behind in
-//! a malloc arena of their own (the model keeps freed blocks, see `model::alloc`).
+//! a malloc arena of their own (the model keeps freed blocks, see `model::kernels::alloc`).
 
 use tokio::sync::oneshot;
 

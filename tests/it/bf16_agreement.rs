@@ -110,7 +110,7 @@ fn place_cosines(a: &Path, b: &Path) -> Vec<f64> {
 fn bf16_graphs_agree_with_f32_or_bf16_is_refused() {
     let shared = require_shared!();
     let video = "41069025";
-    if !msg_server::model::gemm::HAS_MKL {
+    if !msg_server::model::kernels::gemm::HAS_MKL {
         let out = tempfile::tempdir().unwrap();
         let run = infer(&shared, video, "bf16", out.path());
         assert!(!run.status.success(), "bf16 must be refused without mkl");
@@ -118,7 +118,9 @@ fn bf16_graphs_agree_with_f32_or_bf16_is_refused() {
         assert!(err.contains("built without MKL"), "reason names the build option: {err}");
         return;
     }
-    if let Some(why) = msg_server::model::gemm::unavailable_reason(msg_server::model::gemm::GemmPrecision::Bf16) {
+    if let Some(why) =
+        msg_server::model::kernels::gemm::unavailable_reason(msg_server::model::kernels::gemm::GemmPrecision::Bf16)
+    {
         eprintln!("skipping: {why}");
         return;
     }
@@ -156,7 +158,7 @@ fn bf16_graphs_agree_with_f32_or_bf16_is_refused() {
 #[test]
 fn bf16_backbone_tokens_stay_close_to_f32() {
     let shared = require_shared!();
-    use msg_server::model::gemm::{unavailable_reason, GemmPrecision, Numerics};
+    use msg_server::model::kernels::gemm::{unavailable_reason, GemmPrecision, Numerics};
     if unavailable_reason(GemmPrecision::Bf16).is_some() {
         eprintln!("skipping: {}", unavailable_reason(GemmPrecision::Bf16).unwrap());
         return;

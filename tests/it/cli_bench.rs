@@ -15,12 +15,14 @@ fn gemm_bench_reports_each_kernel_and_shape() {
     assert_eq!(report["target"], "gemm");
     let rows = report["results"].as_array().unwrap();
     let mut kernels = vec!["candle-f32".to_string()];
-    if msg_server::model::gemm::HAS_MKL {
+    if msg_server::model::kernels::gemm::HAS_MKL {
         // The same process-wide choice as the child's: same CPU, same MSG_F32_GEMM.
-        let f32_kernel = msg_server::model::gemm::f32_kernel().name();
+        let f32_kernel = msg_server::model::kernels::gemm::f32_kernel().name();
         assert_eq!(report["f32_kernel"], f32_kernel);
         kernels.push(format!("{f32_kernel}-f32"));
-        if msg_server::model::gemm::unavailable_reason(msg_server::model::gemm::GemmPrecision::Bf16).is_none() {
+        if msg_server::model::kernels::gemm::unavailable_reason(msg_server::model::kernels::gemm::GemmPrecision::Bf16)
+            .is_none()
+        {
             kernels.push("mkl-bf16".into());
         }
     }

@@ -228,7 +228,7 @@ fn the_published_detector_file_is_checked_against_the_manifest() {
         dir.to_str().unwrap(),
         &candle_core::Device::Cpu,
         800,
-        msg_server::model::gemm::Numerics::from(candle_core::DType::F32),
+        msg_server::model::kernels::gemm::Numerics::from(candle_core::DType::F32),
     ) {
         Ok(_) => panic!("a corrupt copy of the published detector loaded"),
         Err(e) => format!("{e:#}"),

@@ -81,7 +81,7 @@ fn missing_weights_fail_cleanly() {
 /// `--precision bf16` refuses it before loading anything, saying the build lacks MKL.
 #[test]
 fn bf16_without_mkl_is_refused_up_front() {
-    if msg_server::model::gemm::HAS_MKL {
+    if msg_server::model::kernels::gemm::HAS_MKL {
         return; // bf16 runs in this build: tests/bf16_agreement.rs measures it.
     }
     let (ok, err) = run(&[

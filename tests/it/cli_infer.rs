@@ -44,40 +44,7 @@ fn run_infer(shared: &Path, kind: &str, video: &str, mode: &str) -> (PathBuf, te
 fn check_graph(shared: &Path, fx: &Path, out: &Path, video: &str, run: &Value) {
     let ours = read_json(&out.join(video).join("results.json"));
     let reference = read_json(&fx.join("expected/results.json"));
-    // Object graph: identical detections (ids, boxes, labels, uniq), frame by frame.
-    let (od, rd) = (ours["detections"].as_object().unwrap(), reference["detections"].as_object().unwrap());
-    assert_eq!(od.len(), rd.len());
-    for (frame, r) in rd {
-        let o = &od[frame];
-        let r = r.as_object().unwrap();
-        assert_eq!(
-            o.as_object().unwrap().keys().collect::<Vec<_>>(),
-            r.keys().collect::<Vec<_>>(),
-            "frame {frame} object ids"
-        );
-        for (id, rdet) in r {
-            assert_eq!(o[id]["bbox"], rdet["bbox"], "frame {frame} object {id}");
-            assert_eq!(o[id]["uniq"], rdet["uniq"], "frame {frame} object {id}");
-            assert_eq!(o[id]["label"].as_f64(), rdet["label"].as_f64(), "frame {frame} object {id}");
-        }
-    }
-    // Places: equal except where the reference similarity is within 1e-5 of the threshold.
-    let t = run["pp_threshold"].as_f64().unwrap();
-    let (op, rp, rs) = (
-        ours["p-p"].as_array().unwrap(),
-        reference["p-p"].as_array().unwrap(),
-        reference["pp-sim"].as_array().unwrap(),
-    );
-    let mut differ = 0;
-    for i in 0..rp.len() {
-        for j in 0..rp.len() {
-            if op[i][j].as_f64() != rp[i][j].as_f64() {
-                let s = rs[i][j].as_f64().unwrap();
-                assert!((s - t).abs() <= 1e-5, "p-p[{i}][{j}] differs at similarity {s} (threshold {t})");
-                differ += 1;
-            }
-        }
-    }
+    let differ = common::assert_published_graph(&ours, &reference, run["pp_threshold"].as_f64().unwrap());
     // Metrics of our own graph within 1e-3 of the published evaluator's.
     let gt = GtVideo::load(shared.join("data/arkitscenes-minival").join(video)).unwrap();
     let m = evaluate_video(&gt, &Prediction::load(&out.join(video).join("results.json")).unwrap()).unwrap();

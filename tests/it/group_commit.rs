@@ -165,17 +165,7 @@ async fn two_workers_keep_each_sessions_order() {
     }
     let stats = srv.state.service.engine.stats();
     assert!(stats.batches_total.load(Ordering::SeqCst) < stats.frames_total.load(Ordering::SeqCst), "batched");
-    for (s, frames) in inputs.iter().enumerate() {
-        let alone = srv.create_session(json!({})).await;
-        for f in frames {
-            assert_eq!(srv.post_frames_json(&alone, std::slice::from_ref(f)).await.status(), 200);
-        }
-        let mut expected = srv.results_json(&alone).await;
-        let mut got = srv.results_json(&together[s]).await;
-        expected["video_id"] = Value::Null;
-        got["video_id"] = Value::Null;
-        assert_eq!(got, expected, "session {s}: two-worker graph differs from the one-by-one graph");
-    }
+    srv.assert_same_as_one_by_one(&together, &inputs, "two-worker").await;
     server_harness::expect_error(srv.post_frames_json(&together[0], &inputs[0][..1]).await, 409, "duplicate_frame")
         .await;
     srv.stop().await;

@@ -8,7 +8,7 @@ use std::collections::HashMap;
 use std::io::{Read, Write};
 use std::path::{Path, PathBuf};
 
-use msg_server::model::pth::{list_keys, read_pth_tensors, DType, PthError, RawTensor};
+use msg_server::model::weights::pth::{list_keys, read_pth_tensors, DType, PthError, RawTensor};
 use pickle_writer::{PickleWriter, Proto, TensorSpec};
 
 const MODEL_PATH: &[&str] = &["state_dict", "association_model"];
@@ -801,6 +801,6 @@ fn candle_pickle_misses_the_nested_layout_and_panics_on_corruption() {
     assert_eq!(our_panics, 0);
     assert!(
         candle_names.len() < ours_found || candle_panics > 0,
-        "candle's reader now reads the nested layout and survives corruption: replace src/model/pth.rs by an adapter"
+        "candle's reader now reads the nested layout and survives corruption: replace src/model/weights/pth.rs by an adapter"
     );
 }

@@ -86,18 +86,9 @@ async fn eight_concurrent_streams_match_one_by_one() {
     assert!(max_batch_seen > 1 && max_batch_seen <= 8, "batch of {max_batch_seen} frames");
 
     // One by one: each session alone, one frame per request.
-    for (s, frames) in inputs.iter().enumerate() {
-        let alone = srv.create_session(json!({})).await;
-        for f in frames {
-            assert_eq!(srv.post_frames_json(&alone, std::slice::from_ref(f)).await.status(), 200);
-        }
-        let mut expected = srv.results_json(&alone).await;
-        let mut got = srv.results_json(&together[s]).await;
-        // The video id defaults to the session id; the graphs are what is compared.
-        expected["video_id"] = Value::Null;
-        got["video_id"] = Value::Null;
-        assert_eq!(got, expected, "session {s}: concurrent graph differs from the one-by-one graph");
-        let a: Value = srv.graph(&alone, "node-link").await.json().await.unwrap();
+    let alone = srv.assert_same_as_one_by_one(&together, &inputs, "concurrent").await;
+    for (s, alone) in alone.iter().enumerate() {
+        let a: Value = srv.graph(alone, "node-link").await.json().await.unwrap();
         let b: Value = srv.graph(&together[s], "node-link").await.json().await.unwrap();
         assert_close(&a, &b, &format!("session {s} node-link"));
     }

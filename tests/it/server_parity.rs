@@ -32,40 +32,6 @@ fn frames_of(gt: &GtVideo) -> Vec<Frame> {
         .collect()
 }
 
-fn compare_with_reference(ours: &Value, reference: &Value, pp_threshold: f64) {
-    let (od, rd) = (ours["detections"].as_object().unwrap(), reference["detections"].as_object().unwrap());
-    assert_eq!(od.keys().collect::<Vec<_>>(), rd.keys().collect::<Vec<_>>(), "frames");
-    for (frame, o) in od {
-        let r = rd[frame].as_object().unwrap();
-        assert_eq!(
-            o.as_object().unwrap().keys().collect::<Vec<_>>(),
-            r.keys().collect::<Vec<_>>(),
-            "frame {frame} object ids"
-        );
-        for (id, rdet) in r {
-            assert_eq!(o[id]["bbox"], rdet["bbox"], "frame {frame} object {id}");
-            assert_eq!(o[id]["uniq"], rdet["uniq"], "frame {frame} object {id}");
-            assert_eq!(o[id]["label"].as_f64(), rdet["label"].as_f64(), "frame {frame} object {id}");
-        }
-    }
-    // Places: equal except where the reference similarity is within 1e-5 of the threshold
-    // (batching moves similarities by an ulp; the published run was in another library).
-    let (op, rp, sim) = (
-        ours["p-p"].as_array().unwrap(),
-        reference["p-p"].as_array().unwrap(),
-        reference["pp-sim"].as_array().unwrap(),
-    );
-    assert_eq!(op.len(), rp.len());
-    for i in 0..rp.len() {
-        for j in 0..rp.len() {
-            if op[i][j].as_f64() != rp[i][j].as_f64() {
-                let s = sim[i][j].as_f64().unwrap();
-                assert!((s - pp_threshold).abs() <= 1e-5, "p-p[{i}][{j}] differs at similarity {s}");
-            }
-        }
-    }
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn session_reproduces_the_published_graph() {
     let shared = require_shared!();
@@ -109,6 +75,6 @@ async fn session_reproduces_the_published_graph() {
     assert_eq!(lines.lines().count(), frames.len() - half);
 
     let ours = srv.results_json(&id).await;
-    compare_with_reference(&ours, &reference, run["pp_threshold"].as_f64().unwrap());
+    common::assert_published_graph(&ours, &reference, run["pp_threshold"].as_f64().unwrap());
     srv.stop().await;
 }

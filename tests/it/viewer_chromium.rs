@@ -136,8 +136,36 @@ struct Served {
     base: String,
     /// Requests to `/events` so far: the page opens it right after its first render.
     event_streams: Arc<AtomicUsize>,
+    listening: Listening,
+}
+
+/// A router served on 127.0.0.1:0 until `shut_down` (the viewer tests wrap the real
+/// router in middleware that notes what the page asks for, so they serve it themselves).
+pub(crate) struct Listening {
+    pub(crate) base: String,
     stop: tokio::sync::oneshot::Sender<()>,
     task: tokio::task::JoinHandle<std::io::Result<()>>,
+}
+
+impl Listening {
+    pub(crate) async fn serve(app: axum::Router) -> Listening {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
+        let base = format!("http://{}", listener.local_addr().unwrap());
+        let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
+        let task = tokio::spawn(async move {
+            axum::serve(listener, app)
+                .with_graceful_shutdown(async move {
+                    let _ = stopped.await;
+                })
+                .await
+        });
+        Listening { base, stop, task }
+    }
+
+    pub(crate) async fn shut_down(self) {
+        let _ = self.stop.send(());
+        self.task.await.unwrap().unwrap();
+    }
 }
 
 /// The real server (its router carries the viewer routes), on the fixture's tiny weights.
@@ -162,18 +190,9 @@ async fn start_server(shared: &Path) -> Served {
             next.run(req)
         },
     ));
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let base = format!("http://{}", listener.local_addr().unwrap());
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let task = tokio::spawn(async move {
-        axum::serve(listener, app)
-            .with_graceful_shutdown(async move {
-                let _ = stopped.await;
-            })
-            .await
-    });
+    let listening = Listening::serve(app).await;
     engine.wait_ready().await.expect("model loads");
-    Served { base, event_streams, stop, task }
+    Served { base: listening.base.clone(), event_streams, listening }
 }
 
 async fn create_session(http: &reqwest::Client, base: &str, shared: &Path) -> String {
@@ -231,7 +250,7 @@ async fn node_link(http: &reqwest::Client, base: &str, session: &str) -> (Value,
     (graph, counts)
 }
 
-async fn chromium_async(chromium: &Path, url: String, extra: Vec<String>) -> String {
+pub(crate) async fn chromium_async(chromium: &Path, url: String, extra: Vec<String>) -> String {
     let chromium = chromium.to_path_buf();
     tokio::task::spawn_blocking(move || run_chromium(&chromium, &url, &extra)).await.unwrap()
 }
@@ -314,6 +333,5 @@ async fn viewer_draws_the_whole_graph_in_chromium() {
         std::fs::copy(&shot, &dest).expect("copy screenshot");
     }
 
-    let _ = served.stop.send(());
-    served.task.await.unwrap().unwrap();
+    served.listening.shut_down().await;
 }

@@ -4,7 +4,7 @@
 //! `cargo test --test it viewer_scale:: -- --nocapture`.
 
 use crate::server_harness;
-use crate::viewer_chromium::{body_attr, chromium_or_skip, rendered_counts, run_chromium};
+use crate::viewer_chromium::{body_attr, chromium_async, chromium_or_skip, rendered_counts, run_chromium, Listening};
 
 use std::path::Path;
 use std::sync::{Arc, Mutex};
@@ -265,8 +265,7 @@ struct Served {
     store: Arc<MemoryStore>,
     frames: Arc<Vec<FrameInput>>,
     arrivals: Arc<Mutex<Arrivals>>,
-    stop: tokio::sync::oneshot::Sender<()>,
-    task: tokio::task::JoinHandle<std::io::Result<()>>,
+    listening: Listening,
 }
 
 /// A server over a memory store, its router recording [`Arrivals`].
@@ -296,19 +295,11 @@ async fn serve_over_memory() -> Served {
             next.run(req)
         },
     ));
-    let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-    let base = format!("http://{}", listener.local_addr().unwrap());
-    let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let task = tokio::spawn(async move {
-        axum::serve(listener, app)
-            .with_graceful_shutdown(async move {
-                let _ = stopped.await;
-            })
-            .await
-    });
+    let listening = Listening::serve(app).await;
     // The model loading in the background would compete with the page for the CPU.
     engine.wait_ready().await.expect("model loads");
-    Served { base, state, store, frames: Arc::new(big_session_frames()), arrivals, stop, task }
+    let base = listening.base.clone();
+    Served { base, state, store, frames: Arc::new(big_session_frames()), arrivals, listening }
 }
 
 /// A new copy of the big session: created as the server creates one, its frames written
@@ -336,11 +327,6 @@ async fn add_big_session(served: &Served) -> String {
     })
     .await
     .unwrap()
-}
-
-async fn chromium_async(chromium: &Path, url: String, extra: Vec<String>) -> String {
-    let chromium = chromium.to_path_buf();
-    tokio::task::spawn_blocking(move || run_chromium(&chromium, &url, &extra)).await.unwrap()
 }
 
 /// 10,000 places and 995,000 place edges: the first picture (all nodes, the strongest
@@ -433,7 +419,6 @@ async fn a_million_edge_session_paints_within_3_s() {
     let best = tries.iter().min().unwrap();
     assert!(*best < FIRST_PAINT_LIMIT, "first paint took {tries:?}");
 
-    let _ = served.stop.send(());
-    served.task.await.unwrap().unwrap();
+    served.listening.shut_down().await;
     eprintln!("test took {:.1} s", test_started.elapsed().as_secs_f64());
 }

@@ -2,7 +2,7 @@
 //! of a graph (its edges, its unit vectors). Dropped, a mapping goes back to the kernel at
 //! once. A heap block of the same size would stay resident after the export: the server
 //! tunes glibc to keep freed blocks for the model's next batch
-//! (`model::alloc::keep_large_blocks`), and even `malloc_trim` leaves the top of a
+//! (`model::kernels::alloc::keep_large_blocks`), and even `malloc_trim` leaves the top of a
 //! thread's arena alone, so a 14 MB copy stayed in RSS in every arena that had made one.
 
 use std::ops::Range;

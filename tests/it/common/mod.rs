@@ -7,6 +7,8 @@ pub mod tiny_weights;
 
 use std::path::PathBuf;
 
+use serde_json::Value;
+
 /// The `../shared` folder (fixtures and real data) beside the repository, or `MSG_SHARED_DIR`.
 /// Tests that need it call this and return early, printing why, when it is absent; `.ci/run`
 /// sets `MSG_REQUIRE_SHARED=1` so that a missing folder fails CI instead of skipping.
@@ -33,4 +35,43 @@ macro_rules! require_shared {
             None => return,
         }
     };
+}
+
+/// `ours` (a `results.json`) is the published graph `reference`: identical detections (ids,
+/// boxes, labels, uniq) frame by frame, and identical place edges except where the
+/// reference similarity is within 1e-5 of the threshold (batching moves similarities by an
+/// ulp; the published run was in another library). Returns how many edges sat at it.
+pub fn assert_published_graph(ours: &Value, reference: &Value, pp_threshold: f64) -> usize {
+    let (od, rd) = (ours["detections"].as_object().unwrap(), reference["detections"].as_object().unwrap());
+    assert_eq!(od.keys().collect::<Vec<_>>(), rd.keys().collect::<Vec<_>>(), "frames");
+    for (frame, o) in od {
+        let r = rd[frame].as_object().unwrap();
+        assert_eq!(
+            o.as_object().unwrap().keys().collect::<Vec<_>>(),
+            r.keys().collect::<Vec<_>>(),
+            "frame {frame} object ids"
+        );
+        for (id, rdet) in r {
+            assert_eq!(o[id]["bbox"], rdet["bbox"], "frame {frame} object {id}");
+            assert_eq!(o[id]["uniq"], rdet["uniq"], "frame {frame} object {id}");
+            assert_eq!(o[id]["label"].as_f64(), rdet["label"].as_f64(), "frame {frame} object {id}");
+        }
+    }
+    let (op, rp, sim) = (
+        ours["p-p"].as_array().unwrap(),
+        reference["p-p"].as_array().unwrap(),
+        reference["pp-sim"].as_array().unwrap(),
+    );
+    assert_eq!(op.len(), rp.len());
+    let mut at_threshold = 0;
+    for i in 0..rp.len() {
+        for j in 0..rp.len() {
+            if op[i][j].as_f64() != rp[i][j].as_f64() {
+                let s = sim[i][j].as_f64().unwrap();
+                assert!((s - pp_threshold).abs() <= 1e-5, "p-p[{i}][{j}] differs at similarity {s}");
+                at_threshold += 1;
+            }
+        }
+    }
+    at_threshold
 }

@@ -7,7 +7,7 @@ use candle_nn::VarBuilder;
 use msg_server::model::detector::config::GroundingDinoConfig;
 use msg_server::model::detector::neck::VisionNeck;
 use msg_server::model::detector::swin::SwinBackbone;
-use msg_server::model::gemm::GemmPrecision;
+use msg_server::model::kernels::gemm::GemmPrecision;
 use std::collections::HashMap;
 
 const MEAN: [f32; 3] = [0.485, 0.456, 0.406];

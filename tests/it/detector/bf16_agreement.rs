@@ -12,7 +12,7 @@
 use candle_core::{Device, Tensor};
 use msg_server::model::detector::model::GroundingDino;
 use msg_server::model::detector::text::TextBatch;
-use msg_server::model::gemm::{GemmPrecision, HAS_MKL};
+use msg_server::model::kernels::gemm::{GemmPrecision, HAS_MKL};
 
 use super::common;
 use super::end_to_end::{image_path, load_rgb, run_json};

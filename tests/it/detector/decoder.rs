@@ -12,7 +12,7 @@ use msg_server::model::detector::decoder::{Decoder, DetectionHead, Memory};
 use msg_server::model::detector::heads::{encoder_box_head, resolve_box_head_prefix, BoxHeads};
 use msg_server::model::detector::postprocess::{detections, detections_with, PromptTokens, Thresholds};
 use msg_server::model::detector::query_selection::{flatten_masks, valid_ratios, QuerySelection};
-use msg_server::model::gemm::GemmPrecision;
+use msg_server::model::kernels::gemm::GemmPrecision;
 
 const CASE: &str = "41069025_589.877";
 const MAX_TOL: f32 = 1e-3;

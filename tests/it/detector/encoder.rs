@@ -6,7 +6,7 @@ use candle_core::{DType, Device, Module, Tensor};
 use candle_nn::VarBuilder;
 use msg_server::model::detector::config::GroundingDinoConfig;
 use msg_server::model::detector::encoder::Encoder;
-use msg_server::model::gemm::GemmPrecision;
+use msg_server::model::kernels::gemm::GemmPrecision;
 
 /// `F.interpolate(mask[None].float(), size=(h, w))` (mode "nearest"): source index floor(dst * in / out) in f32.
 fn nearest_mask(mask: &Tensor, h: usize, w: usize) -> anyhow::Result<Tensor> {

@@ -17,7 +17,7 @@ use msg_server::model::detector::model::{
 use msg_server::model::detector::postprocess::Thresholds;
 use msg_server::model::detector::preprocess::{ImageProcessorConfig, Rgb8};
 use msg_server::model::detector::text::TextBatch;
-use msg_server::model::gemm::GemmPrecision;
+use msg_server::model::kernels::gemm::GemmPrecision;
 
 const MAX_TOL: f32 = 1e-3;
 const MEAN_TOL: f32 = 5e-5;
@@ -128,13 +128,13 @@ fn rank_permutation(ours: &[Vec<f32>], want: &[Vec<f32>]) -> Vec<u32> {
 fn align_queries(model: &GroundingDino, out: &ModelOutput, exp: &HashMap<String, Tensor>) -> Aligned {
     let head = model.detection_head();
     let mem = out.encoded.memory();
-    let got_topk = u32_rows(&out.topk_proposals);
+    let got_topk = u32_rows(&out.detection.topk_proposals);
     let want_init = &exp["init_reference_points"];
     let mut moved = Vec::new();
     let mut perms = Vec::new();
     let mut scores: Option<Vec<Vec<f32>>> = None;
     for (b, g) in got_topk.iter().enumerate() {
-        let ours: Vec<Vec<f32>> = out.init_reference_points.get(b).unwrap().to_vec2().unwrap();
+        let ours: Vec<Vec<f32>> = out.detection.init_reference_points.get(b).unwrap().to_vec2().unwrap();
         let want: Vec<Vec<f32>> = want_init.get(b).unwrap().to_vec2().unwrap();
         let perm = rank_permutation(&ours, &want);
         if let Some(t) = exp.get("topk_proposals") {
@@ -168,18 +168,18 @@ fn align_queries(model: &GroundingDino, out: &ModelOutput, exp: &HashMap<String,
     }
     if moved.iter().all(|m| m.is_empty()) {
         return Aligned {
-            logits: out.logits.clone(),
-            pred_boxes: out.pred_boxes.clone(),
-            last_hidden_state: out.last_hidden_state.clone(),
-            init_reference_points: out.init_reference_points.clone(),
-            intermediate_reference_points: out.intermediate_reference_points.clone(),
+            logits: out.detection.logits.clone(),
+            pred_boxes: out.detection.pred_boxes.clone(),
+            last_hidden_state: out.detection.last_hidden_state.clone(),
+            init_reference_points: out.detection.init_reference_points.clone(),
+            intermediate_reference_points: out.detection.intermediate_reference_points.clone(),
             moved,
         };
     }
     let rows: Vec<Tensor> = perms
         .iter()
         .enumerate()
-        .map(|(b, p)| out.init_reference_points.get(b).unwrap().index_select(p, 0).unwrap())
+        .map(|(b, p)| out.detection.init_reference_points.get(b).unwrap().index_select(p, 0).unwrap())
         .collect();
     let init = Tensor::stack(&rows, 0).unwrap();
     let qs =
@@ -332,8 +332,8 @@ fn run_case(case: &str) {
             &exp["encoder_last_hidden_state_text"],
             &mut failures,
         );
-        check("raw init_reference_points", &out.init_reference_points, &exp["init_reference_points"], &mut failures);
-        check("raw logits", &out.logits, &exp["logits"], &mut failures);
+        check("raw init_reference_points", &out.detection.init_reference_points, &exp["init_reference_points"], &mut failures);
+        check("raw logits", &out.detection.logits, &exp["logits"], &mut failures);
     }
     if std::env::var("GDINO_DEBUG").is_ok() {
         for (l, (f, _)) in out.encoded.levels.iter().enumerate() {
@@ -408,7 +408,7 @@ fn run_case(case: &str) {
         .collect();
     let sizes = &pixels.original_sizes;
     let frames = model.postprocess(&aligned.logits, &aligned.pred_boxes, &prompt, sizes, th).expect("postprocess");
-    let own = model.postprocess(&out.logits, &out.pred_boxes, &prompt, sizes, th).expect("postprocess");
+    let own = model.postprocess(&out.detection.logits, &out.detection.pred_boxes, &prompt, sizes, th).expect("postprocess");
     for (b, id) in frame_ids.iter().enumerate() {
         let want = &refs.frames[*id];
         assert_eq!((want.case.as_str(), want.batch_index), (case, b), "{id}: case / batch index");
@@ -481,7 +481,7 @@ fn detect_api_matches_pipeline_and_detections_json() {
     let prompt = model.prompt(prompt_text).unwrap();
     let text = TextBatch::new(vec![prompt.clone()], &Device::Cpu).unwrap();
     let out = model.forward(&pixels.pixel_values, &pixels.pixel_mask, &text).unwrap();
-    let steps = model.postprocess(&out.logits, &out.pred_boxes, &prompt, &pixels.original_sizes, th).unwrap();
+    let steps = model.postprocess(&out.detection.logits, &out.detection.pred_boxes, &prompt, &pixels.original_sizes, th).unwrap();
     assert_eq!(frames[0].detections, steps[0].detections, "detect() vs the step-wise pipeline");
     let mut failures = Vec::new();
     compare_detections_within(id, &frames[0], &refs.frames[id], (1e-3, 1.0), &mut failures);
@@ -589,7 +589,7 @@ fn box_head_layouts_and_int64_buffers_load_identically() {
         let mask = Tensor::ones((1, 224, 288), DType::U8, &Device::Cpu).unwrap();
         let text = TextBatch::new(vec![m.prompt("chair . table . tv_monitor .").unwrap()], &Device::Cpu).unwrap();
         let out = m.forward(&seed_pixels, &mask, &text).unwrap();
-        (out.logits, out.pred_boxes)
+        (out.detection.logits, out.detection.pred_boxes)
     };
     let (want_logits, want_boxes) = run(&reference);
     let n = reference.config().decoder_layers;

@@ -10,7 +10,7 @@ use msg_server::model::detector::preprocess::{
     preprocess, resize_bilinear_u8, target_size, ImageProcessorConfig, Rgb8,
 };
 use msg_server::model::detector::text::{normalize_caption, TextBatch, TextError, TextTokenizer};
-use msg_server::model::gemm::GemmPrecision;
+use msg_server::model::kernels::gemm::GemmPrecision;
 use std::path::PathBuf;
 
 const CASES: [&str; 4] = ["41069025_589.877", "41069025_689.353", "large", "batch"];

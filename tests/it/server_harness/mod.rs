@@ -94,7 +94,7 @@ impl TestServer {
                     &dir.display().to_string(),
                     &candle_core::Device::Cpu,
                     800,
-                    msg_server::model::gemm::Numerics::from(candle_core::DType::F32),
+                    msg_server::model::kernels::gemm::Numerics::from(candle_core::DType::F32),
                 )
             })
         });
@@ -190,6 +190,31 @@ impl TestServer {
         let r = self.graph(session, "results").await;
         assert_eq!(r.status(), 200);
         r.json().await.expect("results json")
+    }
+
+    /// Each of `sessions` (made together, frames interleaved) has the graph a new session
+    /// gets from the same `frames`, one per request, alone; returns the lone sessions' ids.
+    pub async fn assert_same_as_one_by_one(
+        &self,
+        sessions: &[String],
+        frames: &[Vec<Frame>],
+        how: &str,
+    ) -> Vec<String> {
+        let mut alone_ids = Vec::new();
+        for (s, frames) in frames.iter().enumerate() {
+            let alone = self.create_session(json!({})).await;
+            for f in frames {
+                assert_eq!(self.post_frames_json(&alone, std::slice::from_ref(f)).await.status(), 200);
+            }
+            let mut expected = self.results_json(&alone).await;
+            let mut got = self.results_json(&sessions[s]).await;
+            // The video id defaults to the session id; the graphs are what is compared.
+            expected["video_id"] = Value::Null;
+            got["video_id"] = Value::Null;
+            assert_eq!(got, expected, "session {s}: {how} graph differs from the one-by-one graph");
+            alone_ids.push(alone);
+        }
+        alone_ids
     }
 
     pub async fn stop(mut self) {
