@@ -332,7 +332,12 @@ fn run_case(case: &str) {
             &exp["encoder_last_hidden_state_text"],
             &mut failures,
         );
-        check("raw init_reference_points", &out.detection.init_reference_points, &exp["init_reference_points"], &mut failures);
+        check(
+            "raw init_reference_points",
+            &out.detection.init_reference_points,
+            &exp["init_reference_points"],
+            &mut failures,
+        );
         check("raw logits", &out.detection.logits, &exp["logits"], &mut failures);
     }
     if std::env::var("GDINO_DEBUG").is_ok() {
@@ -408,7 +413,8 @@ fn run_case(case: &str) {
         .collect();
     let sizes = &pixels.original_sizes;
     let frames = model.postprocess(&aligned.logits, &aligned.pred_boxes, &prompt, sizes, th).expect("postprocess");
-    let own = model.postprocess(&out.detection.logits, &out.detection.pred_boxes, &prompt, sizes, th).expect("postprocess");
+    let own =
+        model.postprocess(&out.detection.logits, &out.detection.pred_boxes, &prompt, sizes, th).expect("postprocess");
     for (b, id) in frame_ids.iter().enumerate() {
         let want = &refs.frames[*id];
         assert_eq!((want.case.as_str(), want.batch_index), (case, b), "{id}: case / batch index");
@@ -481,7 +487,9 @@ fn detect_api_matches_pipeline_and_detections_json() {
     let prompt = model.prompt(prompt_text).unwrap();
     let text = TextBatch::new(vec![prompt.clone()], &Device::Cpu).unwrap();
     let out = model.forward(&pixels.pixel_values, &pixels.pixel_mask, &text).unwrap();
-    let steps = model.postprocess(&out.detection.logits, &out.detection.pred_boxes, &prompt, &pixels.original_sizes, th).unwrap();
+    let steps = model
+        .postprocess(&out.detection.logits, &out.detection.pred_boxes, &prompt, &pixels.original_sizes, th)
+        .unwrap();
     assert_eq!(frames[0].detections, steps[0].detections, "detect() vs the step-wise pipeline");
     let mut failures = Vec::new();
     compare_detections_within(id, &frames[0], &refs.frames[id], (1e-3, 1.0), &mut failures);
