@@ -49,14 +49,14 @@ fn main() {
                 Err(why) => println!(
                     "cargo:warning=f32 GEMMs on MKL only ({why}): MKL runs its AVX-512 kernels on Intel \
                      CPUs only, so on AMD CPUs with AVX-512 the f32 model is about 2x slower; `apt install \
-                     libdnnl-dev` (oneDNN) and rebuild; see README, Performance"
+                     libdnnl-dev` (oneDNN) and rebuild; see docs/performance.md"
                 ),
             }
         }
         Err(why) if env_flag("MSG_REQUIRE_MKL") => panic!("MSG_REQUIRE_MKL is set but MKL is unavailable: {why}"),
         Err(why) => println!(
             "cargo:warning=portable build without MKL ({why}): slower backbone, --precision bf16 \
-             refused on the CPU; see README, Performance"
+             refused on the CPU; see docs/performance.md"
         ),
     }
 }
