@@ -13,9 +13,16 @@ set -euo pipefail
 
 HERE="$(cd "$(dirname "${BASH_SOURCE[0]}")" && pwd)"
 ROOT="$(cd "$HERE/../.." && pwd)"
+start=$(date +%s)
+# Paths given relative to the caller's directory must survive the `cd` below.
+for var in MSG_SERVER_BIN MSG_SHARED MSG_CLIENT_VENV; do
+    if [ -n "${!var:-}" ]; then
+        printf -v "$var" '%s' "$(realpath -m -- "${!var}")"
+        export "${var?}"
+    fi
+done
 VENV="${MSG_CLIENT_VENV:-$ROOT/target/client-venv}"
 WORK="$ROOT/target/client-ci"
-start=$(date +%s)
 step() { echo "=== client: $* ($(( $(date +%s) - start ))s)"; }
 
 step "fresh venv at ${VENV#"$ROOT"/}"
