@@ -2,8 +2,9 @@
 //! and adds the extra lower-resolution levels, each with its pixel mask.
 
 use candle_core::{Module, Result, Tensor};
-use candle_nn::{Conv2d, Conv2dConfig, GroupNorm, VarBuilder};
+use candle_nn::{Conv2d, Conv2dConfig, VarBuilder};
 
+use crate::model::detector::norm::{group_norm, GroupNorm};
 use crate::model::detector::swin::mask_for;
 
 const GROUPS: usize = 32;
@@ -56,7 +57,7 @@ impl VisionNeck {
             let lv = vb.pp(l);
             let weight = lv.pp("0").get((d_model, cin, 1, 1), "weight")?.reshape((d_model, cin))?;
             let bias = lv.pp("0").get(d_model, "bias")?.reshape((d_model, 1))?;
-            let norm = candle_nn::group_norm(GROUPS, d_model, GN_EPS, lv.pp("1"))?;
+            let norm = group_norm(GROUPS, d_model, GN_EPS, lv.pp("1"))?;
             levels.push(Level { proj: Proj::Pointwise { weight, bias }, norm });
         }
         let conv_cfg = Conv2dConfig { padding: 1, stride: 2, ..Default::default() };
@@ -64,7 +65,7 @@ impl VisionNeck {
         for l in in_channels.len()..num_feature_levels {
             let lv = vb.pp(l);
             let conv = candle_nn::conv2d(cin, d_model, 3, conv_cfg, lv.pp("0"))?;
-            let norm = candle_nn::group_norm(GROUPS, d_model, GN_EPS, lv.pp("1"))?;
+            let norm = group_norm(GROUPS, d_model, GN_EPS, lv.pp("1"))?;
             levels.push(Level { proj: Proj::Conv(conv), norm });
             cin = d_model;
         }

@@ -25,6 +25,11 @@ const MEAN_TOL: f32 = 5e-5;
 /// way: f32 matmul rounding alone moves them by ~1e-5, the encoder's error (up to 2.3e-4 on the
 /// padded batch) by more.
 const NEAR_TIE: f32 = MAX_TOL;
+/// The padded batch's logits and boxes (max, mean abs error), held to the single images' level:
+/// those agree to <= 7e-5 / 2e-6, the batch to 3.5e-5 / 1.2e-6. When the neck's GroupNorm summed
+/// each group in f32 (issue 29), the batch's many alike padded values took its logits to
+/// 7.9e-4 / 3.7e-5 (and ~150 ranks to swapped near-ties), still inside the fixture tolerance.
+const PADDED_TOL: (f32, f32) = (2e-4, 1e-5);
 
 pub(super) fn run_json() -> serde_json::Value {
     let text = std::fs::read_to_string(common::fixtures().join("expected/run.json")).expect("run.json");
@@ -287,7 +292,8 @@ fn compare_detections_within(
     (worst_score, worst_box)
 }
 
-fn run_case(case: &str) {
+/// `tight`: a tolerance (max, mean) for the logits and boxes below the fixture's.
+fn run_case(case: &str, tight: Option<(f32, f32)>) {
     let run = run_json();
     let th = thresholds(&run);
     let model = model();
@@ -371,6 +377,14 @@ fn run_case(case: &str) {
     }
     check("logits", &aligned.logits, &exp["logits"], &mut failures);
     check("pred_boxes", &aligned.pred_boxes, &exp["pred_boxes"], &mut failures);
+    if let Some((max_tol, mean_tol)) = tight {
+        for (name, got) in [("logits", &aligned.logits), ("pred_boxes", &aligned.pred_boxes)] {
+            let (max, mean) = common::errors(got, &exp[name]);
+            if max > max_tol || mean > mean_tol {
+                failures.push(format!("{name}: max {max:.3e} mean {mean:.3e} above {max_tol:.0e} / {mean_tol:.0e}"));
+            }
+        }
+    }
     check("last_hidden_state", &aligned.last_hidden_state, &exp["last_hidden_state"], &mut failures);
     check(
         "encoder_last_hidden_state_text",
@@ -438,7 +452,7 @@ fn case_589_877() {
     if crate::common::shared_dir().is_none() {
         return;
     }
-    run_case("41069025_589.877");
+    run_case("41069025_589.877", None);
 }
 
 #[test]
@@ -446,7 +460,7 @@ fn case_689_353() {
     if crate::common::shared_dir().is_none() {
         return;
     }
-    run_case("41069025_689.353");
+    run_case("41069025_689.353", None);
 }
 
 #[test]
@@ -454,16 +468,16 @@ fn case_large() {
     if crate::common::shared_dir().is_none() {
         return;
     }
-    run_case("large");
+    run_case("large", None);
 }
 
-/// Two images of different shapes as one zero-padded batch of two.
+/// Two images of different shapes as one zero-padded batch of two, at the single images' level.
 #[test]
 fn case_batch() {
     if crate::common::shared_dir().is_none() {
         return;
     }
-    run_case("batch");
+    run_case("batch", Some(PADDED_TOL));
 }
 
 /// The public `detect` (each image alone) on one frame: exactly the step-wise pipeline's own-order

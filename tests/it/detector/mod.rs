@@ -8,4 +8,5 @@ mod common;
 mod decoder;
 mod encoder;
 mod end_to_end;
+mod padded_batch;
 mod text_and_pixels;
