@@ -1,4 +1,4 @@
-//! msg-server command line: serve | infer | eval | embed | calibrate | bench.
+//! msg-server command line: serve | infer | eval | embed | calibrate | detect | bench | store.
 
 use clap::{Parser, Subcommand};
 use msg_server::cli;
@@ -28,6 +28,9 @@ enum Command {
     Detect(cli::detect::DetectArgs),
     /// Throughput of the published configuration (random weights of the real shapes) or of the mapper.
     Bench(cli::bench::BenchArgs),
+    /// The session store: `store check` reports damaged sessions (exit status 2), exports
+    /// one (`--export ID FILE`) or drops them and keeps the rest (`--drop-damaged`).
+    Store(cli::store::StoreArgs),
 }
 
 /// `bench --what server`: the server layer's bench, with the model `cli::bench` builds.
@@ -60,6 +63,12 @@ fn main() {
         Command::Bench(a) => cli::bench::run_with(a, &bench_server),
         Command::Detect(a) => cli::detect::run(a),
         Command::Calibrate(a) => cli::calibrate::run(a),
+        // Damaged sessions remain: the report is printed, the status says so.
+        Command::Store(a) => cli::store::run(a).map(|damaged| {
+            if damaged {
+                std::process::exit(2)
+            }
+        }),
     };
     if let Err(e) = result {
         // One line naming the file and field: the error chain joined.

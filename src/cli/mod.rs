@@ -8,4 +8,5 @@ pub mod detect;
 pub mod embed;
 pub mod eval;
 pub mod infer;
+pub mod store;
 pub mod video;

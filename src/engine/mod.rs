@@ -165,6 +165,12 @@ pub enum SubmitError {
     Stopped,
 }
 
+/// Queue slots reserved for one job ([`Engine::queue_room`]); given back when dropped unused.
+pub struct QueueRoom {
+    permit: tokio::sync::OwnedSemaphorePermit,
+    frames: usize,
+}
+
 /// The vectors of one job's frames (in its frame order) and how they were computed.
 #[derive(Debug)]
 pub struct JobOutput {
@@ -378,22 +384,41 @@ impl Engine {
         T: Send + 'static,
         F: FnOnce(Result<JobOutput, EngineError>) -> T + Send + 'static,
     {
-        match &*self.status.borrow() {
-            EngineStatus::Ready(_) => {}
-            EngineStatus::Loading => return Err(SubmitError::NotReady),
-            EngineStatus::Failed(msg) => return Err(SubmitError::Failed(msg.clone())),
-        }
-        let n = frames.len().max(1);
-        if n > self.config.queue_capacity {
-            return Err(SubmitError::TooManyFrames { frames: n, capacity: self.config.queue_capacity });
-        }
+        let n = self.admissible(frames.len())?;
         let permit = self
             .permits
             .clone()
             .try_acquire_many_owned(n as u32)
             .map_err(|_| SubmitError::QueueFull { capacity: self.config.queue_capacity })?;
+        self.submit_reserved(QueueRoom { permit, frames: n }, frames, cancel, complete)
+    }
+
+    /// Waits until the queue has room for `frames` more and reserves it: for a stream,
+    /// whose later messages must not overtake a refused one, so it waits where a single
+    /// request is refused at once (429).
+    pub async fn queue_room(&self, frames: usize) -> Result<QueueRoom, SubmitError> {
+        let n = self.admissible(frames)?;
+        let permit = self.permits.clone().acquire_many_owned(n as u32).await.map_err(|_| SubmitError::Stopped)?;
+        Ok(QueueRoom { permit, frames: n })
+    }
+
+    /// [`Engine::submit_frames`] into room reserved by [`Engine::queue_room`] (for as many
+    /// frames as `frames` holds).
+    pub fn submit_reserved<T, F>(
+        &self,
+        room: QueueRoom,
+        frames: Vec<EngineFrame>,
+        cancel: Option<CancelFlag>,
+        complete: F,
+    ) -> Result<oneshot::Receiver<T>, SubmitError>
+    where
+        T: Send + 'static,
+        F: FnOnce(Result<JobOutput, EngineError>) -> T + Send + 'static,
+    {
+        // The queue depth counts permits: a job must hold one per frame.
+        debug_assert_eq!(room.frames, frames.len().max(1), "queue room reserved for another frame count");
         let (tx, rx) = oneshot::channel();
-        let job = Job::new(frames, Box::new(Reply { tx, complete }), cancel, permit, Instant::now());
+        let job = Job::new(frames, Box::new(Reply { tx, complete }), cancel, room.permit, Instant::now());
         let guard = self.tx.lock().unwrap_or_else(|e| e.into_inner());
         let sender = guard.as_ref().ok_or(SubmitError::Stopped)?;
         // The worker has gone: the job is handed back and dropped unrun, callback included.
@@ -402,6 +427,20 @@ impl Engine {
             SubmitError::Stopped
         })?;
         Ok(rx)
+    }
+
+    /// The queue slots `frames` frames take, when the engine takes jobs and they fit at all.
+    fn admissible(&self, frames: usize) -> Result<usize, SubmitError> {
+        match &*self.status.borrow() {
+            EngineStatus::Ready(_) => {}
+            EngineStatus::Loading => return Err(SubmitError::NotReady),
+            EngineStatus::Failed(msg) => return Err(SubmitError::Failed(msg.clone())),
+        }
+        let n = frames.max(1);
+        if n > self.config.queue_capacity {
+            return Err(SubmitError::TooManyFrames { frames: n, capacity: self.config.queue_capacity });
+        }
+        Ok(n)
     }
 
     /// Stops accepting jobs, lets the model threads finish what is queued, completes it,

@@ -161,9 +161,20 @@ pub struct SessionTimings {
     pub mapper_ms_total: f64,
 }
 
+/// Whether a stored session is served: `ok`, or `damaged` (its stored data cannot be read;
+/// listed under `unreadable`, its routes answer 500 `session_corrupt`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, ToSchema)]
+#[serde(rename_all = "lowercase")]
+pub enum SessionState {
+    Ok,
+    Damaged,
+}
+
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
 pub struct SessionInfo {
     pub id: String,
+    /// Always `ok` for a session that is served.
+    pub state: SessionState,
     pub config: SessionConfigOut,
     pub counts: SessionCounts,
     pub timings: SessionTimings,
@@ -174,15 +185,24 @@ pub struct SessionInfo {
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
 pub struct SessionList {
     pub sessions: Vec<SessionInfo>,
-    /// Stored sessions that cannot be read or rebuilt (corrupt records): not served, left in
-    /// the store for inspection; `DELETE` removes one.
+    /// Stored sessions that cannot be read or rebuilt (damaged records): quarantined, not
+    /// served (their routes answer 500 `session_corrupt`), left in the store as they are
+    /// for `msg-server store check` (`--export`, `--drop-damaged`); `DELETE` removes one.
     pub unreadable: Vec<UnreadableSession>,
 }
 
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
 pub struct UnreadableSession {
+    /// The session id; `key:<hex>` for a stored key whose bytes name no session.
     pub id: String,
-    /// Why it cannot be served.
+    /// Always `damaged`.
+    pub state: SessionState,
+    /// What is damaged.
+    pub damage: String,
+    /// The stored key's bytes in hex, present when they are no session id.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub key_hex: Option<String>,
+    /// Why it cannot be served (the same as `damage`; kept for older clients).
     pub error: String,
 }
 

@@ -91,6 +91,9 @@ fn service_status(e: &ServiceError) -> StatusCode {
         NotReady(_) | OwnedElsewhere { .. } => StatusCode::SERVICE_UNAVAILABLE,
         // 499 is nginx's "client closed request"; nobody reads it, but logs do.
         Cancelled => StatusCode::from_u16(499).unwrap_or(StatusCode::BAD_REQUEST),
+        // A damaged stored session: the server's fault and no retry fixes it (see the
+        // variant's doc for why 500 rather than 410).
+        SessionCorrupt { .. } => StatusCode::INTERNAL_SERVER_ERROR,
         // The database is down or full: worth retrying later. Anything else stored is
         // broken, which a retry will not fix.
         Store(StoreError::Database(_) | StoreError::LeaseLost(_)) => StatusCode::SERVICE_UNAVAILABLE,
@@ -121,6 +124,7 @@ fn service_error_type(e: &ServiceError) -> &'static str {
         OwnedElsewhere { .. } => "session_owned_elsewhere",
         Model(_) => "model_error",
         Cancelled => "cancelled",
+        SessionCorrupt { .. } => "session_corrupt",
         Store(StoreError::Database(_)) => "store_unavailable",
         Store(StoreError::LeaseLost(_)) => "session_moved",
         Store(StoreError::SessionNotFound(_)) => "session_not_found",

@@ -2,7 +2,8 @@
 //! each message is validated and queued as soon as it arrives, while earlier ones are still
 //! in the model, and the answers go out in input order, one JSON line per message.
 //!
-//! A bad message gets an error line and the stream goes on. When the client goes away the
+//! A bad message gets an error line and the stream goes on. A full queue is waited out
+//! (backpressure), never refused, so the graph's order is the order sent. When the client goes away the
 //! outstanding receivers are dropped and the shared cancel flag makes the engine skip the
 //! rest, so the session keeps a prefix of what was sent.
 
@@ -18,8 +19,8 @@ use crate::engine::{cancel_flag, CancelFlag};
 use crate::server::dto::{FrameIn, StreamError};
 use crate::server::error::ApiError;
 use crate::server::state::SharedState;
-use crate::service::ingest;
 use crate::service::SessionEntry;
+use crate::service::{ingest, ServiceError};
 
 /// Frames of one stream in flight at once; reading pauses beyond it (backpressure).
 const MAX_IN_FLIGHT: usize = 16;
@@ -49,10 +50,12 @@ async fn accept(
     };
     let frame_id = frame.frame_id.clone();
     let queued: Result<_, ApiError> = async {
-        ingest::shed_when_full(&state.service, 1)?;
         let raw = frame.into_raw()?;
+        // Waits for queue room rather than refusing (as a single request is, 429): a refused
+        // message the client re-sends would land after the ones that followed it.
+        let room = state.service.engine.queue_room(1).await.map_err(ServiceError::from)?;
         let checked = ingest::check_frames(&state.service, entry, vec![raw]).await?;
-        Ok(ingest::submit(&state.service, entry, checked, Some(cancel.clone()))?)
+        Ok(ingest::submit(&state.service, entry, checked, Some(cancel.clone()), Some(room)).await?)
     }
     .await;
     match queued {

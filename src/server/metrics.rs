@@ -145,6 +145,13 @@ pub fn render(m: &Metrics, service: &Service) -> String {
     }
     header(&mut out, "msg_sessions", "gauge", "Live sessions.");
     let _ = writeln!(out, "msg_sessions {}", service.session_count());
+    header(
+        &mut out,
+        "msg_sessions_damaged",
+        "gauge",
+        "Stored sessions quarantined as damaged (not served; see GET /v1/sessions and msg-server store check).",
+    );
+    let _ = writeln!(out, "msg_sessions_damaged {}", service.damaged_count());
     header(&mut out, "msg_ready", "gauge", "1 once the model is loaded and warmed up.");
     let _ = writeln!(out, "msg_ready {}", u8::from(engine.model_info().is_some()));
     header(&mut out, "msg_detector_ready", "gauge", "1 once the detector is loaded and warmed up.");

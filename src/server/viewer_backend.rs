@@ -22,14 +22,17 @@ impl ServiceGraphs {
 }
 
 impl SessionGraphs for ServiceGraphs {
-    fn with_mapper<R>(&self, session: &str, f: impl FnOnce(&Mapper) -> R) -> Option<R> {
-        let entry = self.service.session(session).ok()?;
+    fn with_mapper<R>(&self, session: &str, f: impl FnOnce(&Mapper) -> R) -> Result<R, ViewerError> {
+        let entry = self.service.session(session).map_err(|e| match e {
+            ServiceError::SessionNotFound(id) => ViewerError::SessionNotFound(id),
+            other => ViewerError::Service(other),
+        })?;
         let live = entry.lock();
-        Some(f(live.session.mapper()))
+        Ok(f(live.session.mapper()))
     }
 
     async fn thumbnail(&self, session: &str, frame_id: &str) -> Result<Option<Vec<u8>>, ViewerError> {
-        let Some(seq) = self.with_mapper(session, |m| m.place_index(frame_id)).flatten() else { return Ok(None) };
+        let Some(seq) = self.with_mapper(session, |m| m.place_index(frame_id))? else { return Ok(None) };
         let (store, id) = (self.service.store.clone(), session.to_string());
         let read = tokio::task::spawn_blocking(move || store.thumbnail(&id, seq as u64))
             .await

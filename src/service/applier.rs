@@ -175,9 +175,10 @@ type Refused = (oneshot::Sender<Applied>, ServiceError);
 fn stage(state: &ApplyContext<'_>, job: Parked, prior: &[FrameInput]) -> Result<Staged, Refused> {
     let Parked { entry, mut metas, mut out, reply } = job;
     let mut live = entry.lock();
-    for (id, ..) in &metas {
-        live.pending.remove(id);
-    }
+    // Released now, not once applied: a re-sent copy that gets in before this job is applied
+    // is refused at its own stage (the graph then has the frame, 409), or applied if this
+    // job fails to commit, so the frame is neither doubled nor lost.
+    entry.release(&mut live, metas.iter().map(|(id, ..)| id.as_str()));
     if out.vectors.len() != metas.len() {
         let e = format!("model returned {} results for {} frames", out.vectors.len(), metas.len());
         return Err((reply, ServiceError::Internal(e)));

@@ -21,6 +21,9 @@ pub struct SessionEntry {
     pub events: EventLog,
     /// Set while a snapshot of this session is being written.
     pub snapshot_busy: Arc<AtomicBool>,
+    /// Woken whenever reserved ids are released ([`SessionEntry::release`]): a re-sent
+    /// frame whose first copy is still queued waits on it (`ingest::submit`).
+    released: tokio::sync::Notify,
 }
 
 impl SessionEntry {
@@ -33,7 +36,23 @@ impl SessionEntry {
             // Event ids continue from the stored frames, so Last-Event-ID survives a restart.
             events: EventLog::resume(event_buffer, applied),
             snapshot_busy: Arc::new(AtomicBool::new(false)),
+            released: tokio::sync::Notify::new(),
         }
+    }
+
+    /// Releases reserved ids (their frames are about to be applied, or were refused) and
+    /// wakes the requests waiting for them.
+    pub fn release<'a>(&self, live: &mut LiveSession, ids: impl IntoIterator<Item = &'a str>) {
+        for id in ids {
+            live.pending.remove(id);
+        }
+        self.released.notify_waiters();
+    }
+
+    /// Resolves at the next [`SessionEntry::release`] after this call (even if not yet
+    /// polled by then).
+    pub fn released(&self) -> tokio::sync::futures::Notified<'_> {
+        self.released.notified()
     }
 
     /// Held briefly (validation of ids, one mapper update); never across an `.await`.

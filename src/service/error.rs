@@ -55,6 +55,16 @@ pub enum ServiceError {
     /// be passed to it; worth retrying (its lease runs out within `retry_after_ms`).
     #[error("session {session:?} is served by another replica ({owner}), which could not be reached; retry")]
     OwnedElsewhere { session: String, owner: String, retry_after_ms: u64 },
+    /// The session's stored data is damaged (a record fails its checksum, a frame is
+    /// missing, its key names no session, its replay fails): it is quarantined, neither
+    /// served nor written, and kept in the store as it is, for `msg-server store check`
+    /// (`--export ID FILE`, `--drop-damaged`) or a `DELETE`. HTTP 500 `session_corrupt`,
+    /// not 410 Gone: the fault is the server's storage, not the client's request, and
+    /// nothing is gone yet (an operator may still export it, put a backup back or delete
+    /// it), so it must count as a server error where 5xx is watched; and, unlike a 503, it
+    /// carries no Retry-After: retrying will not help until an operator acts.
+    #[error("session {session:?} is damaged in the store and is not served ({damage}); an operator can export what is readable or drop it (`msg-server store check`)")]
+    SessionCorrupt { session: String, damage: String },
     /// The session store failed; nothing of the request was acknowledged.
     #[error("{0}")]
     Store(#[from] StoreError),

@@ -3,7 +3,8 @@
 //!    decode every image (a few at a time across all requests, off the async workers) and
 //!    validate every box before anything is queued, so one bad frame leaves the session
 //!    unchanged;
-//! 2. `submit`: reserve the frame ids (duplicates -> 409) and queue the frames as one
+//! 2. `submit`: reserve the frame ids (one already applied -> 409; one still queued from an
+//!    earlier request -> wait for that request's outcome) and queue the frames as one
 //!    engine job;
 //! 3. the job's completion, on the engine's completing thread in queue order, parks the
 //!    result with the applier, which stores and applies the whole batch (`applier`).
@@ -13,7 +14,7 @@ use std::sync::Arc;
 
 use tokio::sync::oneshot;
 
-use crate::engine::{CancelFlag, DetectRequest, EngineError, EngineFrame, JobOutput, SubmitError};
+use crate::engine::{CancelFlag, DetectRequest, EngineError, EngineFrame, JobOutput, QueueRoom, SubmitError};
 use crate::graph::frame_id::check_frame_id;
 use crate::model::aomsg::FrameVectors;
 use crate::model::embedder::PreparedFrame;
@@ -166,18 +167,71 @@ pub async fn check_frames(
 /// the model runs abandons the frames (nothing is applied).
 pub struct Submitted(oneshot::Receiver<oneshot::Receiver<Applied>>);
 
+/// How long a re-sent frame waits for its first copy, still queued, to be applied or
+/// refused, before it is answered 429 (retry). The first copy's model run bounds it.
+const PENDING_WAIT: std::time::Duration = std::time::Duration::from_secs(120);
+
 /// Reserves the frame ids and queues the frames; [`applied`] waits for the deltas.
-pub fn submit(
+///
+/// A frame already in the graph is 409 `duplicate_frame`: the retry rule reads that as
+/// "stored", so it is only answered once that is true. A frame whose first copy is still
+/// queued (a client that timed out and re-sent it) waits for that copy's outcome: applied,
+/// the re-sent one is 409; refused or abandoned (its client went away), the re-sent one
+/// is queued in its place.
+///
+/// `room`: queue slots reserved beforehand ([`Engine::queue_room`]); without, a full queue
+/// is 429 at once.
+///
+/// [`Engine::queue_room`]: crate::engine::Engine::queue_room
+pub async fn submit(
+    state: &Arc<Service>,
+    entry: &Arc<SessionEntry>,
+    mut frames: Vec<CheckedFrame>,
+    cancel: Option<CancelFlag>,
+    mut room: Option<QueueRoom>,
+) -> Result<Submitted, ServiceError> {
+    let deadline = tokio::time::Instant::now() + PENDING_WAIT;
+    loop {
+        // Made before the check, so a release between the check and the wait still wakes it.
+        let released = entry.released();
+        match reserve_and_queue(state, entry, frames, cancel.clone(), room.take())? {
+            Reserved::Queued(submitted) => return Ok(submitted),
+            Reserved::FirstCopyQueued { frames: back, frame_id, room: kept } => {
+                (frames, room) = (back, kept);
+                if tokio::time::timeout_at(deadline, released).await.is_err() {
+                    return Err(ServiceError::Overloaded(format!(
+                        "frame {frame_id:?} is still queued from an earlier request; retry"
+                    )));
+                }
+            }
+        }
+    }
+}
+
+enum Reserved {
+    Queued(Submitted),
+    /// Nothing queued: a frame's first copy is still queued; the frames come back.
+    FirstCopyQueued {
+        frames: Vec<CheckedFrame>,
+        frame_id: String,
+        room: Option<QueueRoom>,
+    },
+}
+
+fn reserve_and_queue(
     state: &Arc<Service>,
     entry: &Arc<SessionEntry>,
     frames: Vec<CheckedFrame>,
     cancel: Option<CancelFlag>,
-) -> Result<Submitted, ServiceError> {
+    room: Option<QueueRoom>,
+) -> Result<Reserved, ServiceError> {
     let mut live = entry.lock();
-    if let Some(dup) =
-        frames.iter().find(|f| live.session.contains_frame(&f.frame_id) || live.pending.contains(&f.frame_id))
-    {
+    if let Some(dup) = frames.iter().find(|f| live.session.contains_frame(&f.frame_id)) {
         return Err(ServiceError::DuplicateFrame(dup.frame_id.clone()));
+    }
+    if let Some(queued) = frames.iter().find(|f| live.pending.contains(&f.frame_id)) {
+        let frame_id = queued.frame_id.clone();
+        return Ok(Reserved::FirstCopyQueued { frames, frame_id, room });
     }
     let ids: Vec<String> = frames.iter().map(|f| f.frame_id.clone()).collect();
     let mut prepared = Vec::with_capacity(frames.len());
@@ -190,11 +244,15 @@ pub fn submit(
     }
     let app = state.clone();
     let target = entry.clone();
+    let complete = move |result| park(&app, target, metas, result);
     // Enqueue under the session lock: reservation and queue position are taken together,
     // so the queue order of this session's jobs is the order they were accepted in.
-    let rx = state.engine.submit_frames(prepared, cancel, move |result| park(&app, target, metas, result))?;
+    let rx = match room {
+        Some(room) => state.engine.submit_reserved(room, prepared, cancel, complete)?,
+        None => state.engine.submit_frames(prepared, cancel, complete)?,
+    };
     live.pending.extend(ids);
-    Ok(Submitted(rx))
+    Ok(Reserved::Queued(Submitted(rx)))
 }
 
 /// The job's callback, on the completing thread in queue order: a result goes to the
@@ -210,9 +268,8 @@ fn park(
         Ok(out) => state.applier.park(Parked { entry, metas, out, reply }),
         Err(e) => {
             let mut live = entry.lock();
-            for (id, ..) in &metas {
-                live.pending.remove(id);
-            }
+            entry.release(&mut live, metas.iter().map(|(id, ..)| id.as_str()));
+            drop(live);
             let _ = reply.send(Err(e.into()));
         }
     }

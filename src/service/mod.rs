@@ -25,4 +25,4 @@ pub mod thumbnail;
 
 pub use error::ServiceError;
 pub use limits::Limits;
-pub use registry::{Located, NewSession, RestoreReport, Service, ServiceOptions, SessionEntry};
+pub use registry::{DamagedSession, Located, NewSession, RestoreReport, Service, ServiceOptions, SessionEntry};

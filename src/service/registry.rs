@@ -4,7 +4,7 @@
 //! The store is the truth: a session is created, extended and deleted there first, and the
 //! in-memory copy follows only once the store has committed.
 
-use std::collections::{HashMap, HashSet};
+use std::collections::{BTreeMap, HashMap, HashSet};
 use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Mutex, RwLock};
 use std::time::Duration;
@@ -20,7 +20,7 @@ pub use crate::service::entry::{LiveSession, SessionEntry};
 use crate::service::error::ServiceError;
 use crate::service::limits::Limits;
 use crate::service::session::{now_ms, Session, SessionConfig};
-use crate::store::{Claim, MemoryStore, RestoredSession, SessionStore, SnapshotPolicy, StoreError};
+use crate::store::{keys, Claim, MemoryStore, RestoredSession, SessionStore, SnapshotPolicy, StoreError};
 
 /// How sessions are kept.
 pub struct ServiceOptions {
@@ -44,6 +44,31 @@ pub struct RestoreReport {
     pub frames: u64,
     /// Sessions that could not be rebuilt (left in the store, not served).
     pub failed: Vec<(String, StoreError)>,
+}
+
+/// A stored session that is not served because its stored data is damaged (quarantined):
+/// listed with why, its routes answer [`ServiceError::SessionCorrupt`], and it stays in the
+/// store until deleted.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct DamagedSession {
+    /// The session id, or `key:<hex>` for a stored key that names no session.
+    pub id: String,
+    /// What is damaged.
+    pub damage: String,
+    /// The stored key's bytes in hex, when they are no session id.
+    pub key_hex: Option<String>,
+}
+
+impl DamagedSession {
+    fn new(id: &str, error: &StoreError) -> DamagedSession {
+        DamagedSession { id: id.to_string(), damage: error.to_string(), key_hex: keys::raw_key_of(id).map(hex::encode) }
+    }
+}
+
+/// Whether a store error says the session's own stored data is damaged (rather than the
+/// database being unreachable, or the session being absent).
+fn is_damage(e: &StoreError) -> bool {
+    matches!(e, StoreError::Corrupt { .. } | StoreError::Replay { .. } | StoreError::InvalidFile { .. })
 }
 
 /// Where a request for a session is to be served ([`Service::locate`]).
@@ -97,6 +122,9 @@ pub struct Service {
     /// Stores and applies each model batch's results (on the engine's completing thread).
     pub(crate) applier: Applier,
     sessions: RwLock<HashMap<String, Arc<SessionEntry>>>,
+    /// Stored sessions found damaged (at restore, or when taken over from a shared store):
+    /// not served, listed, answered `session_corrupt`.
+    quarantine: RwLock<BTreeMap<String, DamagedSession>>,
     /// Held while a session is taken over from a shared store, so two requests for it do
     /// not both restore it.
     claiming: Mutex<()>,
@@ -120,6 +148,7 @@ impl Service {
             admission: Admission::per_core(),
             applier: Applier::default(),
             sessions: RwLock::new(HashMap::new()),
+            quarantine: RwLock::new(BTreeMap::new()),
             claiming: Mutex::new(()),
             closing,
         });
@@ -145,13 +174,39 @@ impl Service {
         }
     }
 
+    /// The live session `id`; a damaged one is [`ServiceError::SessionCorrupt`].
     pub fn session(&self, id: &str) -> Result<Arc<SessionEntry>, ServiceError> {
-        self.sessions
-            .read()
-            .unwrap_or_else(|e| e.into_inner())
-            .get(id)
-            .cloned()
-            .ok_or_else(|| ServiceError::SessionNotFound(id.to_string()))
+        if let Some(entry) = self.sessions.read().unwrap_or_else(|e| e.into_inner()).get(id) {
+            return Ok(entry.clone());
+        }
+        match self.quarantine.read().unwrap_or_else(|e| e.into_inner()).get(id) {
+            Some(d) => Err(ServiceError::SessionCorrupt { session: d.id.clone(), damage: d.damage.clone() }),
+            None => Err(ServiceError::SessionNotFound(id.to_string())),
+        }
+    }
+
+    /// Quarantines the stored session `id` (its data is damaged): logged, listed, counted.
+    fn quarantine(&self, id: &str, error: &StoreError) {
+        let damaged = DamagedSession::new(id, error);
+        tracing::warn!(
+            session = %id,
+            damage = %damaged.damage,
+            "stored session is damaged: quarantined (listed, not served; its routes answer 500 session_corrupt); `msg-server store check` reports it, `--export` and `--drop-damaged` keep the rest"
+        );
+        self.quarantine.write().unwrap_or_else(|e| e.into_inner()).insert(id.to_string(), damaged);
+    }
+
+    fn is_quarantined(&self, id: &str) -> bool {
+        self.quarantine.read().unwrap_or_else(|e| e.into_inner()).contains_key(id)
+    }
+
+    /// The quarantined sessions, by id.
+    pub fn damaged_sessions(&self) -> Vec<DamagedSession> {
+        self.quarantine.read().unwrap_or_else(|e| e.into_inner()).values().cloned().collect()
+    }
+
+    pub fn damaged_count(&self) -> usize {
+        self.quarantine.read().unwrap_or_else(|e| e.into_inner()).len()
     }
 
     fn entry(&self, session: Session, pending: HashSet<String>) -> Arc<SessionEntry> {
@@ -230,10 +285,11 @@ impl Service {
 
     /// Deletes the session from the store, then from memory; queued frames of it still
     /// run but land nowhere visible (their append finds no session). Blocks on the store.
-    /// A session only the store has (one that failed to restore) is deleted too.
+    /// A session only the store has (a damaged one, quarantined) is deleted too.
     pub fn delete_session(&self, id: &str) -> Result<(), ServiceError> {
         let stored = self.store.delete(id)?;
-        if !self.forget(id) && !stored {
+        let damaged = self.quarantine.write().unwrap_or_else(|e| e.into_inner()).remove(id).is_some();
+        if !self.forget(id) && !stored && !damaged {
             return Err(ServiceError::SessionNotFound(id.to_string()));
         }
         Ok(())
@@ -251,14 +307,30 @@ impl Service {
     /// where its last owner committed), and otherwise belongs to the replica holding it.
     /// Without one, every session this process has is in memory. Blocks on the store.
     pub fn locate(&self, id: &str) -> Result<Located, ServiceError> {
-        let known = |svc: &Service| svc.sessions.read().unwrap_or_else(|e| e.into_inner()).contains_key(id);
-        if known(self) {
+        // A damaged session this replica found keeps its lease here: its routes answer
+        // `session_corrupt` here (and DELETE works), wherever the request arrived.
+        let known = |svc: &Service| {
+            svc.sessions.read().unwrap_or_else(|e| e.into_inner()).contains_key(id) || svc.is_quarantined(id)
+        };
+        let Some(leases) = self.store.leases() else {
+            return Ok(if known(self) { Located::Local } else { Located::Missing });
+        };
+        if known(self) && (self.is_quarantined(id) || leases.holds(id)) {
             return Ok(Located::Local);
         }
-        let Some(leases) = self.store.leases() else { return Ok(Located::Missing) };
         let _one_at_a_time = self.claiming.lock().unwrap_or_else(|e| e.into_inner());
         if known(self) {
-            return Ok(Located::Local);
+            if self.is_quarantined(id) || leases.holds(id) {
+                return Ok(Located::Local);
+            }
+            // Renewals have failed (or hung) for the lease's lifetime: another replica may
+            // have taken the session over and moved it on, so this copy is not served. It
+            // is claimed again below, which restores it from the store if the lease is free.
+            tracing::warn!(
+                session = id,
+                "lease may have run out (renewals failing); dropping this copy and claiming the session again"
+            );
+            self.forget(id);
         }
         match leases.claim(id)? {
             Claim::Missing => Ok(Located::Missing),
@@ -266,6 +338,13 @@ impl Service {
             Claim::Acquired => {
                 let started = std::time::Instant::now();
                 let adopted = self.adopt(id);
+                if let Err(ServiceError::Store(e)) = &adopted {
+                    if is_damage(e) {
+                        // Held, not released: another replica would only find the same damage.
+                        self.quarantine(id, e);
+                        return Ok(Located::Local);
+                    }
+                }
                 if adopted.is_err() {
                     // Not served here after all: let another replica (or a retry) take it.
                     if let Err(e) = leases.release(id) {
@@ -340,20 +419,27 @@ impl Service {
     }
 
     /// Loads every stored session into memory (at startup, before serving). Blocks.
+    /// A session that cannot be read or rebuilt is quarantined (listed, not served).
     pub fn restore_sessions(&self) -> Result<RestoreReport, StoreError> {
         let (restored, failed) = self.store.restore_all()?;
         let mut report = RestoreReport { failed, ..RestoreReport::default() };
-        let mut sessions = self.sessions.write().unwrap_or_else(|e| e.into_inner());
-        for r in restored {
-            let id = r.meta.id.clone();
-            match Session::restored(r) {
-                Ok(session) => {
-                    report.sessions += 1;
-                    report.frames += session.stats.frames;
-                    sessions.insert(id, self.entry(session, HashSet::new()));
+        {
+            let mut sessions = self.sessions.write().unwrap_or_else(|e| e.into_inner());
+            for r in restored {
+                let id = r.meta.id.clone();
+                match Session::restored(r) {
+                    Ok(session) => {
+                        report.sessions += 1;
+                        report.frames += session.stats.frames;
+                        self.quarantine.write().unwrap_or_else(|e| e.into_inner()).remove(&id);
+                        sessions.insert(id, self.entry(session, HashSet::new()));
+                    }
+                    Err(e) => report.failed.push((id, e)),
                 }
-                Err(e) => report.failed.push((id, e)),
             }
+        }
+        for (id, e) in &report.failed {
+            self.quarantine(id, e);
         }
         Ok(report)
     }
@@ -382,14 +468,11 @@ impl Service {
         .await
         .context("restore task")?
         .context("restoring sessions")?;
-        for (id, e) in &report.failed {
-            tracing::error!(session = %id, error = %e, "stored session cannot be restored; left in the store, not served");
-        }
         tracing::info!(
             sessions = report.sessions,
             frames = report.frames,
             expired = expired.len(),
-            failed = report.failed.len(),
+            damaged = report.failed.len(),
             ms = started.elapsed().as_millis() as u64,
             "sessions restored"
         );

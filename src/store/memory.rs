@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::sync::{Mutex, MutexGuard};
 
 use crate::graph::mapper::{FrameInput, Mapper};
-use crate::store::{SessionMeta, SessionStore, SessionSummary, Snapshot, StoreError, StoredSession};
+use crate::store::{Salvage, SessionMeta, SessionStore, SessionSummary, Snapshot, StoreError, StoredSession};
 
 struct Entry {
     meta: SessionMeta,
@@ -129,5 +129,15 @@ impl SessionStore for MemoryStore {
 
     fn delete(&self, id: &str) -> Result<bool, StoreError> {
         Ok(self.sessions().remove(id).is_some())
+    }
+
+    fn salvage(&self, id: &str) -> Result<Option<Salvage>, StoreError> {
+        Ok(self.sessions().get(id).map(|e| Salvage {
+            id: id.to_string(),
+            meta: Ok(e.meta.clone()),
+            frames_recorded: Some(e.log.len() as u64),
+            last_active_ms: Some(e.last_active_ms),
+            frames: (0u64..).zip(e.log.iter().cloned().map(Ok)).collect(),
+        }))
     }
 }

@@ -8,7 +8,8 @@
 //! - [`memory::MemoryStore`]: the same semantics in memory, for tests and `--data-dir none`;
 //! - [`postgres::PostgresStore`]: one PostgreSQL database shared by several replicas, each
 //!   session written by the one replica holding its [`Leases`] lease;
-//! - [`codec`]: the record layout; [`duration`]: parsing `--session-ttl`.
+//! - [`codec`]: the record layout; [`keys`]: the key layout; [`duration`]: parsing
+//!   `--session-ttl`; [`guard`]: panics of the database engine on damaged pages as errors.
 //!
 //! Rules every implementation keeps:
 //! - `append` is atomic and durable when it returns: all its frames or none, and a crash
@@ -20,9 +21,14 @@
 //! - each frame's JPEG preview (for the web viewer) is kept beside the log by place index,
 //!   read one at a time and deleted with the session; it is an extra, so a preview that
 //!   cannot be kept never fails its frame (the viewer draws a placeholder).
+//! - no stored bytes can panic the process: every decode of a key, row or record returns a
+//!   typed error, and a session that cannot be read is reported on its own
+//!   ([`SessionStore::restore_all`], [`check_sessions`]) while the others are served.
 
 pub mod codec;
 pub mod duration;
+pub mod guard;
+pub mod keys;
 pub mod memory;
 pub mod postgres;
 pub mod redb_store;
@@ -44,8 +50,10 @@ pub enum StoreError {
     Encode { what: &'static str, detail: String },
     /// The database file exists but is not a database this build can open (zero-length,
     /// truncated, damaged, another format). It is left as it is.
+    /// The server refuses to start on it (one damaged session never stops it; a file the
+    /// database engine cannot open at all does).
     #[error(
-        "session store {path} is not a valid database ({detail}); it was left unchanged: move it away to start with an empty store, or restore a backup"
+        "session store {path} is not a valid database ({detail}); it was left unchanged: restore a backup, or move it away to start with an empty store (`msg-server store check --data-dir DIR` reports what can be read of a store)"
     )]
     InvalidFile { path: String, detail: String },
     #[error("session store: {what} is corrupt: {detail}")]
@@ -68,6 +76,17 @@ pub enum StoreError {
     /// Replaying the stored frames failed, so the stored session cannot be rebuilt.
     #[error("session store: session {session:?} cannot be replayed at frame {seq}: {detail}")]
     Replay { session: String, seq: u64, detail: String },
+}
+
+impl StoreError {
+    /// The error with `place` (which session, which frame) put before a corrupt record's
+    /// detail; other errors are returned as they are.
+    pub fn at(self, place: impl std::fmt::Display) -> StoreError {
+        match self {
+            StoreError::Corrupt { what, detail } => StoreError::Corrupt { what, detail: format!("{place}: {detail}") },
+            other => other,
+        }
+    }
 }
 
 /// What a session was created with. `settings` is the session layer's own configuration
@@ -158,8 +177,37 @@ pub struct Append<'a> {
     pub now_ms: u64,
 }
 
-/// A stored session that could not be rebuilt, and why.
+/// A stored session that could not be rebuilt, and why. The id is the session's, or
+/// [`keys::damaged_key_id`] for a stored key that names no session.
 pub type FailedRestore = (String, StoreError);
+
+/// What can still be read of one stored session, damaged or not
+/// ([`SessionStore::salvage`]): for exporting what is left of a damaged one.
+#[derive(Clone, Debug)]
+pub struct Salvage {
+    pub id: String,
+    /// Its settings, or why they cannot be read.
+    pub meta: Result<SessionMeta, String>,
+    /// How many frames its row records, when the row can be read.
+    pub frames_recorded: Option<u64>,
+    pub last_active_ms: Option<u64>,
+    /// Every stored frame record of it, in place order, decoded or with why not.
+    pub frames: Vec<(u64, Result<FrameInput, String>)>,
+}
+
+/// One line of [`check_sessions`].
+#[derive(Clone, Debug, PartialEq, Serialize)]
+pub struct SessionCheck {
+    pub id: String,
+    /// Frames it restores to (0 for a damaged one).
+    pub frames: u64,
+    /// Why it cannot be served; None: it restores.
+    pub damage: Option<String>,
+    /// For a session that restores: frame records its snapshot covers (so the restore did
+    /// not read them) that cannot be read, with why. It is served; the log is no longer
+    /// whole, so a later snapshot that cannot be read would make it damaged.
+    pub log_damage: Option<String>,
+}
 
 /// Durable session storage. Methods block (disk I/O, fsync): call them from a blocking
 /// context (the engine thread, `spawn_blocking`), never directly on the async runtime.
@@ -272,6 +320,21 @@ pub trait SessionStore: Send + Sync + 'static {
     fn leases(&self) -> Option<&dyn Leases> {
         None
     }
+
+    /// Everything readable of the stored session `id` (a damaged one included: a record that
+    /// cannot be read is listed with why), or None when nothing is stored under it. The
+    /// default reads [`SessionStore::load`], so a session it cannot load has nothing.
+    fn salvage(&self, id: &str) -> Result<Option<Salvage>, StoreError> {
+        let Some(stored) = self.load(id)? else { return Ok(None) };
+        let start = stored.snapshot.as_ref().map_or(0, |s| s.frames);
+        Ok(Some(Salvage {
+            id: id.to_string(),
+            frames_recorded: Some(stored.frames),
+            last_active_ms: Some(stored.last_active_ms),
+            frames: (start..).zip(stored.tail.into_iter().map(Ok)).collect(),
+            meta: Ok(stored.meta),
+        }))
+    }
 }
 
 /// Who may write a session of a shared store: the replica holding its lease. A lease
@@ -287,6 +350,10 @@ pub trait Leases: Send + Sync {
     fn release(&self, id: &str) -> Result<(), StoreError>;
     /// [`Leases::release`] of every lease held: at graceful shutdown.
     fn release_all(&self) -> Result<(), StoreError>;
+    /// Whether this replica surely still holds the session's lease (on its own clock: a
+    /// replica whose renewals fail or hang must stop serving its copy once the lease may
+    /// have run out, as another replica may have taken the session over by then).
+    fn holds(&self, id: &str) -> bool;
     /// How long a lease lasts unless renewed.
     fn ttl(&self) -> std::time::Duration;
     /// Sets the address other replicas forward this one's sessions to (known once bound).
@@ -304,31 +371,162 @@ pub enum Claim {
     Missing,
 }
 
+/// Loads and rebuilds one stored session; None when it is gone. A panic on the way (a
+/// replay of records that passed their checksums but make no sense) is that session's
+/// `Replay` error, not the caller's.
+pub fn restore_one<S: SessionStore + ?Sized>(store: &S, id: &str) -> Result<Option<RestoredSession>, StoreError> {
+    let Some(stored) = store.load(id)? else { return Ok(None) };
+    if stored.meta.id != id {
+        return Err(StoreError::Corrupt {
+            what: "session row",
+            detail: format!("stored under {id:?}, it names session {:?}", stored.meta.id),
+        });
+    }
+    let (meta, last_active_ms) = (stored.meta.clone(), stored.last_active_ms);
+    let mapper = guard::quietly(|| stored.restore()).unwrap_or_else(|panic| {
+        Err(StoreError::Replay { session: id.to_string(), seq: 0, detail: format!("replaying it failed: {panic}") })
+    })?;
+    Ok(Some(RestoredSession { meta, last_active_ms, mapper }))
+}
+
+/// Each stored session on its own, so one corrupt record costs only its session: `f` gets
+/// every readable session's restore result and the unreadable ones' errors. Stops only when
+/// the database itself fails (that is no session's fault).
+fn each_session<S: SessionStore + ?Sized>(
+    store: &S,
+    mut f: impl FnMut(String, Result<RestoredSession, StoreError>),
+) -> Result<(), StoreError> {
+    for (id, e) in store.list_unreadable()? {
+        f(id, Err(e));
+    }
+    for summary in store.list()? {
+        match restore_one(store, &summary.id) {
+            Ok(Some(restored)) => f(summary.id, Ok(restored)),
+            // Listed but not found by its key: the table's order is damaged (or, in a shared
+            // store, another replica deleted it just now).
+            Ok(None) => f(
+                summary.id,
+                Err(StoreError::Corrupt {
+                    what: "session row",
+                    detail: "listed, but not found under its own key".into(),
+                }),
+            ),
+            Err(e @ StoreError::Database(_)) => return Err(e),
+            Err(e) => f(summary.id, Err(e)),
+        }
+    }
+    Ok(())
+}
+
 /// [`SessionStore::restore_all`]'s default: each session on its own, so one corrupt record
 /// costs only its session.
 pub fn restore_each<S: SessionStore + ?Sized>(
     store: &S,
 ) -> Result<(Vec<RestoredSession>, Vec<FailedRestore>), StoreError> {
-    let mut restored = Vec::new();
-    let mut failed = store.list_unreadable()?;
-    for summary in store.list()? {
-        let stored = match store.load(&summary.id) {
-            Ok(Some(stored)) => stored,
+    let (mut restored, mut failed) = (Vec::new(), Vec::new());
+    each_session(store, |id, r| match r {
+        Ok(r) => restored.push(r),
+        Err(e) => failed.push((id, e)),
+    })?;
+    Ok((restored, failed))
+}
+
+/// Every stored session, restored and dropped one at a time: which restore and which are
+/// damaged (`msg-server store check`). Reads the whole store, lazily restoring ones too,
+/// and of each session that restores also the frame records its snapshot covers.
+pub fn check_sessions<S: SessionStore + ?Sized>(store: &S) -> Result<Vec<SessionCheck>, StoreError> {
+    let mut out = Vec::new();
+    each_session(store, |id, r| {
+        out.push(match r {
+            Ok(r) => SessionCheck { id, frames: r.mapper.places().len() as u64, damage: None, log_damage: None },
+            Err(e) => SessionCheck { id, frames: 0, damage: Some(e.to_string()), log_damage: None },
+        })
+    })?;
+    for check in out.iter_mut().filter(|c| c.damage.is_none()) {
+        let frames = match store.salvage(&check.id) {
+            Ok(Some(s)) => s.frames,
             Ok(None) => continue,
-            // The database itself failing is not this session's fault: stop.
             Err(e @ StoreError::Database(_)) => return Err(e),
             Err(e) => {
-                failed.push((summary.id, e));
+                check.log_damage = Some(e.to_string());
                 continue;
             }
         };
-        let (meta, last_active_ms) = (stored.meta.clone(), stored.last_active_ms);
-        match stored.restore() {
-            Ok(mapper) => restored.push(RestoredSession { meta, last_active_ms, mapper }),
-            Err(e) => failed.push((summary.id, e)),
+        let mut problems = Vec::new();
+        let mut expected = 0u64;
+        for (seq, frame) in &frames {
+            if *seq != expected {
+                problems.push(format!("frames {expected}..{seq} are missing"));
+            }
+            if let Err(e) = frame {
+                problems.push(format!("frame {seq}: {e}"));
+            }
+            expected = seq + 1;
+        }
+        if expected < check.frames {
+            problems.push(format!("frames {expected}..{} are missing", check.frames));
+        }
+        if !problems.is_empty() {
+            check.log_damage = Some(problems.join("; "));
         }
     }
-    Ok((restored, failed))
+    Ok(out)
+}
+
+/// Copies one stored session whole, as it restores (settings, every frame, a snapshot of
+/// its last state, its previews), from one store into another where it does not exist yet:
+/// `msg-server store check --drop-damaged` rebuilding a file without its damaged sessions.
+/// Returns its frame count; a session with any unreadable record is refused.
+pub fn copy_session<A: SessionStore + ?Sized, B: SessionStore + ?Sized>(
+    from: &A,
+    to: &B,
+    id: &str,
+) -> Result<u64, StoreError> {
+    let salvage = from.salvage(id)?.ok_or_else(|| StoreError::SessionNotFound(id.to_string()))?;
+    let meta = salvage.meta.map_err(|detail| StoreError::Corrupt { what: "session row", detail })?;
+    let mut frames = Vec::with_capacity(salvage.frames.len());
+    for (expected, (seq, frame)) in (0u64..).zip(salvage.frames) {
+        if seq != expected {
+            return Err(StoreError::Corrupt { what: "frame log", detail: format!("frame {expected} is missing") });
+        }
+        frames.push(frame.map_err(|detail| StoreError::Corrupt { what: "frame", detail })?);
+    }
+    let n = frames.len() as u64;
+    if salvage.frames_recorded != Some(n) {
+        return Err(StoreError::Corrupt {
+            what: "frame log",
+            detail: format!("{:?} frames are recorded, {n} are stored", salvage.frames_recorded),
+        });
+    }
+    let last_active_ms = salvage.last_active_ms.unwrap_or(meta.created_at_ms);
+    to.create(&meta)?;
+    const BATCH: usize = 256;
+    for (i, chunk) in frames.chunks(BATCH).enumerate() {
+        to.append(id, (i * BATCH) as u64, chunk, last_active_ms)?;
+    }
+    if n > 0 {
+        let mut mapper = Mapper::new(meta.mapper);
+        for (seq, frame) in (0u64..).zip(frames) {
+            mapper.update(frame).map_err(|e| StoreError::Replay {
+                session: id.to_string(),
+                seq,
+                detail: e.to_string(),
+            })?;
+        }
+        to.save_snapshot(id, &mapper)?;
+    }
+    let mut previews = Vec::new();
+    for seq in 0..n {
+        if let Ok(Some(jpeg)) = from.thumbnail(id, seq) {
+            previews.push((seq, jpeg));
+        }
+        if previews.len() == 64 || (seq + 1 == n && !previews.is_empty()) {
+            let batch: Vec<(u64, &[u8])> = previews.iter().map(|(s, j)| (*s, j.as_slice())).collect();
+            to.put_thumbnails(id, &batch)?;
+            previews.clear();
+        }
+    }
+    Ok(n)
 }
 
 /// When to write a snapshot: each time the frame count crosses a multiple of `every`

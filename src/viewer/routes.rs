@@ -46,9 +46,11 @@ pub struct QueryVectors {
 
 /// What the routes need from the service.
 pub trait SessionGraphs: Send + Sync + 'static {
-    /// Runs `f` on the session's current graph; None when there is no such session.
-    /// Implementations hold their session lock only for the call.
-    fn with_mapper<R>(&self, session: &str, f: impl FnOnce(&Mapper) -> R) -> Option<R>;
+    /// Runs `f` on the session's current graph; [`ViewerError::SessionNotFound`] when there
+    /// is no such session, the service's own error when it has one but cannot serve it (a
+    /// damaged session is `session_corrupt`, as on every other route). Implementations hold
+    /// their session lock only for the call.
+    fn with_mapper<R>(&self, session: &str, f: impl FnOnce(&Mapper) -> R) -> Result<R, ViewerError>;
 
     /// The stored JPEG preview of a frame of the session; None when the session has no such
     /// frame or the frame has no preview. May read the store.
@@ -85,7 +87,7 @@ pub enum ViewerError {
 }
 
 fn mapper_of<G: SessionGraphs, R>(graphs: &G, session: &str, f: impl FnOnce(&Mapper) -> R) -> Result<R, ViewerError> {
-    graphs.with_mapper(session, f).ok_or_else(|| ViewerError::SessionNotFound(session.to_string()))
+    graphs.with_mapper(session, f)
 }
 
 /// `GET /v1/sessions/{id}/view`: the viewer page.
@@ -109,11 +111,9 @@ pub async fn view_graph<G: SessionGraphs>(
     State(graphs): State<Arc<G>>,
     Path(id): Path<String>,
 ) -> Result<Response, ViewerError> {
-    let session = id.clone();
-    let export = tokio::task::spawn_blocking(move || graphs.with_mapper(&session, GraphExport::of))
+    let export = tokio::task::spawn_blocking(move || graphs.with_mapper(&id, GraphExport::of))
         .await
-        .map_err(|e| ServiceError::Internal(format!("copying the graph for the viewer: {e}")))?
-        .ok_or(ViewerError::SessionNotFound(id))?;
+        .map_err(|e| ServiceError::Internal(format!("copying the graph for the viewer: {e}")))??;
     Ok(streamed_response("application/json", move |w| export.write_viewer_graph(w)))
 }
 
@@ -127,12 +127,10 @@ pub async fn view_lod<G: SessionGraphs>(
     let Query(q) = query.map_err(|e| ViewerError::InvalidRequest(e.body_text()))?;
     let (offset, limit) = q.page().map_err(ViewerError::InvalidRequest)?;
     // On the blocking pool: a large graph's page takes a while, under the session's lock.
-    let session = id.clone();
-    tokio::task::spawn_blocking(move || graphs.with_mapper(&session, |m| lod_page(m, offset, limit)))
+    tokio::task::spawn_blocking(move || graphs.with_mapper(&id, |m| lod_page(m, offset, limit)))
         .await
         .map_err(|e| ServiceError::Internal(format!("level-of-detail task failed: {e}")))?
         .map(Json)
-        .ok_or(ViewerError::SessionNotFound(id))
 }
 
 /// `GET /v1/sessions/{id}/frames/{frame_id}/thumbnail`: the frame's JPEG preview.

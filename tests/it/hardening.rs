@@ -410,15 +410,16 @@ async fn a_flipped_byte_costs_only_its_session() {
     // Flip one byte in the middle of the bad session's second frame record.
     {
         use redb::ReadableTable;
-        const FRAMES: redb::TableDefinition<(&str, u64), &[u8]> = redb::TableDefinition::new("frames");
+        const FRAMES: redb::TableDefinition<&[u8], &[u8]> = redb::TableDefinition::new("frames.v2");
         let db = redb::Database::open(dir.path().join(msg_server::store::redb_store::FILE_NAME)).unwrap();
         let txn = db.begin_write().unwrap();
         {
             let mut table = txn.open_table(FRAMES).unwrap();
-            let mut value = table.get((bad.as_str(), 1)).unwrap().unwrap().value().to_vec();
+            let key = msg_server::store::keys::numbered(&bad, 1);
+            let mut value = table.get(key.as_slice()).unwrap().unwrap().value().to_vec();
             let mid = value.len() / 2;
             value[mid] ^= 0x01;
-            table.insert((bad.as_str(), 1), value.as_slice()).unwrap();
+            table.insert(key.as_slice(), value.as_slice()).unwrap();
         }
         txn.commit().unwrap();
     }
@@ -431,7 +432,8 @@ async fn a_flipped_byte_costs_only_its_session() {
     assert_eq!(srv.results_json(&good).await, expected, "the intact session is served unchanged");
     let r = srv.post_frames_json(&good, &[synthetic_frame("f3", 3, 1)]).await;
     assert_eq!(r.status(), 200, "and goes on");
-    server_harness::expect_error(srv.graph(&bad, "results").await, 404, "session_not_found").await;
+    // Quarantined: its routes say it is damaged rather than unknown (issue 29).
+    server_harness::expect_error(srv.graph(&bad, "results").await, 500, "session_corrupt").await;
     let failed = srv.state.service.store.failed_sessions();
     assert_eq!(failed.len(), 1);
     assert!(failed[0].1.contains("checksum"), "{failed:?}");

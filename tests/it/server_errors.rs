@@ -286,3 +286,97 @@ async fn failed_weights_keep_the_server_unready_with_the_reason() {
     assert!(body["status"].as_str().unwrap().contains("msg-server-test-missing-checkpoint.pth"), "{body}");
     srv.stop().await;
 }
+
+/// Waits until the engine's queue holds `depth` frames.
+async fn queue_reaches(srv: &TestServer, depth: usize) {
+    for _ in 0..500 {
+        if srv.state.service.engine.queue_depth() >= depth {
+            return;
+        }
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    panic!("the queue never held {depth} frames");
+}
+
+/// A client times out while its frame is queued and re-sends it. The first copy is then
+/// abandoned (nobody waits for it); the re-sent copy is not answered 409 (which the retry
+/// rule reads as "stored") but waits for the first copy's outcome and is applied in its place.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_resent_frame_whose_first_copy_is_abandoned_is_applied_not_409() {
+    let srv = TestServer::start(Options::tiny()).await;
+    let id = srv.create_session(json!({})).await;
+    let release = block_engine(&srv, 1);
+    let impatient = reqwest::Client::builder().timeout(Duration::from_millis(300)).build().unwrap();
+    let body = json!({"frames": [synthetic_frame("x", 1, 2).to_json()]});
+    let r = impatient.post(srv.url(&format!("/v1/sessions/{id}/frames"))).json(&body).send().await;
+    assert!(r.is_err(), "the client gave up");
+    let again = {
+        let (http, url) = (srv.http.clone(), srv.url(&format!("/v1/sessions/{id}/frames")));
+        tokio::spawn(async move { http.post(url).json(&body).send().await.unwrap() })
+    };
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert!(!again.is_finished(), "the re-sent copy waits for the queued one, it is not refused");
+    release.send(()).unwrap();
+    let r = again.await.unwrap();
+    assert_eq!(r.status(), 200, "{}", r.text().await.unwrap());
+    assert_eq!(places(&srv, &id).await, 1);
+    srv.stop().await;
+}
+
+/// The same, with the first copy's client still waiting: it is applied, and the re-sent copy
+/// then answers 409 `duplicate_frame` (only once the frame really is stored).
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_resent_frame_whose_first_copy_is_applied_is_409_after_it() {
+    let srv = TestServer::start(Options::tiny()).await;
+    let id = srv.create_session(json!({})).await;
+    let release = block_engine(&srv, 1);
+    let url = srv.url(&format!("/v1/sessions/{id}/frames"));
+    let body = json!({"frames": [synthetic_frame("y", 1, 2).to_json()]});
+    let send = |http: reqwest::Client, url: String, body: Value| {
+        tokio::spawn(async move { http.post(url).json(&body).send().await.unwrap() })
+    };
+    let first = send(srv.http.clone(), url.clone(), body.clone());
+    queue_reaches(&srv, 2).await;
+    let second = send(srv.http.clone(), url, body);
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    assert!(!second.is_finished(), "no 409 while the first copy is only queued");
+    release.send(()).unwrap();
+    assert_eq!(first.await.unwrap().status(), 200);
+    expect_error(second.await.unwrap(), 409, "duplicate_frame").await;
+    assert_eq!(places(&srv, &id).await, 1);
+    srv.stop().await;
+}
+
+/// A stream meeting a full queue waits for room instead of refusing the message (a refused
+/// message, re-sent, would land after the ones that followed it): every line is applied, in
+/// the order sent.
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_stream_waits_out_a_full_queue_and_keeps_its_order() {
+    let mut opts = Options::tiny();
+    opts.engine.queue_capacity = 2;
+    let srv = TestServer::start(opts).await;
+    let id = srv.create_session(json!({})).await;
+    let release = block_engine(&srv, 2);
+    let ids = ["s0", "s1", "s2", "s3"];
+    let body: String =
+        ids.iter().enumerate().map(|(i, f)| format!("{}\n", synthetic_frame(f, i as u32 + 1, 1).to_json())).collect();
+    let stream = {
+        let (http, url) = (srv.http.clone(), srv.url(&format!("/v1/sessions/{id}/stream")));
+        tokio::spawn(async move {
+            let r = http.post(url).header("content-type", "application/x-ndjson").body(body).send().await.unwrap();
+            assert_eq!(r.status(), 200);
+            r.text().await.unwrap()
+        })
+    };
+    tokio::time::sleep(Duration::from_millis(300)).await;
+    // A single request is still refused at once meanwhile.
+    expect_error(srv.post_frames_json(&id, &[synthetic_frame("other", 9, 1)]).await, 429, "overloaded").await;
+    release.send(()).unwrap();
+    let lines: Vec<Value> = stream.await.unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    let answered: Vec<&str> = lines.iter().map(|l| l["frame_id"].as_str().unwrap()).collect();
+    assert_eq!(answered, ids, "{lines:?}");
+    assert!(lines.iter().all(|l| l.get("error_type").is_none()), "{lines:?}");
+    let places_of: Vec<u64> = lines.iter().map(|l| l["place_index"].as_u64().unwrap()).collect();
+    assert_eq!(places_of, [0, 1, 2, 3], "graph order is the order sent");
+    srv.stop().await;
+}

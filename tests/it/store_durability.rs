@@ -255,9 +255,9 @@ fn unreadable_snapshot_costs_a_longer_replay_not_data() {
         // What a build with another record layout would leave behind.
         let db = redb::Database::create(dir.path().join(msg_server::store::redb_store::FILE_NAME)).unwrap();
         let txn = db.begin_write().unwrap();
-        txn.open_table(redb::TableDefinition::<&str, &[u8]>::new("snapshots"))
+        txn.open_table(redb::TableDefinition::<&[u8], &[u8]>::new("snapshots.v2"))
             .unwrap()
-            .insert("a", [99u8, 1, 2, 3].as_slice())
+            .insert(b"a".as_slice(), [99u8, 1, 2, 3].as_slice())
             .unwrap();
         txn.commit().unwrap();
     }

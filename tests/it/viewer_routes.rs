@@ -19,8 +19,11 @@ struct FakeGraphs {
 }
 
 impl SessionGraphs for FakeGraphs {
-    fn with_mapper<R>(&self, session: &str, f: impl FnOnce(&Mapper) -> R) -> Option<R> {
-        (session == SESSION).then(|| f(&self.mapper.lock().unwrap()))
+    fn with_mapper<R>(&self, session: &str, f: impl FnOnce(&Mapper) -> R) -> Result<R, ViewerError> {
+        if session != SESSION {
+            return Err(ViewerError::SessionNotFound(session.to_string()));
+        }
+        Ok(f(&self.mapper.lock().unwrap()))
     }
 
     async fn thumbnail(&self, session: &str, frame_id: &str) -> Result<Option<Vec<u8>>, ViewerError> {

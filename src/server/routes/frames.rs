@@ -182,7 +182,7 @@ pub async fn post_frames(
     let n = checked.len();
     // If this request is dropped (client gone) before the model runs, dropping `rx`
     // abandons the job and nothing is applied.
-    let rx = ingest::submit(&state.service, &entry, checked, None)?;
+    let rx = ingest::submit(&state.service, &entry, checked, None, None).await?;
     let frames = ingest::applied(rx).await?;
     tracing::debug!(session = %id, frames = n, "frames applied");
     Ok(Json(FramesResponse { session_id: id, frames }))

@@ -9,7 +9,7 @@ use crate::model::embedder::Mode;
 use crate::model::preprocess::BoxSource;
 use crate::server::dto::{
     CreateSession, ErrorBody, ModelBoxesOut, SessionConfigOut, SessionCounts, SessionCreated, SessionInfo, SessionList,
-    SessionModelOut, SessionTimings, UnreadableSession,
+    SessionModelOut, SessionState, SessionTimings, UnreadableSession,
 };
 use crate::server::error::ApiError;
 use crate::server::routes::body_bytes;
@@ -38,6 +38,7 @@ pub fn session_info(entry: &SessionEntry) -> SessionInfo {
     let place_edges = mapper.places().iter().map(|p| p.edges.len()).sum::<usize>() / 2;
     SessionInfo {
         id: s.id.clone(),
+        state: SessionState::Ok,
         config: SessionConfigOut {
             mode: s.config.mode.into(),
             pp_threshold: s.config.pp_threshold,
@@ -127,18 +128,30 @@ pub async fn create_session(
     Ok((StatusCode::CREATED, Json(SessionCreated { id: entry.id.clone() })))
 }
 
-/// List sessions, oldest first.
+/// List sessions, oldest first, and the damaged ones (quarantined, by id).
 #[utoipa::path(get, path = "/v1/sessions", tag = "sessions", responses((status = 200, body = SessionList)))]
 pub async fn list_sessions(State(state): State<SharedState>) -> Json<SessionList> {
-    let unreadable =
-        state.service.store.failed_sessions().into_iter().map(|(id, error)| UnreadableSession { id, error }).collect();
+    let unreadable = state
+        .service
+        .damaged_sessions()
+        .into_iter()
+        .map(|d| UnreadableSession {
+            id: d.id,
+            state: SessionState::Damaged,
+            error: d.damage.clone(),
+            damage: d.damage,
+            key_hex: d.key_hex,
+        })
+        .collect();
     Json(SessionList { sessions: state.service.sessions().iter().map(|e| session_info(e)).collect(), unreadable })
 }
 
-/// A session's config, counts and timings.
+/// A session's config, counts and timings. A damaged session (listed under `unreadable`)
+/// answers 500 `session_corrupt` with what is damaged.
 #[utoipa::path(get, path = "/v1/sessions/{id}", tag = "sessions",
     params(("id" = String, Path, description = "Session id")),
-    responses((status = 200, body = SessionInfo), (status = 404, body = ErrorBody)))]
+    responses((status = 200, body = SessionInfo), (status = 404, body = ErrorBody),
+        (status = 500, description = "The session is damaged in the store (`session_corrupt`)", body = ErrorBody)))]
 pub async fn get_session(
     State(state): State<SharedState>,
     Path(id): Path<String>,

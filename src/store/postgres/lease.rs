@@ -9,11 +9,11 @@
 
 use std::collections::HashMap;
 use std::sync::{Mutex, MutexGuard};
-use std::time::Duration;
+use std::time::{Duration, Instant};
 
 use deadpool_postgres::{Pool, Transaction};
 
-use crate::store::postgres::connection;
+use crate::store::postgres::{col, connection};
 use crate::store::{Claim, StoreError};
 
 /// This replica's identity and the leases it holds.
@@ -22,8 +22,17 @@ pub struct LeaseState {
     pub owner_id: String,
     owner_url: Mutex<String>,
     pub ttl: Duration,
-    /// Session id -> the fencing token this replica holds.
-    held: Mutex<HashMap<String, i64>>,
+    /// Session id -> the fencing token this replica holds, and until when (on this
+    /// process's clock) it surely holds it.
+    held: Mutex<HashMap<String, Held>>,
+}
+
+#[derive(Clone, Copy, Debug)]
+struct Held {
+    token: i64,
+    /// The moment the claim or last renewal was sent plus the lease's lifetime: the
+    /// database's `now()` came later, so the lease cannot have run out before this.
+    valid_until: Instant,
 }
 
 impl LeaseState {
@@ -36,7 +45,7 @@ impl LeaseState {
         }
     }
 
-    fn held(&self) -> MutexGuard<'_, HashMap<String, i64>> {
+    fn held(&self) -> MutexGuard<'_, HashMap<String, Held>> {
         self.held.lock().unwrap_or_else(|e| e.into_inner())
     }
 
@@ -52,21 +61,42 @@ impl LeaseState {
         self.ttl.as_millis() as i64
     }
 
-    /// The token to write `id` with; none held is [`StoreError::LeaseLost`].
+    /// The token to write `id` with; none held is [`StoreError::LeaseLost`]. (The database
+    /// checks it on every write, so a token past its time is refused there.)
     pub fn token(&self, id: &str) -> Result<i64, StoreError> {
-        self.held().get(id).copied().ok_or_else(|| StoreError::LeaseLost(id.to_string()))
+        self.held().get(id).map(|h| h.token).ok_or_else(|| StoreError::LeaseLost(id.to_string()))
     }
 
-    pub fn hold(&self, id: &str, token: i64) {
-        self.held().insert(id.to_string(), token);
+    /// `id`'s lease was taken with `token` by a statement sent at `sent`.
+    pub fn hold(&self, id: &str, token: i64, sent: Instant) {
+        self.held().insert(id.to_string(), Held { token, valid_until: sent + self.ttl });
+    }
+
+    /// Whether this replica surely still holds `id`'s lease: held, and not run out on this
+    /// process's clock since the last claim or renewal that reached the database. A replica
+    /// whose renewals fail or hang stops serving the session when this turns false, though
+    /// nobody told it that another replica has taken over.
+    pub fn holds(&self, id: &str) -> bool {
+        self.held().get(id).is_some_and(|h| Instant::now() < h.valid_until)
     }
 
     pub fn drop_lease(&self, id: &str) {
         self.held().remove(id);
     }
 
+    /// The tokens held, by session.
     pub fn held_snapshot(&self) -> HashMap<String, i64> {
-        self.held().clone()
+        self.held().iter().map(|(id, h)| (id.clone(), h.token)).collect()
+    }
+
+    /// A renewal sent at `sent` extended the leases in `still`.
+    pub fn renewed(&self, still: &HashMap<String, i64>, sent: Instant) {
+        let valid_until = sent + self.ttl;
+        for (id, held) in self.held().iter_mut() {
+            if still.get(id) == Some(&held.token) {
+                held.valid_until = valid_until;
+            }
+        }
     }
 
     pub fn clear(&self) {
@@ -81,7 +111,7 @@ pub async fn fence(tx: &Transaction<'_>, id: &str, owner: &str, token: i64) -> R
         .query_opt("SELECT token FROM msg_leases WHERE session_id = $1 AND owner_id = $2 FOR SHARE", &[&id, &owner])
         .await?;
     match row {
-        Some(r) if r.get::<_, i64>(0) == token => Ok(()),
+        Some(r) if col::<i64>(&r, 0, "lease")? == token => Ok(()),
         _ => Err(StoreError::LeaseLost(id.to_string())),
     }
 }
@@ -112,7 +142,7 @@ pub async fn claim(
     if let Some(row) = taken {
         // Only a lease of a stored session is taken (the EXISTS above).
         tx.commit().await?;
-        return Ok((Claim::Acquired, row.get(0)));
+        return Ok((Claim::Acquired, col(&row, 0, "lease")?));
     }
     let holder = tx
         .query_opt(
@@ -123,9 +153,13 @@ pub async fn claim(
         .await?;
     tx.commit().await?;
     Ok(match holder {
-        Some(row) => {
-            (Claim::HeldElsewhere { owner_url: row.get(0), expires_in_ms: row.get::<_, i64>(1).max(0) as u64 }, 0)
-        }
+        Some(row) => (
+            Claim::HeldElsewhere {
+                owner_url: col(&row, 0, "lease")?,
+                expires_in_ms: col::<i64>(&row, 1, "lease")?.max(0) as u64,
+            },
+            0,
+        ),
         None => (Claim::Missing, 0),
     })
 }
@@ -151,7 +185,7 @@ pub async fn renew(
             &[&ids, &tokens, &ttl_ms, &owner],
         )
         .await?;
-    Ok(rows.into_iter().map(|r| (r.get(0), r.get(1))).collect())
+    rows.iter().map(|r| Ok((col(r, 0, "lease")?, col(r, 1, "lease")?))).collect()
 }
 
 /// Ends `owner`'s leases (of `id`, or all with None) now; the rows stay for their tokens.
@@ -165,4 +199,32 @@ pub async fn release(pool: Pool, owner: String, id: Option<String>) -> Result<()
         )
         .await?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_lease_is_held_only_until_its_lifetime_after_the_last_claim_or_renewal_sent() {
+        let ttl = Duration::from_millis(200);
+        let state = LeaseState::new("http://a".into(), ttl);
+        let now = Instant::now();
+        state.hold("fresh", 3, now);
+        state.hold("stale", 4, now - ttl - Duration::from_millis(1));
+        assert!(state.holds("fresh"));
+        assert!(!state.holds("stale"), "renewals stopped a lifetime ago: not served any more");
+        assert!(!state.holds("never"));
+        assert_eq!(state.token("stale").unwrap(), 4, "the token stays for the database to refuse");
+
+        // A renewal extends what it renewed with the same token, from when it was sent.
+        let renewed: HashMap<String, i64> = [("stale".to_string(), 4)].into();
+        state.renewed(&renewed, Instant::now());
+        assert!(state.holds("stale"));
+        state.hold("moved", 5, now - ttl * 2);
+        state.renewed(&[("moved".to_string(), 6)].into(), Instant::now());
+        assert!(!state.holds("moved"), "another token's renewal is not this one's");
+        state.drop_lease("fresh");
+        assert!(!state.holds("fresh"));
+    }
 }

@@ -43,6 +43,22 @@ impl From<tokio_postgres::Error> for StoreError {
     }
 }
 
+/// Column `idx` of a stored row, as `T`; a NULL or a value of another type (a table
+/// changed by hand) is a `Corrupt` error naming `what`, never a panic.
+pub(crate) fn col<'a, T: tokio_postgres::types::FromSql<'a>>(
+    row: &'a tokio_postgres::Row,
+    idx: usize,
+    what: &'static str,
+) -> Result<T, StoreError> {
+    row.try_get(idx).map_err(|e| StoreError::Corrupt { what, detail: format!("column {idx}: {e}") })
+}
+
+/// A stored count or time (a `bigint` that must not be negative) as u64.
+pub(crate) fn count(row: &tokio_postgres::Row, idx: usize, what: &'static str) -> Result<u64, StoreError> {
+    let v: i64 = col(row, idx, what)?;
+    u64::try_from(v).map_err(|_| StoreError::Corrupt { what, detail: format!("column {idx} is {v}, below zero") })
+}
+
 /// A connection from the pool; none within the timeouts is `Database` (503).
 pub(crate) async fn connection(pool: &Pool) -> Result<Object, StoreError> {
     pool.get().await.map_err(|e| StoreError::Database(format!("postgres: cannot get a connection: {e}")))
@@ -190,9 +206,10 @@ impl Leases for PostgresStore {
     fn claim(&self, id: &str) -> Result<Claim, StoreError> {
         let (id_owned, owner, url, ttl) =
             (id.to_string(), self.lease.owner_id.clone(), self.lease.owner_url(), self.lease.ttl_ms());
+        let sent = std::time::Instant::now();
         let (claim, token) = self.run(|pool| lease::claim(pool, id_owned, owner, url, ttl))?;
         if claim == Claim::Acquired {
-            self.lease.hold(id, token);
+            self.lease.hold(id, token, sent);
         }
         Ok(claim)
     }
@@ -200,7 +217,9 @@ impl Leases for PostgresStore {
     fn renew(&self) -> Result<Vec<String>, StoreError> {
         let held = self.lease.held_snapshot();
         let (owner, ttl) = (self.lease.owner_id.clone(), self.lease.ttl_ms());
+        let sent = std::time::Instant::now();
         let still = self.run(|pool| lease::renew(pool, owner, held.clone(), ttl))?;
+        self.lease.renewed(&still, sent);
         let lost: Vec<String> = held.into_iter().filter(|(id, t)| still.get(id) != Some(t)).map(|(id, _)| id).collect();
         for id in &lost {
             self.lease.drop_lease(id);
@@ -218,6 +237,10 @@ impl Leases for PostgresStore {
         let owner = self.lease.owner_id.clone();
         self.lease.clear();
         self.run(|pool| lease::release(pool, owner, None))
+    }
+
+    fn holds(&self, id: &str) -> bool {
+        self.lease.holds(id)
     }
 
     fn ttl(&self) -> Duration {

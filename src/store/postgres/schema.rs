@@ -63,7 +63,11 @@ pub async fn migrate(client: &mut Client) -> Result<Vec<i32>, StoreError> {
         )",
     )
     .await?;
-    let current: i32 = tx.query_one("SELECT coalesce(max(version), 0) FROM msg_schema_migrations", &[]).await?.get(0);
+    let current: i32 = crate::store::postgres::col(
+        &tx.query_one("SELECT coalesce(max(version), 0) FROM msg_schema_migrations", &[]).await?,
+        0,
+        "schema version",
+    )?;
     let latest = MIGRATIONS.last().map_or(0, |m| m.0);
     if current > latest {
         return Err(StoreError::Database(format!(
