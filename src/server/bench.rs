@@ -131,7 +131,7 @@ async fn drive(addr: std::net::SocketAddr, opts: &ServerBench, state: &AppState)
     let issued = Arc::new(AtomicUsize::new(0));
     let acked = Arc::new(AtomicUsize::new(0));
     let timing: Arc<std::sync::Mutex<(Option<Instant>, Option<Instant>)>> = Arc::default();
-    let stats = &state.service.engine.stats();
+    let stats = &state.service.engine().stats();
     let mut clients = Vec::with_capacity(opts.sessions);
     for k in 0..opts.sessions {
         let (images, boxes, issued, acked, timing) =

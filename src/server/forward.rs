@@ -58,7 +58,7 @@ pub fn session_in_path(path: &str) -> Option<&str> {
 
 pub async fn route_to_owner(State(state): State<SharedState>, req: Request, next: Next) -> Response {
     let Some(id) = session_in_path(req.uri().path()).map(str::to_string) else { return next.run(req).await };
-    if state.service.store.leases().is_none() {
+    if !state.service.is_shared() {
         return next.run(req).await;
     }
     let service = state.service.clone();

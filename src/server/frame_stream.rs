@@ -19,8 +19,8 @@ use crate::engine::{cancel_flag, CancelFlag};
 use crate::server::dto::{FrameIn, StreamError};
 use crate::server::error::ApiError;
 use crate::server::state::SharedState;
+use crate::service::ingest;
 use crate::service::SessionEntry;
-use crate::service::{ingest, ServiceError};
 
 /// Frames of one stream in flight at once; reading pauses beyond it (backpressure).
 const MAX_IN_FLIGHT: usize = 16;
@@ -53,7 +53,7 @@ async fn accept(
         let raw = frame.into_raw()?;
         // Waits for queue room rather than refusing (as a single request is, 429): a refused
         // message the client re-sends would land after the ones that followed it.
-        let room = state.service.engine.queue_room(1).await.map_err(ServiceError::from)?;
+        let room = state.service.queue_room(1).await?;
         let checked = ingest::check_frames(&state.service, entry, vec![raw]).await?;
         Ok(ingest::submit(&state.service, entry, checked, Some(cancel.clone()), Some(room)).await?)
     }

@@ -96,7 +96,7 @@ pub fn render(m: &Metrics, service: &Service) -> String {
             escape_label(route)
         );
     }
-    let engine = &service.engine;
+    let engine = &service.engine();
     let stats = engine.stats();
     header(&mut out, "msg_queue_depth", "gauge", "Frames queued or running in the engine.");
     let _ = writeln!(out, "msg_queue_depth {}", engine.queue_depth());
@@ -134,11 +134,7 @@ pub fn render(m: &Metrics, service: &Service) -> String {
             "Frames stored by group commits.",
             service.commits().frames_total.load(Ordering::Relaxed),
         ),
-        (
-            "msg_frames_applied_total",
-            "Frames applied to session graphs.",
-            service.frames_applied.load(Ordering::Relaxed),
-        ),
+        ("msg_frames_applied_total", "Frames applied to session graphs.", service.frames_applied()),
     ] {
         header(&mut out, name, "counter", help);
         let _ = writeln!(out, "{name} {v}");

@@ -169,7 +169,7 @@ pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
     tokio::spawn(state.service.clone().expire_idle_sessions());
     let addr = args.addr()?;
     let listener = TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
-    if let Some(leases) = state.service.store.leases() {
+    if let Some(leases) = state.service.store().leases() {
         let url = args.advertised_url(listener.local_addr()?);
         tracing::info!(url = %url, lease_ttl_ms = leases.ttl().as_millis() as u64, "replica of a shared store");
         leases.advertise(&url);

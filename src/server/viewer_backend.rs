@@ -33,7 +33,7 @@ impl SessionGraphs for ServiceGraphs {
 
     async fn thumbnail(&self, session: &str, frame_id: &str) -> Result<Option<Vec<u8>>, ViewerError> {
         let Some(seq) = self.with_mapper(session, |m| m.place_index(frame_id))? else { return Ok(None) };
-        let (store, id) = (self.service.store.clone(), session.to_string());
+        let (store, id) = (self.service.store().clone(), session.to_string());
         let read = tokio::task::spawn_blocking(move || store.thumbnail(&id, seq as u64))
             .await
             .map_err(|e| ServiceError::Internal(format!("thumbnail read task failed: {e}")))?;

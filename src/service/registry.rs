@@ -9,7 +9,7 @@ use std::sync::atomic::AtomicU64;
 use std::sync::{Arc, Mutex, RwLock};
 use std::time::Duration;
 
-use crate::engine::{DetectorStatus, Engine};
+use crate::engine::{DetectorStatus, Engine, QueueRoom, SubmitError};
 use crate::model::detector::DetectorSettings;
 use crate::model::embedder::Mode;
 use crate::model::embedder::ModelIdentity;
@@ -109,16 +109,19 @@ fn check_threshold(name: &str, v: f32) -> Result<f32, ServiceError> {
     }
 }
 
+/// The only door from HTTP to the engine and the store: no public fields; outside the
+/// service layer its parts are read through accessors (for reporting) and changed through
+/// its methods.
 pub struct Service {
-    pub limits: Limits,
-    pub engine: Arc<Engine>,
-    pub store: Arc<dyn SessionStore>,
-    pub snapshots: SnapshotPolicy,
-    pub session_ttl: Option<Duration>,
+    pub(in crate::service) limits: Limits,
+    pub(in crate::service) engine: Arc<Engine>,
+    pub(in crate::service) store: Arc<dyn SessionStore>,
+    pub(in crate::service) snapshots: SnapshotPolicy,
+    pub(in crate::service) session_ttl: Option<Duration>,
     /// Frames applied since start, all sessions.
-    pub frames_applied: AtomicU64,
+    pub(in crate::service) frames_applied: AtomicU64,
     /// Bounds on decoding uploads (frames per request, decodes at once).
-    pub admission: Admission,
+    pub(in crate::service) admission: Admission,
     /// Stores and applies each model batch's results (on the engine's completing thread).
     pub(crate) applier: Applier,
     sessions: RwLock<HashMap<String, Arc<SessionEntry>>>,
@@ -172,6 +175,46 @@ impl Service {
         async move {
             let _ = rx.wait_for(|closing| *closing).await;
         }
+    }
+
+    /// The request and session limits it enforces.
+    pub fn limits(&self) -> &Limits {
+        &self.limits
+    }
+
+    /// Frames applied since start, all sessions.
+    pub fn frames_applied(&self) -> u64 {
+        self.frames_applied.load(std::sync::atomic::Ordering::Relaxed)
+    }
+
+    /// The model engine, for reporting (status, configuration, statistics).
+    pub fn engine(&self) -> &Arc<Engine> {
+        &self.engine
+    }
+
+    /// The session store, for reporting and reading (leases, previews).
+    pub fn store(&self) -> &Arc<dyn SessionStore> {
+        &self.store
+    }
+
+    /// Whether sessions live in a store shared by several replicas (each served by the one
+    /// holding its lease).
+    pub fn is_shared(&self) -> bool {
+        self.store.leases().is_some()
+    }
+
+    /// [`ServiceError::NotReady`] until the model is loaded and warmed up.
+    pub fn require_model(&self) -> Result<(), ServiceError> {
+        match self.engine.model_info() {
+            Some(_) => Ok(()),
+            None => Err(SubmitError::NotReady.into()),
+        }
+    }
+
+    /// Waits for room for `frames` frames in the model queue and reserves it (streams; a
+    /// single request is refused at once instead, see `ingest::shed_when_full`).
+    pub async fn queue_room(&self, frames: usize) -> Result<QueueRoom, ServiceError> {
+        Ok(self.engine.queue_room(frames).await?)
     }
 
     /// The live session `id`; a damaged one is [`ServiceError::SessionCorrupt`].
@@ -382,7 +425,30 @@ impl Service {
     /// taken them over; this copy may be behind). Returns at once without one.
     pub async fn renew_leases(self: Arc<Self>) {
         let Some(ttl) = self.store.leases().map(|l| l.ttl()) else { return };
-        let mut tick = tokio::time::interval((ttl / 3).max(Duration::from_millis(50)));
+        let period = (ttl / 3).max(Duration::from_millis(50));
+        self.every(period, "lease renewal", |svc| svc.store.leases().map(|l| l.renew()), |svc, renewed| match renewed {
+            Some(Ok(lost)) => {
+                for id in lost {
+                    tracing::warn!(session = %id, "lease lost (another replica took the session over); dropped here");
+                    svc.forget(&id);
+                }
+            }
+            Some(Err(e)) => tracing::error!(error = %e, "renewing session leases failed"),
+            None => {}
+        })
+        .await
+    }
+
+    /// Runs `work` on a blocking thread every `period` until shutdown and hands each result
+    /// to `done` (on the async side); a panicking run is logged as `what` and the loop goes on.
+    async fn every<T: Send + 'static>(
+        self: Arc<Self>,
+        period: Duration,
+        what: &'static str,
+        work: impl Fn(&Service) -> T + Send + Sync + Clone + 'static,
+        done: impl Fn(&Service, T),
+    ) {
+        let mut tick = tokio::time::interval(period);
         tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
         let closed = self.closed();
         tokio::pin!(closed);
@@ -391,18 +457,10 @@ impl Service {
                 _ = &mut closed => return,
                 _ = tick.tick() => {}
             }
-            let svc = self.clone();
-            let renewed = tokio::task::spawn_blocking(move || svc.store.leases().map(|l| l.renew())).await;
-            match renewed {
-                Ok(Some(Ok(lost))) => {
-                    for id in lost {
-                        tracing::warn!(session = %id, "lease lost (another replica took the session over); dropped here");
-                        self.forget(&id);
-                    }
-                }
-                Ok(Some(Err(e))) => tracing::error!(error = %e, "renewing session leases failed"),
-                Ok(None) => return,
-                Err(e) => tracing::error!(error = %e, "lease renewal task failed"),
+            let (svc, work) = (self.clone(), work.clone());
+            match tokio::task::spawn_blocking(move || work(&svc)).await {
+                Ok(out) => done(&self, out),
+                Err(e) => tracing::error!(error = %e, task = what, "periodic task failed"),
             }
         }
     }
@@ -484,23 +542,12 @@ impl Service {
     pub async fn expire_idle_sessions(self: Arc<Self>) {
         let Some(ttl) = self.session_ttl else { return };
         let period = (ttl / 4).clamp(Duration::from_secs(1), Duration::from_secs(60));
-        let mut tick = tokio::time::interval(period);
-        tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
-        let closed = self.closed();
-        tokio::pin!(closed);
-        loop {
-            tokio::select! {
-                _ = &mut closed => return,
-                _ = tick.tick() => {}
-            }
-            let svc = self.clone();
-            match tokio::task::spawn_blocking(move || svc.expire_idle()).await {
-                Ok(Ok(gone)) if !gone.is_empty() => tracing::info!(sessions = ?gone, "idle sessions expired"),
-                Ok(Ok(_)) => {}
-                Ok(Err(e)) => tracing::error!(error = %e, "expiring idle sessions failed"),
-                Err(e) => tracing::error!(error = %e, "expiry task failed"),
-            }
-        }
+        self.every(period, "session expiry", Service::expire_idle, |_, expired| match expired {
+            Ok(gone) if !gone.is_empty() => tracing::info!(sessions = ?gone, "idle sessions expired"),
+            Ok(_) => {}
+            Err(e) => tracing::error!(error = %e, "expiring idle sessions failed"),
+        })
+        .await
     }
 
     /// All sessions, oldest first.

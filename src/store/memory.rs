@@ -5,7 +5,7 @@ use std::collections::HashMap;
 use std::sync::{Mutex, MutexGuard};
 
 use crate::graph::mapper::{FrameInput, Mapper};
-use crate::store::{Salvage, SessionMeta, SessionStore, SessionSummary, Snapshot, StoreError, StoredSession};
+use crate::store::{Append, Salvage, SessionMeta, SessionStore, SessionSummary, Snapshot, StoreError, StoredSession};
 
 struct Entry {
     meta: SessionMeta,
@@ -57,16 +57,23 @@ impl SessionStore for MemoryStore {
         Ok(())
     }
 
-    fn append(&self, id: &str, first_seq: u64, frames: &[FrameInput], now_ms: u64) -> Result<(), StoreError> {
+    fn append_many(&self, appends: &[Append<'_>]) -> Vec<Result<(), StoreError>> {
         let mut sessions = self.sessions();
-        let entry = sessions.get_mut(id).ok_or_else(|| StoreError::SessionNotFound(id.to_string()))?;
-        let stored = entry.log.len() as u64;
-        if stored != first_seq {
-            return Err(StoreError::OutOfOrder { session: id.to_string(), stored, first_seq });
-        }
-        entry.log.extend_from_slice(frames);
-        entry.last_active_ms = entry.last_active_ms.max(now_ms);
-        Ok(())
+        appends
+            .iter()
+            .map(|a| {
+                let entry = sessions.get_mut(a.id).ok_or_else(|| StoreError::SessionNotFound(a.id.to_string()))?;
+                let stored = entry.log.len() as u64;
+                if stored != a.first_seq {
+                    return Err(StoreError::OutOfOrder { session: a.id.to_string(), stored, first_seq: a.first_seq });
+                }
+                entry.log.extend_from_slice(a.frames);
+                let previews = (a.first_seq..).zip(a.thumbnails.iter().take(a.frames.len()));
+                entry.thumbnails.extend(previews.filter_map(|(seq, t)| t.map(|jpeg| (seq, jpeg.to_vec()))));
+                entry.last_active_ms = entry.last_active_ms.max(a.now_ms);
+                Ok(())
+            })
+            .collect()
     }
 
     fn put_thumbnails(&self, id: &str, thumbnails: &[(u64, &[u8])]) -> Result<(), StoreError> {

@@ -217,7 +217,9 @@ pub trait SessionStore: Send + Sync + 'static {
 
     /// Appends `frames` as place indices `first_seq..`, atomically and durably, and marks
     /// the session active at `now_ms`. `first_seq` must equal the stored frame count.
-    fn append(&self, id: &str, first_seq: u64, frames: &[FrameInput], now_ms: u64) -> Result<(), StoreError>;
+    fn append(&self, id: &str, first_seq: u64, frames: &[FrameInput], now_ms: u64) -> Result<(), StoreError> {
+        self.append_with_thumbnails(id, first_seq, frames, &[], now_ms)
+    }
 
     /// Replaces the session's meta (its id must stay): settings recorded after creation,
     /// such as the model identity of a session created while the model was loading.
@@ -250,9 +252,7 @@ pub trait SessionStore: Send + Sync + 'static {
     }
 
     /// [`SessionStore::append`] plus each frame's JPEG preview for the web viewer
-    /// (`thumbnails[k]` is `frames[k]`'s; None: it has none). A preview is an extra: the
-    /// default appends, then stores the previews separately and only logs if that fails;
-    /// stores that can write both in the append's transaction do so.
+    /// (`thumbnails[k]` is `frames[k]`'s; None: it has none), written with the frames.
     fn append_with_thumbnails(
         &self,
         id: &str,
@@ -261,27 +261,17 @@ pub trait SessionStore: Send + Sync + 'static {
         thumbnails: &[Option<&[u8]>],
         now_ms: u64,
     ) -> Result<(), StoreError> {
-        self.append(id, first_seq, frames, now_ms)?;
-        let previews: Vec<(u64, &[u8])> =
-            (first_seq..).zip(thumbnails).filter_map(|(seq, t)| t.map(|jpeg| (seq, jpeg))).collect();
-        if let Err(e) = self.put_thumbnails(id, &previews) {
-            tracing::warn!(session = id, error = %e, "storing frame thumbnails failed; the viewer shows placeholders");
-        }
-        Ok(())
+        let append = Append { id, first_seq, frames, thumbnails, now_ms };
+        self.append_many(std::slice::from_ref(&append)).pop().unwrap_or(Ok(()))
     }
 
-    /// The appends of several sessions at once (one model batch), one result each, in
-    /// order. Each keeps [`SessionStore::append_with_thumbnails`]'s rules: all its frames or
-    /// none, and one that does not continue its log (or whose session is gone) fails alone;
-    /// a session listed twice continues with its first append. Durable when it returns.
-    /// The default appends one by one; stores that can commit them all in one transaction
-    /// (one fsync for the batch) do so.
-    fn append_many(&self, appends: &[Append<'_>]) -> Vec<Result<(), StoreError>> {
-        appends
-            .iter()
-            .map(|a| self.append_with_thumbnails(a.id, a.first_seq, a.frames, a.thumbnails, a.now_ms))
-            .collect()
-    }
+    /// The one write of frames every append goes through: the appends of several sessions
+    /// at once (one model batch), one result each, in order. Each is all its frames (and
+    /// their previews) or none; one that does not continue its log (or whose session is
+    /// gone) fails alone; a session listed twice continues with its first append. Durable
+    /// when it returns. Stores that can commit them all in one transaction (one fsync for
+    /// the batch) do so.
+    fn append_many(&self, appends: &[Append<'_>]) -> Vec<Result<(), StoreError>>;
 
     /// Stores JPEG previews of stored frames by place index (deleted with the session).
     /// The default keeps none.

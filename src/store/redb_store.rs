@@ -909,26 +909,6 @@ impl SessionStore for RedbStore {
         })
     }
 
-    fn append(&self, id: &str, first_seq: u64, frames: &[FrameInput], now_ms: u64) -> Result<(), StoreError> {
-        self.append_with_thumbnails(id, first_seq, frames, &[], now_ms)
-    }
-
-    /// One transaction for the frames and their previews: no second commit (fsync) per
-    /// append, and no preview without its frame.
-    fn append_with_thumbnails(
-        &self,
-        id: &str,
-        first_seq: u64,
-        frames: &[FrameInput],
-        thumbnails: &[Option<&[u8]>],
-        now_ms: u64,
-    ) -> Result<(), StoreError> {
-        let append = Append { id, first_seq, frames, thumbnails, now_ms };
-        // Encode outside the transaction: the single writer is held only for the writes.
-        let encoded = EncodedAppend::new(&append)?;
-        self.write(|txn| append_in(txn, &append, &encoded)?)
-    }
-
     /// Every append in one transaction: one commit, one fsync, for the whole batch. An
     /// append refused on its own (gone session, out of order) is checked before it writes
     /// anything, so it is left out and the others commit.

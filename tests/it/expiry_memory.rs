@@ -23,7 +23,7 @@ async fn an_expired_session_leaves_nothing_behind() {
     tokio::spawn(srv.state.service.clone().expire_idle_sessions());
     let id = srv.create_session(json!({})).await;
     assert_eq!(srv.post_frames_json(&id, &[frame_with_thumbnail("f1", 1)]).await.status(), 200);
-    let stored_thumbnail = || srv.state.service.store.thumbnail(&id, 0).unwrap();
+    let stored_thumbnail = || srv.state.service.store().thumbnail(&id, 0).unwrap();
     assert!(stored_thumbnail().is_some());
     let deadline = Instant::now() + Duration::from_secs(10);
     while srv.state.service.session(&id).is_ok() {
@@ -38,7 +38,7 @@ async fn an_expired_session_leaves_nothing_behind() {
     ] {
         assert_eq!(srv.http.get(srv.url(&path)).send().await.unwrap().status(), 404, "{path}");
     }
-    assert!(srv.state.service.store.load(&id).unwrap().is_none(), "the store let it go");
+    assert!(srv.state.service.store().load(&id).unwrap().is_none(), "the store let it go");
     srv.stop().await;
 }
 

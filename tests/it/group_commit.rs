@@ -92,7 +92,7 @@ async fn each_batch_is_one_commit_and_one_fsync() {
         posted.push(srv.create_session(json!({})).await);
     }
 
-    let stats = srv.state.service.engine.stats();
+    let stats = srv.state.service.engine().stats();
     let (syncs0, batches0) = (syncs.load(Ordering::SeqCst), stats.batches_total.load(Ordering::SeqCst));
     let stream_frames: Vec<Frame> = (0..16).map(|i| synthetic_frame(&format!("st-{i:02}"), 500 + i, 2)).collect();
     let per_session: Vec<Vec<Frame>> = (0..8u32)
@@ -163,7 +163,7 @@ async fn two_workers_keep_each_sessions_order() {
             assert_eq!(l["place_index"], i, "applied in upload order");
         }
     }
-    let stats = srv.state.service.engine.stats();
+    let stats = srv.state.service.engine().stats();
     assert!(stats.batches_total.load(Ordering::SeqCst) < stats.frames_total.load(Ordering::SeqCst), "batched");
     srv.assert_same_as_one_by_one(&together, &inputs, "two-worker").await;
     server_harness::expect_error(srv.post_frames_json(&together[0], &inputs[0][..1]).await, 409, "duplicate_frame")

@@ -434,7 +434,7 @@ async fn a_flipped_byte_costs_only_its_session() {
     assert_eq!(r.status(), 200, "and goes on");
     // Quarantined: its routes say it is damaged rather than unknown (issue 29).
     server_harness::expect_error(srv.graph(&bad, "results").await, 500, "session_corrupt").await;
-    let failed = srv.state.service.store.failed_sessions();
+    let failed = srv.state.service.store().failed_sessions();
     assert_eq!(failed.len(), 1);
     assert!(failed[0].1.contains("checksum"), "{failed:?}");
     // The listing reports it beside the served one.

@@ -332,3 +332,27 @@ fn braced_and_nested_imports_are_seen() {
     let paths = use_paths(code);
     assert!(paths.contains(&vec!["crate".into(), "server".into(), "openapi".into(), "Doc".into()]), "{paths:?}");
 }
+
+/// `pub` fields of a struct (one per line, as rustfmt writes them): `pub(in ...)` and
+/// `pub(crate)` ones are not public.
+fn public_fields(code: &str, name: &str) -> Vec<String> {
+    let start = code.find(&format!("pub struct {name} {{")).unwrap_or_else(|| panic!("no struct {name}"));
+    let body = &code[start..start + code[start..].find("\n}").expect("struct end")];
+    body.lines()
+        .skip(1)
+        .map(str::trim)
+        .filter(|l| l.starts_with("pub ") && l.contains(':'))
+        .map(|l| l.trim_start_matches("pub ").split(':').next().unwrap_or_default().to_string())
+        .collect()
+}
+
+/// The service is HTTP's only door to the engine and the store (issue 26): its fields are
+/// private outside the service layer, so handlers go through its methods.
+#[test]
+fn service_has_no_public_fields() {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("src/service/registry.rs");
+    let fields = public_fields(&code_of(&path), "Service");
+    assert!(fields.is_empty(), "Service has public fields {fields:?}: add a method instead");
+    let probe = "pub struct Service {\n    pub limits: Limits,\n    pub(crate) applier: Applier,\n    engine: E,\n}\n";
+    assert_eq!(public_fields(probe, "Service"), ["limits"], "the check itself");
+}

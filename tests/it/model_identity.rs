@@ -108,7 +108,7 @@ async fn a_session_created_while_loading_records_the_model_with_its_first_frame(
     let info: Value = srv.http.get(srv.url(&format!("/v1/sessions/{id}"))).send().await.unwrap().json().await.unwrap();
     assert!(info["config"]["model"].is_null(), "unknown while loading: {info}");
     go.send(()).unwrap();
-    let model = srv.state.service.engine.wait_ready().await.expect("loads");
+    let model = srv.state.service.engine().wait_ready().await.expect("loads");
     assert_eq!(srv.post_frames_json(&id, &[synthetic_frame("a", 1, 1)]).await.status(), 200);
     let info: Value = srv.http.get(srv.url(&format!("/v1/sessions/{id}"))).send().await.unwrap().json().await.unwrap();
     assert_eq!(info["config"]["model"]["weights_digest"], json!(model.identity.weights), "{info}");

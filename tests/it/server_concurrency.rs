@@ -74,7 +74,7 @@ async fn eight_concurrent_streams_match_one_by_one() {
     for (lines, frames) in answers.iter().zip(&inputs) {
         check_order(lines, frames);
     }
-    let stats = srv.state.service.engine.stats();
+    let stats = srv.state.service.engine().stats();
     let batches = stats.batches_total.load(Ordering::Relaxed);
     let frames_run = stats.frames_total.load(Ordering::Relaxed);
     assert!(frames_run >= u64::from(SESSIONS * FRAMES));

@@ -183,7 +183,7 @@ fn block_engine(srv: &TestServer, frames: usize) -> mpsc::Sender<()> {
     let rx = srv
         .state
         .service
-        .engine
+        .engine()
         .submit(vec![dummy; frames], None, move |_| {
             let _ = wait.recv_timeout(Duration::from_secs(30));
         })
@@ -232,7 +232,7 @@ async fn a_client_that_leaves_leaves_no_work_behind() {
     // Let the server notice the closed connection before the engine gets to the job.
     tokio::time::sleep(Duration::from_millis(300)).await;
     release.send(()).unwrap();
-    let stats = srv.state.service.engine.stats();
+    let stats = srv.state.service.engine().stats();
     for _ in 0..200 {
         if stats.jobs_skipped_total.load(std::sync::atomic::Ordering::Relaxed) > 0 {
             break;
@@ -267,7 +267,7 @@ async fn not_ready_until_weights_load_and_warm_up() {
     let r = srv.http.post(srv.url(&format!("/v1/sessions/{id}/stream"))).body("").send().await.unwrap();
     expect_error(r, 503, "not_ready").await;
     go.send(()).unwrap();
-    srv.state.service.engine.wait_ready().await.expect("loads");
+    srv.state.service.engine().wait_ready().await.expect("loads");
     assert_eq!(srv.http.get(srv.url("/ready")).send().await.unwrap().status(), 200);
     assert_eq!(srv.post_frames_json(&id, &[synthetic_frame("a", 1, 1)]).await.status(), 200);
     srv.stop().await;
@@ -279,7 +279,7 @@ async fn failed_weights_keep_the_server_unready_with_the_reason() {
     opts.aomsg_file = std::env::temp_dir().join("msg-server-test-missing-checkpoint.pth");
     opts.loader = Some(msg_server::server::model_loader(opts.model()).expect("loader"));
     let srv = TestServer::start(opts).await;
-    assert!(srv.state.service.engine.wait_ready().await.is_err());
+    assert!(srv.state.service.engine().wait_ready().await.is_err());
     let r = srv.http.get(srv.url("/ready")).send().await.unwrap();
     assert_eq!(r.status(), 503);
     let body: Value = r.json().await.unwrap();
@@ -290,7 +290,7 @@ async fn failed_weights_keep_the_server_unready_with_the_reason() {
 /// Waits until the engine's queue holds `depth` frames.
 async fn queue_reaches(srv: &TestServer, depth: usize) {
     for _ in 0..500 {
-        if srv.state.service.engine.queue_depth() >= depth {
+        if srv.state.service.engine().queue_depth() >= depth {
             return;
         }
         tokio::time::sleep(Duration::from_millis(10)).await;

@@ -9,7 +9,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::Duration;
 
-use msg_server::graph::mapper::{FrameInput, Mapper};
+use msg_server::graph::mapper::Mapper;
 use msg_server::server::auth::ApiKey;
 use msg_server::service::ServiceOptions;
 use msg_server::store::{
@@ -150,11 +150,11 @@ impl SessionStore for FlakyStore {
     fn create(&self, meta: &SessionMeta) -> Result<(), StoreError> {
         self.inner.create(meta)
     }
-    fn append(&self, id: &str, first_seq: u64, frames: &[FrameInput], now_ms: u64) -> Result<(), StoreError> {
+    fn append_many(&self, appends: &[msg_server::store::Append<'_>]) -> Vec<Result<(), StoreError>> {
         if self.down.load(Ordering::SeqCst) {
-            return Err(StoreError::Database("disk full".into()));
+            return appends.iter().map(|_| Err(StoreError::Database("disk full".into()))).collect();
         }
-        self.inner.append(id, first_seq, frames, now_ms)
+        self.inner.append_many(appends)
     }
     fn update_meta(&self, meta: &SessionMeta) -> Result<(), StoreError> {
         self.inner.update_meta(meta)

@@ -125,8 +125,9 @@ fn both_stores_keep_thumbnails_by_place_and_drop_them_with_the_session() {
     }
 }
 
-/// A store that cannot keep previews (the trait's default) still stores every frame: the
-/// viewer answers 404 for the picture and draws a placeholder.
+/// A store that keeps no previews (writes frames without them, and has no room for them
+/// later) still stores every frame: the viewer answers 404 for the picture and draws a
+/// placeholder.
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn a_store_without_thumbnails_still_takes_every_frame() {
     struct NoPreviews(MemoryStore);
@@ -134,8 +135,10 @@ async fn a_store_without_thumbnails_still_takes_every_frame() {
         fn create(&self, meta: &msg_server::store::SessionMeta) -> Result<(), StoreError> {
             self.0.create(meta)
         }
-        fn append(&self, id: &str, first_seq: u64, frames: &[FrameInput], now_ms: u64) -> Result<(), StoreError> {
-            self.0.append(id, first_seq, frames, now_ms)
+        fn append_many(&self, appends: &[msg_server::store::Append<'_>]) -> Vec<Result<(), StoreError>> {
+            let bare: Vec<msg_server::store::Append<'_>> =
+                appends.iter().map(|a| msg_server::store::Append { thumbnails: &[], ..*a }).collect();
+            self.0.append_many(&bare)
         }
         fn update_meta(&self, meta: &msg_server::store::SessionMeta) -> Result<(), StoreError> {
             self.0.update_meta(meta)

@@ -16,7 +16,6 @@ use crate::server::routes::body_bytes;
 use crate::server::state::SharedState;
 use crate::service::admission;
 use crate::service::ingest::{self, RawFrame};
-use crate::service::ServiceError;
 
 /// The multipart form: one binary part per frame, named by its frame id (part order is
 /// apply order), and an optional `detections` part. Described by hand: the part names are
@@ -159,9 +158,7 @@ pub async fn post_frames(
     req: Request,
 ) -> Result<Json<FramesResponse>, ApiError> {
     let entry = state.service.session(&id)?;
-    if state.service.engine.model_info().is_none() {
-        return Err(ServiceError::from(crate::engine::SubmitError::NotReady).into());
-    }
+    state.service.require_model()?;
     ingest::shed_when_full(&state.service, 1)?;
     let limit = state.http.max_body_bytes;
     let content_type = req.headers().get(CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_string();

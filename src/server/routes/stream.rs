@@ -37,9 +37,7 @@ pub async fn post_stream(
     req: Request,
 ) -> Result<Response, ApiError> {
     let entry = state.service.session(&id)?;
-    if state.service.engine.model_info().is_none() {
-        return Err(ApiError::Service(crate::engine::SubmitError::NotReady.into()));
-    }
+    state.service.require_model()?;
     let content_type = req.headers().get(CONTENT_TYPE).and_then(|v| v.to_str().ok()).unwrap_or("").to_ascii_lowercase();
     let essence = content_type.split(';').next().unwrap_or("").trim().to_string();
     if !(essence.is_empty()
@@ -116,8 +114,8 @@ async fn serve_socket(state: SharedState, entry: std::sync::Arc<crate::service::
         }
         let _ = sink.send(Message::Close(None)).await;
     });
-    if state.service.engine.model_info().is_none() {
-        let e = ApiError::Service(crate::engine::SubmitError::NotReady.into());
+    if let Err(e) = state.service.require_model() {
+        let e = ApiError::Service(e);
         let body = StreamError { line: 0, frame_id: None, error: e.to_string(), error_type: e.error_type().into() };
         let _ = tx.send(serde_json::to_string(&body).unwrap_or_default()).await;
         drop(tx);

@@ -21,7 +21,7 @@ pub async fn health() -> Json<Health> {
 /// Readiness: 200 only once the weights are loaded and a warm-up forward pass has run.
 #[utoipa::path(get, path = "/ready", tag = "system", responses((status = 200, body = Ready), (status = 503, body = Ready)))]
 pub async fn ready(State(state): State<SharedState>) -> (StatusCode, Json<Ready>) {
-    match state.service.engine.status() {
+    match state.service.engine().status() {
         EngineStatus::Ready(_) => (StatusCode::OK, Json(Ready { ready: true, status: "ready".into() })),
         EngineStatus::Loading => {
             (StatusCode::SERVICE_UNAVAILABLE, Json(Ready { ready: false, status: "loading".into() }))
@@ -35,10 +35,10 @@ pub async fn ready(State(state): State<SharedState>) -> (StatusCode, Json<Ready>
 /// The model, its dimensions and mode, limits and versions.
 #[utoipa::path(get, path = "/info", tag = "system", responses((status = 200, body = Info)))]
 pub async fn info(State(state): State<SharedState>) -> Json<Info> {
-    let limits = &state.service.limits;
-    let detector_status = state.service.engine.detector_status();
-    let engine = state.service.engine.config();
-    let model = state.service.engine.model_info().map(|m| ModelOut {
+    let limits = state.service.limits();
+    let detector_status = state.service.engine().detector_status();
+    let engine = state.service.engine().config();
+    let model = state.service.engine().model_info().map(|m| ModelOut {
         mode: m.mode.into(),
         dinov2: state.specs.dinov2.clone(),
         aomsg: state.specs.aomsg.clone(),
@@ -84,7 +84,7 @@ pub async fn info(State(state): State<SharedState>) -> Json<Info> {
                 _ => None,
             },
             weights: state.specs.detector.clone(),
-            model: state.service.engine.detector_info().map(|d| DetectorModelOut {
+            model: state.service.engine().detector_info().map(|d| DetectorModelOut {
                 backbone_embed_dim: d.backbone_embed_dim,
                 backbone_depths: d.backbone_depths,
                 text_hidden_size: d.text_hidden_size,

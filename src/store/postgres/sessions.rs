@@ -7,12 +7,12 @@
 //! place, a negative count, a NULL) is a `Corrupt` error of that session, never a panic
 //! and never another session's data.
 
-use crate::graph::mapper::{FrameInput, Mapper};
+use crate::graph::mapper::Mapper;
 use crate::store::codec::{decode_at, encode_at, SnapshotRef};
 use crate::store::postgres::lease::fence;
 use crate::store::postgres::{col, connection, count, PostgresStore};
 use crate::store::{
-    keys, FailedRestore, Leases, RestoredSession, Salvage, SessionMeta, SessionStore, SessionSummary, Snapshot,
+    keys, Append, FailedRestore, Leases, RestoredSession, Salvage, SessionMeta, SessionStore, SessionSummary, Snapshot,
     StoreError, StoredSession,
 };
 use deadpool_postgres::Object;
@@ -131,71 +131,11 @@ impl SessionStore for PostgresStore {
         })
     }
 
-    fn append(&self, id: &str, first_seq: u64, frames: &[FrameInput], now_ms: u64) -> Result<(), StoreError> {
-        self.append_with_thumbnails(id, first_seq, frames, &[], now_ms)
+    /// Each append in its own fenced transaction (each session's lease is checked by its own
+    /// write): the frames, their previews and the new count in one commit.
+    fn append_many(&self, appends: &[Append<'_>]) -> Vec<Result<(), StoreError>> {
+        appends.iter().map(|a| self.append_one(a)).collect()
     }
-
-    /// The frames, their previews and the new count in one transaction (one commit).
-    fn append_with_thumbnails(
-        &self,
-        id: &str,
-        first_seq: u64,
-        frames: &[FrameInput],
-        thumbnails: &[Option<&[u8]>],
-        now_ms: u64,
-    ) -> Result<(), StoreError> {
-        let records = (first_seq..)
-            .zip(frames)
-            .map(|(seq, f)| encode_at(FRAME, &keys::numbered(id, seq), f))
-            .collect::<Result<Vec<_>, _>>()?;
-        let end = first_seq + records.len() as u64;
-        let (preview_seqs, previews): (Vec<i64>, Vec<Vec<u8>>) = (first_seq..)
-            .zip(thumbnails)
-            .filter_map(|(seq, t)| Some((seq, (*t)?)))
-            .filter(|(seq, _)| *seq < end)
-            .filter_map(|(seq, jpeg)| match encode_at(THUMBNAIL, &keys::numbered(id, seq), &jpeg) {
-                Ok(record) => Some((seq as i64, record)),
-                Err(e) => {
-                    tracing::warn!(session = id, seq, error = %e, "thumbnail not stored");
-                    None
-                }
-            })
-            .unzip();
-        let id_owned = id.to_string();
-        self.write(id, |pool, owner, token| async move {
-            let id = id_owned;
-            let mut client = connection(&pool).await?;
-            let tx = begin_fenced(&mut client, &id, &owner, token).await?;
-            let stored = stored_frames(&tx, &id).await?;
-            if stored != first_seq {
-                return Err(StoreError::OutOfOrder { session: id, stored, first_seq });
-            }
-            let first = first_seq as i64;
-            tx.execute(
-                "INSERT INTO msg_frames (session_id, seq, record)
-                 SELECT $1, $2::bigint + t.ord - 1, t.record FROM unnest($3::bytea[]) WITH ORDINALITY AS t(record, ord)",
-                &[&id, &first, &records],
-            )
-            .await?;
-            if !previews.is_empty() {
-                tx.execute(
-                    "INSERT INTO msg_thumbnails (session_id, seq, record)
-                     SELECT $1, t.seq, t.record FROM unnest($2::bigint[], $3::bytea[]) AS t(seq, record)
-                     ON CONFLICT (session_id, seq) DO UPDATE SET record = EXCLUDED.record",
-                    &[&id, &preview_seqs, &previews],
-                )
-                .await?;
-            }
-            tx.execute(
-                "UPDATE msg_sessions SET frames = $2, last_active_ms = greatest(last_active_ms, $3) WHERE id = $1",
-                &[&id, &(end as i64), &(now_ms as i64)],
-            )
-            .await?;
-            tx.commit().await?;
-            Ok(())
-        })
-    }
-
     fn put_thumbnails(&self, id: &str, thumbnails: &[(u64, &[u8])]) -> Result<(), StoreError> {
         let mut seqs = Vec::with_capacity(thumbnails.len());
         let mut records = Vec::with_capacity(thumbnails.len());
@@ -212,13 +152,7 @@ impl SessionStore for PostgresStore {
             if let Some(&seq) = seqs.iter().find(|&&s| s as u64 >= stored) {
                 return Err(StoreError::OutOfOrder { session: id, stored, first_seq: seq as u64 });
             }
-            tx.execute(
-                "INSERT INTO msg_thumbnails (session_id, seq, record)
-                 SELECT $1, t.seq, t.record FROM unnest($2::bigint[], $3::bytea[]) AS t(seq, record)
-                 ON CONFLICT (session_id, seq) DO UPDATE SET record = EXCLUDED.record",
-                &[&id, &seqs, &records],
-            )
-            .await?;
+            upsert_thumbnails(&tx, &id, &seqs, &records).await?;
             tx.commit().await?;
             Ok(())
         })
@@ -444,6 +378,53 @@ impl SessionStore for PostgresStore {
 }
 
 impl PostgresStore {
+    /// One append: the frames, their previews and the new count in one transaction.
+    fn append_one(&self, append: &Append<'_>) -> Result<(), StoreError> {
+        let Append { id, first_seq, frames, thumbnails, now_ms } = *append;
+        let records = (first_seq..)
+            .zip(frames)
+            .map(|(seq, f)| encode_at(FRAME, &keys::numbered(id, seq), f))
+            .collect::<Result<Vec<_>, _>>()?;
+        let end = first_seq + records.len() as u64;
+        let (preview_seqs, previews): (Vec<i64>, Vec<Vec<u8>>) = (first_seq..)
+            .zip(thumbnails)
+            .filter_map(|(seq, t)| Some((seq, (*t)?)))
+            .filter(|(seq, _)| *seq < end)
+            .filter_map(|(seq, jpeg)| match encode_at(THUMBNAIL, &keys::numbered(id, seq), &jpeg) {
+                Ok(record) => Some((seq as i64, record)),
+                Err(e) => {
+                    tracing::warn!(session = id, seq, error = %e, "thumbnail not stored");
+                    None
+                }
+            })
+            .unzip();
+        let id_owned = id.to_string();
+        self.write(id, |pool, owner, token| async move {
+            let id = id_owned;
+            let mut client = connection(&pool).await?;
+            let tx = begin_fenced(&mut client, &id, &owner, token).await?;
+            let stored = stored_frames(&tx, &id).await?;
+            if stored != first_seq {
+                return Err(StoreError::OutOfOrder { session: id, stored, first_seq });
+            }
+            let first = first_seq as i64;
+            tx.execute(
+                "INSERT INTO msg_frames (session_id, seq, record)
+                 SELECT $1, $2::bigint + t.ord - 1, t.record FROM unnest($3::bytea[]) WITH ORDINALITY AS t(record, ord)",
+                &[&id, &first, &records],
+            )
+            .await?;
+            upsert_thumbnails(&tx, &id, &preview_seqs, &previews).await?;
+            tx.execute(
+                "UPDATE msg_sessions SET frames = $2, last_active_ms = greatest(last_active_ms, $3) WHERE id = $1",
+                &[&id, &(end as i64), &(now_ms as i64)],
+            )
+            .await?;
+            tx.commit().await?;
+            Ok(())
+        })
+    }
+
     /// Every session row: those whose columns read, and those that do not, with why.
     fn rows(&self) -> Result<(Vec<SessionSummary>, Vec<FailedRestore>), StoreError> {
         self.run(|pool| async move {
@@ -481,4 +462,25 @@ impl PostgresStore {
         self.lease.drop_lease(id);
         Ok(n > 0)
     }
+}
+
+/// Stores (or replaces) previews of `id` by place index, inside the caller's fenced
+/// transaction.
+async fn upsert_thumbnails(
+    tx: &deadpool_postgres::Transaction<'_>,
+    id: &str,
+    seqs: &[i64],
+    records: &[Vec<u8>],
+) -> Result<(), StoreError> {
+    if seqs.is_empty() {
+        return Ok(());
+    }
+    tx.execute(
+        "INSERT INTO msg_thumbnails (session_id, seq, record)
+         SELECT $1, t.seq, t.record FROM unnest($2::bigint[], $3::bytea[]) AS t(seq, record)
+         ON CONFLICT (session_id, seq) DO UPDATE SET record = EXCLUDED.record",
+        &[&id, &seqs, &records],
+    )
+    .await?;
+    Ok(())
 }
