@@ -35,6 +35,7 @@ import argparse
 import json
 import shutil
 from pathlib import Path
+from typing import Any, Callable
 
 import torch
 from PIL import Image
@@ -53,7 +54,9 @@ p.add_argument("--landscape", default="41069025_600.857.png")
 p.add_argument("--portrait", default="41069025_650.356.png", help="turned 90 degrees counter-clockwise")
 p.add_argument("--out", required=True)
 p.add_argument("--seed", type=int, default=7)
-p.add_argument("--gain", type=float, default=1.5, help="factor on the init of every weight matrix after the backbone")
+p.add_argument(
+    "--gain", type=float, default=1.5, help="factor on the init of every weight matrix after the backbone"
+)
 p.add_argument("--backbone-gain", type=float, default=1.0, help="the same for the Swin and BERT backbones")
 p.add_argument("--fusion-scale", type=float, default=0.3, help="vision_param / text_param (init 1e-4)")
 p.add_argument("--logit-scale", type=float, default=0.3, help="factor on the encoder's last text LayerNorm")
@@ -62,9 +65,12 @@ p.add_argument("--longest-edge", type=int, default=1333)
 p.add_argument(
     "--num-queries",
     default="900",
-    help="an int, or 'auto': the count in 300..400 whose score gap to the next proposal is widest in all runs",
+    help="an int, or 'auto': the count in 300..400 whose score gap to the next proposal is widest "
+    "in all runs",
 )
-p.add_argument("--frame-scale", type=float, default=1.0, help="shrink the frames first (small committed inputs)")
+p.add_argument(
+    "--frame-scale", type=float, default=1.0, help="shrink the frames first (small committed inputs)"
+)
 p.add_argument("--compact", action="store_true", help="leave out the pixel-sized and [B,S,...] tensors")
 p.add_argument("--prompt", help="default: the fixture's (run.json)")
 p.add_argument("--half", action="store_true", help="store the weights as f16 (the reference uses them)")
@@ -118,7 +124,8 @@ if "image_processor" in proc_cfg:
 processor = GroundingDinoProcessor.from_pretrained(model_dir)
 # The contract's image processor is the torchvision backend (uint8 antialiased resize); without
 # torchvision transformers falls back to the PIL one, whose pixels differ by a level in places.
-assert type(processor.image_processor).__name__ == "GroundingDinoImageProcessor", type(processor.image_processor)
+image_processor = type(processor.image_processor)
+assert image_processor.__name__ == "GroundingDinoImageProcessor", image_processor
 
 # --- the frames ------------------------------------------------------------------------------
 frames = Path(args.frames)
@@ -126,7 +133,9 @@ land = Image.open(frames / args.landscape).convert("RGB")
 port = Image.open(frames / args.portrait).convert("RGB").transpose(Image.Transpose.ROTATE_90)
 if args.frame_scale != 1.0:
     land, port = (
-        im.resize((round(im.width * args.frame_scale), round(im.height * args.frame_scale)), Image.Resampling.BOX)
+        im.resize(
+            (round(im.width * args.frame_scale), round(im.height * args.frame_scale)), Image.Resampling.BOX
+        )
         for im in (land, port)
     )
 land.save(out / "inputs" / "landscape.png", optimize=True)
@@ -134,11 +143,11 @@ port.save(out / "inputs" / "portrait.png", optimize=True)
 cases = {"batch": [land, port], "landscape": [land], "portrait": [port]}
 
 
-@torch.no_grad()
-def cell_scores(m, images):
+def cell_scores(m: Any, images: list[Image.Image]) -> torch.Tensor:
     """Per encoder cell, the max logit over the prompt: what the top-`num_queries` ranks."""
-    inputs = processor(images=images, text=[prompt] * len(images), return_tensors="pt")
-    return m(**inputs).enc_outputs_class.max(-1)[0]
+    with torch.no_grad():
+        inputs = processor(images=images, text=[prompt] * len(images), return_tensors="pt")
+        return m(**inputs).enc_outputs_class.max(-1)[0]
 
 
 if args.num_queries == "auto":
@@ -151,7 +160,9 @@ else:
 if num_queries != 900:
     # Only the learned content queries depend on the count: keep the first rows.
     state = model.state_dict()
-    state["model.query_position_embeddings.weight"] = state["model.query_position_embeddings.weight"][:num_queries]
+    state["model.query_position_embeddings.weight"] = state["model.query_position_embeddings.weight"][
+        :num_queries
+    ]
     cfg.num_queries = num_queries
     model = GroundingDinoForObjectDetection(cfg).eval()
     model.load_state_dict(state)
@@ -159,29 +170,31 @@ if num_queries != 900:
 model.save_pretrained(model_dir, safe_serialization=True)
 if args.half:
     w = load_file(model_dir / "model.safetensors")
-    save_file({k: v.half().contiguous() for k, v in w.items()}, model_dir / "model.safetensors", {"format": "pt"})
+    save_file(
+        {k: v.half().contiguous() for k, v in w.items()}, model_dir / "model.safetensors", {"format": "pt"}
+    )
 # What the Rust side loads, back through transformers: the run uses the stored weights.
 model = GroundingDinoForObjectDetection.from_pretrained(model_dir, dtype=torch.float32).eval()
 
 # --- hooks for the encoder's inputs ----------------------------------------------------------
-captured = {}
+captured: dict[str, Any] = {}
 
 
-def encoder_pre(_mod, _args, kwargs):
+def encoder_pre(_mod: Any, _args: Any, kwargs: dict[str, Any]) -> None:
     captured["mask_flatten"] = (~kwargs["vision_attention_mask"]).clone()
     captured["valid_ratios"] = kwargs["valid_ratios"].clone()
     captured["vision_position_embedding"] = kwargs["vision_position_embedding"].clone()
     captured["spatial_shapes"] = [tuple(s) for s in kwargs["spatial_shapes_list"]]
 
 
-def backbone_post(_mod, _args, result):
+def backbone_post(_mod: Any, _args: Any, result: Any) -> None:
     maps, _pos = result
     for i, (fm, _mask) in enumerate(maps):
         captured[f"backbone_stage{i + 2}"] = fm.clone()
 
 
-def proj_post(level):
-    def hook(_mod, _args, result):
+def proj_post(level: int) -> Callable[[Any, Any, Any], None]:
+    def hook(_mod: Any, _args: Any, result: Any) -> None:
         captured[f"input_proj_level{level}"] = result.clone()
 
     return hook
@@ -193,11 +206,15 @@ if args.stages:
     for lvl, proj in enumerate(model.model.input_proj_vision):
         proj.register_forward_hook(proj_post(lvl))
 
-margins = []
+margins: list[list[float]] = []
 
 
-@torch.no_grad()
-def run(images):
+def run(images: list[Image.Image]) -> dict[str, torch.Tensor]:
+    with torch.no_grad():
+        return _run(images)
+
+
+def _run(images: list[Image.Image]) -> dict[str, torch.Tensor]:
     inputs = processor(images=images, text=[prompt] * len(images), return_tensors="pt")
     o = model(**inputs)
     t = o.logits.shape[0]
@@ -233,9 +250,13 @@ def run(images):
     }
     start = 0
     for lvl, (h, w) in enumerate(shapes):
-        res[f"mask_level{lvl}"] = captured["mask_flatten"][:, start : start + h * w].reshape(t, h, w).to(torch.uint8)
+        res[f"mask_level{lvl}"] = (
+            captured["mask_flatten"][:, start : start + h * w].reshape(t, h, w).to(torch.uint8)
+        )
         if args.stages:
-            pos = captured["vision_position_embedding"][:, start : start + h * w] - model.model.level_embed[lvl]
+            pos = (
+                captured["vision_position_embedding"][:, start : start + h * w] - model.model.level_embed[lvl]
+            )
             res[f"position_embedding_level{lvl}"] = pos.transpose(1, 2).reshape(t, -1, h, w)
             res[f"input_proj_level{lvl}"] = captured[f"input_proj_level{lvl}"]
         start += h * w
@@ -244,7 +265,7 @@ def run(images):
             res[f"backbone_stage{i}"] = captured[f"backbone_stage{i}"]
     if args.compact:
         big = ("pixels_u8", "pixel_mask", "encoder_last_hidden_state_vision", "vision_position_embedding")
-        for k in big + ("encoder_reference_points", "init_reference_points", "intermediate_reference_points"):
+        for k in (*big, "encoder_reference_points", "init_reference_points", "intermediate_reference_points"):
             del res[k]
     return {k: v.contiguous() for k, v in res.items()}
 

@@ -9,32 +9,37 @@ Usage: python bench/openvino_ref.py --batches 1,8 --precision f32|bf16 [--iters 
 The converted model is kept at --ir and reused, so alternating runs time inference only.
 Needs: pip install openvino torch transformers.
 """
+
 import argparse
 import json
 import os
 import statistics
 import time
+from typing import Any
 
 import numpy as np
 import openvino as ov
 
 
-def convert(path):
+def convert(path: str) -> None:
     import torch
     from transformers import Dinov2Config, Dinov2Model
 
     torch.manual_seed(0)
-    cfg = Dinov2Config(hidden_size=768, num_hidden_layers=12, num_attention_heads=12, patch_size=14, image_size=518)
+    cfg = Dinov2Config(
+        hidden_size=768, num_hidden_layers=12, num_attention_heads=12, patch_size=14, image_size=518
+    )
     model = Dinov2Model(cfg).eval()
 
-    class Tokens(torch.nn.Module):
+    # torch is not installed where mypy runs (.ci/python_lint.sh): its Module is Any there.
+    class Tokens(torch.nn.Module):  # type: ignore[misc]
         """last_hidden_state only: the tokens msg-server's backbone returns."""
 
-        def __init__(self, m):
+        def __init__(self, m: Any) -> None:
             super().__init__()
             self.m = m
 
-        def forward(self, pixel_values):
+        def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:
             return self.m(pixel_values=pixel_values).last_hidden_state
 
     example = torch.randn(1, 3, 224, 224)
@@ -55,7 +60,7 @@ def convert(path):
     ov.save_model(ir, path, compress_to_fp16=False)
 
 
-def main():
+def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--batches", default="1,8")
     ap.add_argument("--precision", choices=["f32", "bf16"], default="f32")
@@ -72,7 +77,7 @@ def main():
         "PERFORMANCE_HINT": "LATENCY",
     }
     rng = np.random.default_rng(0)
-    rows = []
+    rows: list[dict[str, float]] = []
     for b in [int(x) for x in args.batches.split(",")]:
         model = core.read_model(args.ir)
         model.reshape([b, 3, 224, 224])
@@ -80,7 +85,7 @@ def main():
         request = compiled.create_infer_request()
         px = rng.standard_normal((b, 3, 224, 224), dtype=np.float32)
         request.infer({0: px})
-        times = []
+        times: list[float] = []
         for _ in range(max(1, args.iters)):
             t = time.perf_counter()
             request.infer({0: px})
@@ -88,8 +93,18 @@ def main():
         s = statistics.median(times)
         rows.append({"batch": b, "ms_per_batch": s * 1e3, "frames_per_s": b / s})
         got = compiled.get_property("INFERENCE_PRECISION_HINT").get_type_name()
-    print(json.dumps({"target": "backbone", "impl": f"openvino {ov.__version__}", "precision": args.precision,
-                      "inference_precision": got, "threads": args.threads, "results": rows}))
+    print(
+        json.dumps(
+            {
+                "target": "backbone",
+                "impl": f"openvino {ov.__version__}",
+                "precision": args.precision,
+                "inference_precision": got,
+                "threads": args.threads,
+                "results": rows,
+            }
+        )
+    )
 
 
 if __name__ == "__main__":

@@ -4,6 +4,7 @@ f32 on the fixture pixels, the yardstick for msg-server's bf16 backbone
 
     python bench/torch_bf16_drift.py [../shared/fixtures/reference/41069025]
 """
+
 import sys
 
 import torch
@@ -19,4 +20,7 @@ with torch.no_grad():
         bf16 = model(pixel_values=pixels).last_hidden_state.float()
 cls = torch.nn.functional.cosine_similarity(f32[:, 0], bf16[:, 0], dim=-1)
 rel = ((f32 - bf16).norm() / f32.norm()).item()
-print(f"torch {torch.__version__} bf16 autocast vs f32: relative error {rel:.4f}, CLS cosine mean {cls.mean():.6f} min {cls.min():.6f}")
+print(
+    f"torch {torch.__version__} bf16 autocast vs f32: relative error {rel:.4f}, "
+    f"CLS cosine mean {cls.mean():.6f} min {cls.min():.6f}"
+)

@@ -10,6 +10,7 @@ and text states. The decoder's outputs are not compared: on this tiny random mod
 autocast already changes which 900 proposals are selected (about 80 of PyTorch's own 900
 reference points survive it), so the per-query outputs are not comparable.
 """
+
 import json
 import sys
 
@@ -18,7 +19,8 @@ import transformers
 from safetensors.torch import load_file
 
 fx = sys.argv[1] if len(sys.argv) > 1 else "../shared/fixtures/grounding-dino/41069025"
-run = json.load(open(f"{fx}/expected/run.json"))
+with open(f"{fx}/expected/run.json") as f:
+    run = json.load(f)
 model = transformers.GroundingDinoForObjectDetection.from_pretrained(f"{fx}/gdino-tiny").eval()
 mean = torch.tensor([0.485, 0.456, 0.406]).view(1, 3, 1, 1)
 std = torch.tensor([0.229, 0.224, 0.225]).view(1, 3, 1, 1)
@@ -40,7 +42,7 @@ for case, spec in run["cases"].items():
         f32 = model(**inputs)
         with torch.autocast("cpu", dtype=torch.bfloat16):
             bf16 = model(**inputs)
-    rel = {}
+    rel: dict[str, float] = {}
     for side in ("vision", "text"):
         a = getattr(f32, f"encoder_last_hidden_state_{side}")
         b = getattr(bf16, f"encoder_last_hidden_state_{side}").float()

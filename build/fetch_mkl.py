@@ -10,6 +10,9 @@ temporary directory renamed into place), so two builds fetching at once cannot l
 library behind. Exit status 0 on success; otherwise one line on stderr saying why.
 """
 
+# Annotations unevaluated: build.rs runs this with whatever python3 the machine has (3.8 on).
+from __future__ import annotations
+
 import hashlib
 import json
 import os
@@ -24,7 +27,7 @@ ARCHIVES = ("libmkl_intel_lp64.a", "libmkl_sequential.a", "libmkl_core.a")
 TIMEOUT_S = 120
 
 
-def wheel_entry(index, version):
+def wheel_entry(index: str, version: str) -> tuple[str, str, int, str]:
     api = f"{index.rstrip('/')}/pypi/mkl-static/json"
     with urllib.request.urlopen(api, timeout=TIMEOUT_S) as r:
         project = json.load(r)
@@ -33,11 +36,12 @@ def wheel_entry(index, version):
         name = f["filename"]
         if name.endswith("_x86_64.whl") and "manylinux" in name and not f.get("yanked"):
             # Mirrors answer with relative links; pypi.org with absolute ones.
-            return urljoin(api, f["url"]), f["digests"]["sha256"], int(f["size"]), name
+            sha256: str = f["digests"]["sha256"]
+            return urljoin(api, f["url"]), sha256, int(f["size"]), name
     raise RuntimeError(f"mkl-static {version} has no manylinux x86-64 wheel at {api}")
 
 
-def download(url, path):
+def download(url: str, path: str) -> tuple[str, int]:
     digest = hashlib.sha256()
     size = 0
     with urllib.request.urlopen(url, timeout=TIMEOUT_S) as r, open(path, "wb") as out:
@@ -48,7 +52,7 @@ def download(url, path):
     return digest.hexdigest(), size
 
 
-def main():
+def main() -> None:
     version, pinned, dest = sys.argv[1], sys.argv[2].lower(), sys.argv[3]
     index = sys.argv[4] if len(sys.argv) > 4 else "https://pypi.org"
     url, api_sha, api_size, name = wheel_entry(index, version)
@@ -61,7 +65,9 @@ def main():
         wheel = os.path.join(work, name)
         sha, size = download(url, wheel)
         if size != api_size or sha != pinned:
-            raise RuntimeError(f"{name}: got {size} bytes with sha256 {sha}, expected {api_size} bytes with {pinned}")
+            raise RuntimeError(
+                f"{name}: got {size} bytes with sha256 {sha}, expected {api_size} bytes with {pinned}"
+            )
         lib = os.path.join(work, "root", "lib")
         os.makedirs(lib)
         with zipfile.ZipFile(wheel) as z:
@@ -86,6 +92,6 @@ def main():
 if __name__ == "__main__":
     try:
         main()
-    except Exception as e:  # noqa: BLE001 - any failure means the portable build
+    except Exception as e:  # any failure means the portable build
         print(f"{type(e).__name__}: {e}", file=sys.stderr)
         sys.exit(1)

@@ -9,6 +9,7 @@ in flight at the kill. 200 means it was not stored before the kill and is applie
 applied. A frame is acknowledged only by a 200, which the server sends after the store has
 committed it, so an acknowledged frame is never lost.
 """
+
 import argparse
 import base64
 import json
@@ -21,61 +22,103 @@ import sys
 import tempfile
 import threading
 import time
+from typing import Any, Optional
 
 sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "pylib"))
-from msg_http import free_port, http, wait_ready  # noqa: E402
+from msg_http import free_port, http, wait_ready
 
-CLASSES = ["background", "bathtub", "bed", "cabinet", "chair", "dishwasher", "fireplace", "oven",
-           "refrigerator", "shelf", "sink", "sofa", "stool", "stove", "table", "toilet",
-           "tv_monitor", "washer", "unknown"]
+CLASSES = [
+    "background",
+    "bathtub",
+    "bed",
+    "cabinet",
+    "chair",
+    "dishwasher",
+    "fireplace",
+    "oven",
+    "refrigerator",
+    "shelf",
+    "sink",
+    "sofa",
+    "stool",
+    "stove",
+    "table",
+    "toilet",
+    "tv_monitor",
+    "washer",
+    "unknown",
+]
 
 
-def log(msg):
+def log(msg: str) -> None:
     print(f"[crash_test] {msg}", file=sys.stderr, flush=True)
 
 
 class Server:
-    def __init__(self, args, data_dir, log_path):
+    def __init__(self, args: argparse.Namespace, data_dir: str, log_path: str) -> None:
         self.port = free_port()
         self.base = f"http://127.0.0.1:{self.port}"
-        cmd = [args.bin, "serve", "--host", "127.0.0.1", "--port", str(self.port), "--detector", "off",
-               "--dinov2", args.dinov2, "--aomsg", args.aomsg, "--data-dir", data_dir,
-               "--snapshot-every", str(args.snapshot_every)]
-        self.log = open(log_path, "a")
-        self.proc = subprocess.Popen(cmd, stdout=self.log, stderr=subprocess.STDOUT)
+        cmd = [
+            args.bin,
+            "serve",
+            "--host",
+            "127.0.0.1",
+            "--port",
+            str(self.port),
+            "--detector",
+            "off",
+            "--dinov2",
+            args.dinov2,
+            "--aomsg",
+            args.aomsg,
+            "--data-dir",
+            data_dir,
+            "--snapshot-every",
+            str(args.snapshot_every),
+        ]
+        # The server writes the log through its own copy of the descriptor.
+        with open(log_path, "a") as log:
+            self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT)
         try:
             wait_ready(self.base, self.proc)
         except SystemExit as e:
-            raise SystemExit(f"{e}; see {log_path}")
+            raise SystemExit(f"{e}; see {log_path}") from None
 
-    def kill(self):
+    def kill(self) -> None:
         self.proc.send_signal(signal.SIGKILL)
         self.proc.wait()
-        self.log.close()
 
-    def stop(self):
+    def stop(self) -> None:
         self.proc.send_signal(signal.SIGTERM)
         self.proc.wait(timeout=60)
-        self.log.close()
 
 
-def load_frames(data, video, n):
-    gt = json.load(open(os.path.join(data, "refine_topo_gt.json")))
+def load_frames(data: str, video: str, n: int) -> list[dict[str, Any]]:
+    with open(os.path.join(data, "refine_topo_gt.json")) as f:
+        gt = json.load(f)
     label_of = {uid: (cls, CLASSES.index(cls)) for cls, uids in gt["uidmap"].items() for uid in uids}
     out = []
-    for f in sorted(gt["sampled_frames"])[:n]:
-        dets = [{"bbox": box, "label": label_of[uid][1], "uniq": f"{label_of[uid][0]}:{int(gt['obj2col'][uid])}", "score": 1.0}
-                for uid, box in gt["annotations"].get(f, {}).items()]
-        png = open(os.path.join(data, f"{video}_frames", "lowres_wide", f"{video}_{f}.png"), "rb").read()
-        out.append({"frame_id": f, "image_base64": base64.b64encode(png).decode(), "detections": dets})
+    for name in sorted(gt["sampled_frames"])[:n]:
+        dets = [
+            {
+                "bbox": box,
+                "label": label_of[uid][1],
+                "uniq": f"{label_of[uid][0]}:{int(gt['obj2col'][uid])}",
+                "score": 1.0,
+            }
+            for uid, box in gt["annotations"].get(name, {}).items()
+        ]
+        with open(os.path.join(data, f"{video}_frames", "lowres_wide", f"{video}_{name}.png"), "rb") as img:
+            png = img.read()
+        out.append({"frame_id": name, "image_base64": base64.b64encode(png).decode(), "detections": dets})
     return out
 
 
-def send(base, sid, frame):
+def send(base: str, sid: str, frame: dict[str, Any]) -> tuple[int, Any]:
     return http("POST", f"{base}/v1/sessions/{sid}/frames", {"frames": [frame]})
 
 
-def graph(base, sid):
+def graph(base: str, sid: str) -> tuple[Any, list[str]]:
     status, results = http("GET", f"{base}/v1/sessions/{sid}/graph?format=results&video_id=crash")
     assert status == 200, (status, results)
     status, nodes = http("GET", f"{base}/v1/sessions/{sid}/graph?format=node-link")
@@ -83,7 +126,7 @@ def graph(base, sid):
     return results, [n["frame_id"] for n in nodes["nodes"] if n["type"] == "place"]
 
 
-def main():
+def main() -> None:
     p = argparse.ArgumentParser()
     for name in ("bin", "dinov2", "aomsg", "data"):
         p.add_argument(f"--{name}", required=True)
@@ -125,27 +168,27 @@ def main():
     assert status == 201, (status, body)
     sid = body["id"]
     kill_at = set(rng.sample(range(len(frames)), min(args.kills, len(frames))))
-    acked = []
-    outcomes = []
+    acked: list[str] = []
+    outcomes: list[str] = []
     for i, f in enumerate(frames):
         if i in kill_at:
-            result = {}
-            t = threading.Thread(target=lambda: result.update(r=_try_send(srv.base, sid, f)))
+            result: dict[str, tuple[Optional[int], Any]] = {}
+            t = threading.Thread(target=_try_send, args=(srv.base, sid, f, result))
             t.start()
             delay = rng.uniform(0, per_frame * 1.5)
             time.sleep(delay)
             srv.kill()
             t.join()
-            status = result["r"][0]
-            if status == 200:
+            killed_status = result["r"][0]
+            if killed_status == 200:
                 acked.append(f["frame_id"])
             srv = Server(args, data_dir, server_log)
             # Every acknowledged frame survived the kill.
             _, present = graph(srv.base, sid)
             missing = [x for x in acked if x not in present]
             assert not missing, f"acknowledged frames lost at kill {len(outcomes)}: {missing}"
-            assert present == acked or present == acked + [f["frame_id"]], (present, acked)
-            if status != 200:
+            assert present == acked or present == [*acked, f["frame_id"]], (present, acked)
+            if killed_status != 200:
                 # In flight at the kill: the client retries; 409 means it was stored.
                 retry, body = send(srv.base, sid, f)
                 assert retry in (200, 409), (retry, body)
@@ -170,11 +213,14 @@ def main():
     print(f"{len(outcomes)} passed, 0 failed")
 
 
-def _try_send(base, sid, frame):
+def _try_send(
+    base: str, sid: str, frame: dict[str, Any], result: dict[str, tuple[Optional[int], Any]]
+) -> None:
+    """result["r"] = the answer to `frame`, or (None, why) when the request failed."""
     try:
-        return send(base, sid, frame)
+        result["r"] = send(base, sid, frame)
     except OSError as e:  # urllib.error.URLError is an OSError
-        return (None, str(e))
+        result["r"] = (None, str(e))
 
 
 if __name__ == "__main__":

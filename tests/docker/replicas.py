@@ -15,7 +15,9 @@ each streaming its own session through nginx and keeping the README's retry rule
    graph == `msg-server infer` of the same frames (run inside the image).
 The sessions' graphs are written to --save for the `compose down`/`up` check.
 """
+
 import argparse
+import contextlib
 import json
 import os
 import subprocess
@@ -23,35 +25,42 @@ import sys
 import threading
 import time
 from collections import Counter
+from typing import Any, Collection, Optional, Union
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
-from msg_docker import Fixture, docker, graph, http, log, post_until_stored, same_graph  # noqa: E402
+from msg_docker import Fixture, docker, graph, http, log, post_until_stored, same_graph
 
 TAG = "replicas"
+# A stored frame, as a client saw it: (frame_id, outcome, tries, time stored, time first sent).
+Acked = tuple[str, str, int, float, float]
+# What a replica serves of a session by itself: its places in order, or the error it answers.
+View = Union[str, list[str]]
 
 
 class Client(threading.Thread):
     """Streams `frames` into session `sid` through nginx, one frame a request, by the retry rule."""
 
-    def __init__(self, base, sid, frames, name, start_at=0):
+    def __init__(
+        self, base: str, sid: str, frames: list[dict[str, Any]], name: str, start_at: int = 0
+    ) -> None:
         super().__init__(daemon=True)
         self.base, self.sid, self.frames, self.name = base, sid, frames, name
         self.next = start_at
-        self.acked = []  # (frame_id, outcome, tries, time stored)
-        self.answers = Counter()
-        self.error = None
+        self.acked: list[Acked] = []
+        self.answers: Counter[Union[int, str]] = Counter()
+        self.error: Optional[str] = None
         self.hold = threading.Event()  # set: pause before the next frame
         self.held = threading.Event()
         self.lock = threading.Lock()
 
-    def count(self, status, body, headers):
-        kind = status if status is not None else "no answer"
+    def count(self, status: Optional[int], body: Any, headers: dict[str, str]) -> None:
+        kind: Union[int, str] = status if status is not None else "no answer"
         if isinstance(body, dict) and body.get("error_type"):
             kind = f"{status} {body['error_type']}"
         with self.lock:
             self.answers[kind] += 1
 
-    def run(self):
+    def run(self) -> None:
         try:
             while self.next < len(self.frames):
                 if self.hold.is_set():
@@ -60,36 +69,64 @@ class Client(threading.Thread):
                     continue
                 f = self.frames[self.next]
                 sent = time.time()
-                outcome, tries = post_until_stored(self.base, self.sid, f, seconds=120, timeout=10, on_answer=self.count)
+                outcome, tries = post_until_stored(
+                    self.base, self.sid, f, seconds=120, timeout=10, on_answer=self.count
+                )
                 with self.lock:
                     self.acked.append((f["frame_id"], outcome, tries, time.time(), sent))
                 self.next += 1
         except Exception as e:  # reported by the main thread
             self.error = f"{self.name}: {e}"
 
-    def sent_since(self, t):
+    def sent_since(self, t: float) -> list[Acked]:
         """The frames stored whose first try was sent after t."""
         with self.lock:
             return [a for a in self.acked if a[4] >= t]
 
 
-def owner(replicas, sid):
+def owner(replicas: dict[str, str], sid: str) -> list[str]:
     """Which replica holds the session: asked as a forwarded request on its loopback, which
     a replica never passes on (200 there = it holds the lease)."""
-    holders = []
+    holders: list[str] = []
     for name, container in replicas.items():
-        code = docker("exec", container, "curl", "-s", "-o", "/dev/null", "-w", "%{http_code}", "--max-time", "10",
-                      "-H", "x-msg-forwarded: 1", f"http://127.0.0.1:8080/v1/sessions/{sid}", check=False)
+        code = docker(
+            "exec",
+            container,
+            "curl",
+            "-s",
+            "-o",
+            "/dev/null",
+            "-w",
+            "%{http_code}",
+            "--max-time",
+            "10",
+            "-H",
+            "x-msg-forwarded: 1",
+            f"http://127.0.0.1:8080/v1/sessions/{sid}",
+            check=False,
+        )
         if code == "200":
             holders.append(name)
     return holders
 
 
-def local_view(container, sid):
+def local_view(container: str, sid: str) -> View:
     """What a replica serves of a session by itself (asked as a forwarded request, which it
     never passes on): its places in order, or the error type it answers."""
-    out = docker("exec", container, "curl", "-s", "--max-time", "10", "-w", "\n%{http_code}",
-                 "-H", "x-msg-forwarded: 1", f"http://127.0.0.1:8080/v1/sessions/{sid}/graph?format=node-link", check=False)
+    out = docker(
+        "exec",
+        container,
+        "curl",
+        "-s",
+        "--max-time",
+        "10",
+        "-w",
+        "\n%{http_code}",
+        "-H",
+        "x-msg-forwarded: 1",
+        f"http://127.0.0.1:8080/v1/sessions/{sid}/graph?format=node-link",
+        check=False,
+    )
     body, _, code = out.rpartition("\n")
     try:
         doc = json.loads(body)
@@ -97,17 +134,20 @@ def local_view(container, sid):
         return f"{code or 'no answer'}"
     if code == "200":
         return [n["frame_id"] for n in doc["nodes"] if n["type"] == "place"]
-    return doc.get("error_type", code)
+    error_type: str = doc.get("error_type", code)
+    return error_type
 
 
-def stored_frames(postgres, sid):
+def stored_frames(postgres: str, sid: str) -> str:
     """The frame count PostgreSQL holds for a session (msg_frames rows, msg_sessions.frames)."""
-    q = (f"SELECT (SELECT count(*) FROM msg_frames WHERE session_id = '{sid}'), "
-         f"(SELECT frames FROM msg_sessions WHERE id = '{sid}')")
+    q = (
+        f"SELECT (SELECT count(*) FROM msg_frames WHERE session_id = '{sid}'), "
+        f"(SELECT frames FROM msg_sessions WHERE id = '{sid}')"
+    )
     return docker("exec", postgres, "psql", "-U", "msg", "-d", "msg", "-Atc", q, check=False)
 
 
-def wait_healthy(container, seconds=120):
+def wait_healthy(container: str, seconds: float = 120) -> None:
     deadline = time.time() + seconds
     while time.time() < deadline:
         if docker("inspect", "-f", "{{.State.Health.Status}}", container, check=False) == "healthy":
@@ -116,7 +156,7 @@ def wait_healthy(container, seconds=120):
     raise AssertionError(f"{container} not healthy after {seconds} s")
 
 
-def wait_progress(clients, n, seconds=120):
+def wait_progress(clients: list[Client], n: int, seconds: float = 120) -> None:
     deadline = time.time() + seconds
     while any(len(c.acked) < n for c in clients):
         errors = [c.error for c in clients if c.error]
@@ -125,7 +165,7 @@ def wait_progress(clients, n, seconds=120):
         time.sleep(0.1)
 
 
-def pause(clients, seconds=60):
+def pause(clients: list[Client], seconds: float = 60) -> None:
     """Holds every client before its next frame (the owner lookup below takes a while)."""
     for c in clients:
         c.hold.set()
@@ -135,13 +175,13 @@ def pause(clients, seconds=60):
         time.sleep(0.02)
 
 
-def resume(clients):
+def resume(clients: list[Client]) -> None:
     for c in clients:
         c.held.clear()
         c.hold.clear()
 
 
-def finish(clients, seconds=400):
+def finish(clients: list[Client], seconds: float = 400) -> None:
     for c in clients:
         c.hold.clear()
     deadline = time.time() + seconds
@@ -151,22 +191,36 @@ def finish(clients, seconds=400):
         assert c.error is None, c.error
 
 
-def check_sessions(base, clients, expected, fx, what, probes=()):
+def check_sessions(
+    base: str,
+    clients: list[Client],
+    expected: Any,
+    fx: Fixture,
+    what: str,
+    probes: Collection[str] = (),
+) -> tuple[dict[str, Any], int]:
     """Each acknowledged frame once, in order; no probe frame; graph == infer."""
-    graphs = {}
+    graphs: dict[str, Any] = {}
     flips = 0
     for c in clients:
         got, places = graph(base, c.sid)
         assert len(places) == len(set(places)), f"{what}: {c.name}: a frame twice: {places}"
         stray = [p for p in places if p in probes]
         assert not stray, f"{what}: {c.name}: frames the cut-off owner was sent landed: {stray}"
-        assert places == [a[0] for a in c.acked] == fx.ids, f"{what}: {c.name}: places {places} vs acknowledged {c.acked}"
+        assert places == [a[0] for a in c.acked] == fx.ids, (
+            f"{what}: {c.name}: places {places} vs acknowledged {c.acked}"
+        )
         flips += same_graph(got, expected, fx.pp, f"{what}: {c.name}")
         graphs[c.sid] = got
     return graphs, flips
 
 
-def main():
+def on_network(network: str, template: str) -> str:
+    """A `docker inspect -f` template with NET standing for the container's endpoint on `network`."""
+    return template.replace("NET", f'(index .NetworkSettings.Networks "{network}")')
+
+
+def main() -> None:
     p = argparse.ArgumentParser()
     p.add_argument("--base", required=True, help="nginx on 127.0.0.1")
     p.add_argument("--replica-1", required=True, help="container id")
@@ -186,10 +240,10 @@ def main():
     base = args.base
     expected = fx.infer(args.image, args.work, args.label)
     log(TAG, f"`msg-server infer` of {len(fx.ids)} frames in the image: reference graph ready")
-    saved = {}
-    report = {}
+    saved: dict[str, Any] = {}
+    report: dict[str, Any] = {}
 
-    def sessions(n, tag):
+    def sessions(n: int, tag: str) -> list[Client]:
         out = []
         for i in range(n):
             status, body, _ = http("POST", f"{base}/v1/sessions", fx.settings())
@@ -211,9 +265,12 @@ def main():
     time.sleep(0.1)  # frames in flight
     docker("kill", "-s", "KILL", replicas[victim])
     killed_at = time.time()
-    log(TAG, f"kill: {victim} (owner of {len(owned)} of {len(clients)} sessions) SIGKILLed with frames in flight")
+    log(
+        TAG,
+        f"kill: {victim} (owner of {len(owned)} of {len(clients)} sessions) SIGKILLed with frames in flight",
+    )
     finish(clients)
-    takeovers = []
+    takeovers: list[float] = []
     for c in owned:
         after = c.sent_since(killed_at)
         takeovers.append(after[0][3] - killed_at)
@@ -224,12 +281,21 @@ def main():
     answers = sum((c.answers for c in clients), Counter())
     retried = sum(a[2] - 1 for c in clients for a in c.acked)
     dup = sum(1 for c in clients for a in c.acked if a[1] == "stored-before")
-    report["kill"] = {"at_utc": time.strftime("%H:%M:%S", time.gmtime(killed_at)) + f".{int(killed_at % 1 * 1000):03d}",
-                      "takeover_s": [round(t, 2) for t in takeovers], "frames": len(clients) * args.frames,
-                      "retries": retried, "stored_before_409": dup, "answers": dict(answers), "pp_flips": flips}
-    log(TAG, f"ok: kill: {len(clients)} sessions x {args.frames} frames, each once and in order, graph == infer; "
-             f"takeover {', '.join(f'{t:.2f}' for t in takeovers)} s after the kill; {retried} re-sends "
-             f"({dup} answered 409 duplicate_frame); answers {dict(answers)}")
+    report["kill"] = {
+        "at_utc": time.strftime("%H:%M:%S", time.gmtime(killed_at)) + f".{int(killed_at % 1 * 1000):03d}",
+        "takeover_s": [round(t, 2) for t in takeovers],
+        "frames": len(clients) * args.frames,
+        "retries": retried,
+        "stored_before_409": dup,
+        "answers": dict(answers),
+        "pp_flips": flips,
+    }
+    log(
+        TAG,
+        f"ok: kill: {len(clients)} sessions x {args.frames} frames, each once and in order, graph == infer; "
+        f"takeover {', '.join(f'{t:.2f}' for t in takeovers)} s after the kill; {retried} re-sends "
+        f"({dup} answered 409 duplicate_frame); answers {dict(answers)}",
+    )
     # The killed replica back (restart policy or by hand), healthy again.
     if docker("inspect", "-f", "{{.State.Running}}", replicas[victim]) != "true":
         docker("start", replicas[victim])
@@ -244,47 +310,82 @@ def main():
     holders = owner(replicas, clients[0].sid)
     assert len(holders) == 1, f"owner of {clients[0].sid}: {holders}"
     cut = holders[0]
-    other = "replica-2" if cut == "replica-1" else "replica-1"
     owned = [c for c in clients if owner(replicas, c.sid) == [cut]]
-    ip_before = docker("inspect", "-f", "{{(index .NetworkSettings.Networks \"%s\").IPAddress}}" % args.network, replicas[cut])
+    ip_before = docker("inspect", "-f", on_network(args.network, "{{NET.IPAddress}}"), replicas[cut])
     # Reconnected with the same names (the compose service name is an alias on the network;
     # a plain `docker network connect` would drop it, and the other replica could not reach
     # this one at its advertised http://replica-N:8080).
-    aliases = json.loads(docker("inspect", "-f", "{{json (index .NetworkSettings.Networks \"%s\").Aliases}}" % args.network,
-                                replicas[cut]) or "null") or []
+    aliases = (
+        json.loads(
+            docker(
+                "inspect",
+                "-f",
+                on_network(args.network, "{{json NET.Aliases}}"),
+                replicas[cut],
+            )
+            or "null"
+        )
+        or []
+    )
     resume(clients)
     time.sleep(0.1)  # frames in flight
     docker("network", "disconnect", args.network, replicas[cut])
     cut_at = time.time()
-    log(TAG, f"partition: {cut} ({ip_before}, owner of {len(owned)} of {len(clients)} sessions) disconnected from {args.network}")
+    log(
+        TAG,
+        f"partition: {cut} ({ip_before}, owner of {len(owned)} of {len(clients)} sessions) disconnected "
+        f"from {args.network}",
+    )
 
     # Probes: frames of the first session sent straight to the cut-off owner, one a second
     # while it is cut off; curl gives up after 45 s, the server may still hold them queued.
-    probes = []
-    probe_answers = []
-    probe_procs = []
+    probes: list[str] = []
+    probe_answers: list[str] = []
+    probe_procs: list[tuple[str, float, subprocess.Popen[str]]] = []
     probe_dir = os.path.join(args.work, "probes")
     os.makedirs(probe_dir, exist_ok=True)
 
-    def probe(k):
+    def probe(k: int) -> None:
         fid = f"probe-{k}"
         body = dict(fx.frames[0])
         body["frame_id"] = fid
         path = os.path.join(probe_dir, f"{fid}.json")
-        json.dump({"frames": [body]}, open(path, "w"))
+        with open(path, "w") as f:
+            json.dump({"frames": [body]}, f)
         # The body on curl's stdin: the container's root file system is read-only.
-        proc = subprocess.Popen(
-            ["docker", "exec", "-i", replicas[cut], "curl", "-s", "-o", "/dev/stdout", "-w", "\n%{http_code}", "--max-time", "45",
-             "-H", "Content-Type: application/json", "--data-binary", "@-",
-             f"http://127.0.0.1:8080/v1/sessions/{clients[0].sid}/frames"],
-            stdin=open(path), stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        with open(path) as stdin:
+            proc = subprocess.Popen(
+                [
+                    "docker",
+                    "exec",
+                    "-i",
+                    replicas[cut],
+                    "curl",
+                    "-s",
+                    "-o",
+                    "/dev/stdout",
+                    "-w",
+                    "\n%{http_code}",
+                    "--max-time",
+                    "45",
+                    "-H",
+                    "Content-Type: application/json",
+                    "--data-binary",
+                    "@-",
+                    f"http://127.0.0.1:8080/v1/sessions/{clients[0].sid}/frames",
+                ],
+                stdin=stdin,
+                stdout=subprocess.PIPE,
+                stderr=subprocess.PIPE,
+                text=True,
+            )
         probes.append(fid)
         probe_procs.append((fid, time.time(), proc))
 
     # The partition lasts until the other replica has stored frames of every session the cut-off
     # one held, and at least the lease's renewal has failed a few times (10 s).
     k = 0
-    took_over = {}
+    took_over: dict[str, float] = {}
     deadline = time.time() + 120
     while time.time() < deadline:
         if k < 8 and time.time() >= cut_at + k * 1.5:
@@ -300,12 +401,18 @@ def main():
         errors = [c.error for c in clients if c.error]
         assert not errors, errors
         time.sleep(0.05)
-    assert len(took_over) == len(owned), f"no takeover within 120 s of the partition: {took_over}; " \
+    assert len(took_over) == len(owned), (
+        f"no takeover within 120 s of the partition: {took_over}; "
         f"clients at {[len(c.acked) for c in clients]}, answers {[dict(c.answers) for c in clients]}"
+    )
     reconnect_at = time.time()
     docker("network", "connect", *[x for a in aliases for x in ("--alias", a)], args.network, replicas[cut])
-    ip_after = docker("inspect", "-f", "{{(index .NetworkSettings.Networks \"%s\").IPAddress}}" % args.network, replicas[cut])
-    log(TAG, f"partition: {cut} reconnected after {reconnect_at - cut_at:.1f} s (address {ip_before} -> {ip_after})")
+    ip_after = docker("inspect", "-f", on_network(args.network, "{{NET.IPAddress}}"), replicas[cut])
+    log(
+        TAG,
+        f"partition: {cut} reconnected after {reconnect_at - cut_at:.1f} s "
+        f"(address {ip_before} -> {ip_after})",
+    )
     for fid, t0, proc in probe_procs:
         try:
             out, _ = proc.communicate(timeout=max(5, 60 - (time.time() - t0)))
@@ -316,10 +423,8 @@ def main():
         code = lines[-1] if lines else ""
         body = lines[0] if len(lines) > 1 else ""
         etype = ""
-        try:
+        with contextlib.suppress(ValueError):
             etype = json.loads(body).get("error_type", "")
-        except ValueError:
-            pass
         probe_answers.append(f"{fid}: {code or 'none'} {etype}".strip())
         assert code != "200", f"the cut-off owner acknowledged {fid}: {body}"
     # Frames flow on; the stale probes queued on the old owner must fail their fence, and the
@@ -328,35 +433,55 @@ def main():
     done_at = time.time()
     # Until the replicas agree (one serves each session, with every acknowledged frame), what
     # each serves by itself: the rejoined owner may still hold its copy from before the cut.
-    views = []
-    stale_until = None
+    views: list[tuple[float, dict[str, dict[str, View]]]] = []
+    stale_until: Optional[float] = None
     deadline = time.time() + 90
     while True:
         row = {c.name: {r: local_view(replicas[r], c.sid) for r in replicas} for c in clients}
         views.append((round(time.time() - reconnect_at, 1), row))
-        stale = [(c.name, r, v) for c in clients for r, v in row[c.name].items()
-                 if isinstance(v, list) and v != [a[0] for a in c.acked]]
-        settled = not stale and all(sum(isinstance(v, list) for v in row[c.name].values()) == 1 for c in clients)
+        stale = [
+            (c.name, r, v)
+            for c in clients
+            for r, v in row[c.name].items()
+            if isinstance(v, list) and v != [a[0] for a in c.acked]
+        ]
+        settled = not stale and all(
+            sum(isinstance(v, list) for v in row[c.name].values()) == 1 for c in clients
+        )
         if stale:
             stale_until = time.time()
         if settled or time.time() > deadline:
             break
         time.sleep(0.5)
     for t, row in views[:3] + views[-1:]:
-        log(TAG, f"  {t:+.1f} s after reconnect: " + "; ".join(
-            f"{name}: " + ", ".join(f"{r} {len(v) if isinstance(v, list) else v}" for r, v in row[name].items()) for name in row))
+        log(
+            TAG,
+            f"  {t:+.1f} s after reconnect: "
+            + "; ".join(
+                f"{name}: "
+                + ", ".join(f"{r} {len(v) if isinstance(v, list) else v}" for r, v in row[name].items())
+                for name in row
+            ),
+        )
     if not settled:
         for c in clients:
             acked = [a[0] for a in c.acked]
             for r, v in views[-1][1][c.name].items():
                 if isinstance(v, list) and v != acked:
-                    log(TAG, f"  {c.name} ({c.sid}) on {r}: missing {[x for x in acked if x not in v]}, "
-                             f"extra {[x for x in v if x not in acked]}; acknowledged {[(a[0], a[1], a[2]) for a in c.acked]}; "
-                             f"answers {dict(c.answers)}; PostgreSQL holds {stored_frames(args.postgres, c.sid)} (rows, count)")
+                    log(
+                        TAG,
+                        f"  {c.name} ({c.sid}) on {r}: missing {[x for x in acked if x not in v]}, "
+                        f"extra {[x for x in v if x not in acked]}; "
+                        f"acknowledged {[(a[0], a[1], a[2]) for a in c.acked]}; answers {dict(c.answers)}; "
+                        f"PostgreSQL holds {stored_frames(args.postgres, c.sid)} (rows, count)",
+                    )
     stale_s = None if stale_until is None else round(stale_until - reconnect_at, 1)
     if stale_s is not None:
-        log(TAG, f"WARNING: a replica served a session with fewer frames than were acknowledged until "
-                 f"{stale_s} s after the reconnect (clients done {done_at - reconnect_at:.1f} s after it)")
+        log(
+            TAG,
+            f"WARNING: a replica served a session with fewer frames than were acknowledged until "
+            f"{stale_s} s after the reconnect (clients done {done_at - reconnect_at:.1f} s after it)",
+        )
     assert settled, f"the replicas did not agree within 90 s of the clients finishing: {views[-1]}"
     # Let the old owner's queued probes reach the database (they fail) before checking.
     time.sleep(2)
@@ -366,17 +491,29 @@ def main():
     answers = sum((c.answers for c in clients), Counter())
     retried = sum(a[2] - 1 for c in clients for a in c.acked)
     dup = sum(1 for c in clients for a in c.acked if a[1] == "stored-before")
-    report["partition"] = {"at_utc": time.strftime("%H:%M:%S", time.gmtime(cut_at)) + f".{int(cut_at % 1 * 1000):03d}",
-                           "takeover_s": {c.name: round(took_over[c.sid], 2) for c in owned},
-                           "partition_s": round(reconnect_at - cut_at, 1), "frames": len(clients) * args.frames,
-                           "retries": retried, "stored_before_409": dup, "answers": dict(answers),
-                           "probes": probe_answers, "address": [ip_before, ip_after], "owner_after": holders,
-                           "stale_reads_until_s_after_reconnect": stale_s,
-                           "pp_flips": flips}
-    log(TAG, f"ok: partition: takeover {', '.join(f'{t:.2f}' for t in took_over.values())} s after the disconnect; "
-             f"probes to the cut-off owner: {probe_answers}; none landed; {len(clients)} sessions x {args.frames} "
-             f"frames each once and in order, graph == infer; {retried} re-sends ({dup} 409 duplicate_frame); answers {dict(answers)}")
-    json.dump(saved, open(args.save, "w"))
+    report["partition"] = {
+        "at_utc": time.strftime("%H:%M:%S", time.gmtime(cut_at)) + f".{int(cut_at % 1 * 1000):03d}",
+        "takeover_s": {c.name: round(took_over[c.sid], 2) for c in owned},
+        "partition_s": round(reconnect_at - cut_at, 1),
+        "frames": len(clients) * args.frames,
+        "retries": retried,
+        "stored_before_409": dup,
+        "answers": dict(answers),
+        "probes": probe_answers,
+        "address": [ip_before, ip_after],
+        "owner_after": holders,
+        "stale_reads_until_s_after_reconnect": stale_s,
+        "pp_flips": flips,
+    }
+    log(
+        TAG,
+        f"ok: partition: takeover {', '.join(f'{t:.2f}' for t in took_over.values())} s after the "
+        f"disconnect; probes to the cut-off owner: {probe_answers}; none landed; {len(clients)} sessions "
+        f"x {args.frames} frames each once and in order, graph == infer; {retried} re-sends "
+        f"({dup} 409 duplicate_frame); answers {dict(answers)}",
+    )
+    with open(args.save, "w") as f:
+        json.dump(saved, f)
     print(json.dumps(report), flush=True)
 
 

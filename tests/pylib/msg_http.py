@@ -1,18 +1,22 @@
 """HTTP and process helpers shared by the Python test drivers (tests/crash, tests/load, bench/soak.py):
 standard library only, so CI needs nothing from PyPI for them."""
+
 import base64
+import contextlib
 import hashlib
 import json
 import os
 import socket
 import struct
+import subprocess
 import threading
 import time
 import urllib.error
 import urllib.request
+from typing import Any, Optional
 
 
-def http(method, url, body=None, timeout=120):
+def http(method: str, url: str, body: Any = None, timeout: float = 120) -> tuple[int, Any]:
     """(status, parsed JSON body or None) of one JSON request; HTTP errors are returned, not raised."""
     data = None if body is None else json.dumps(body).encode()
     req = urllib.request.Request(url, data=data, method=method, headers={"Content-Type": "application/json"})
@@ -23,16 +27,16 @@ def http(method, url, body=None, timeout=120):
         return e.code, json.loads(e.read() or b"null")
 
 
-def free_port():
+def free_port() -> int:
     """A loopback port that was free a moment ago."""
     s = socket.socket()
     s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
+    port: int = s.getsockname()[1]
     s.close()
     return port
 
 
-def rss_mb(pid):
+def rss_mb(pid: int) -> float:
     """Resident set size of a process, in MiB (0 when unreadable)."""
     with open(f"/proc/{pid}/status") as f:
         for line in f:
@@ -41,7 +45,7 @@ def rss_mb(pid):
     return 0.0
 
 
-def wait_ready(base, proc, seconds=180):
+def wait_ready(base: str, proc: subprocess.Popen[Any], seconds: float = 180) -> None:
     """Waits until GET base/ready answers 200; raises if the process exits or time runs out."""
     deadline = time.time() + seconds
     while True:
@@ -57,7 +61,7 @@ def wait_ready(base, proc, seconds=180):
         time.sleep(0.2)
 
 
-def open_fds(pid):
+def open_fds(pid: int) -> int:
     """Number of open file descriptors of a process (entries of /proc/<pid>/fd; 0 when unreadable)."""
     try:
         return len(os.listdir(f"/proc/{pid}/fd"))
@@ -65,7 +69,7 @@ def open_fds(pid):
         return 0
 
 
-def _ws_mask(data, key):
+def _ws_mask(data: bytes, key: bytes) -> bytes:
     """`data` XOR the repeated 4-byte `key` (RFC 6455 masking), at C speed via big integers."""
     n = len(data)
     if n == 0:
@@ -77,7 +81,7 @@ def _ws_mask(data, key):
 class WebSocketError(Exception):
     """The upgrade was refused (`status`, `body`) or the peer broke the protocol."""
 
-    def __init__(self, message, status=None, body=b""):
+    def __init__(self, message: str, status: Optional[int] = None, body: bytes = b"") -> None:
         super().__init__(message)
         self.status = status
         self.body = body
@@ -97,7 +101,14 @@ class WebSocket:
 
     GUID = "258EAFA5-E914-47DA-95CA-C5AB0DC85B11"
 
-    def __init__(self, host, port, path, timeout=120, headers=None):
+    def __init__(
+        self,
+        host: str,
+        port: int,
+        path: str,
+        timeout: float = 120,
+        headers: Optional[dict[str, str]] = None,
+    ) -> None:
         self.sock = socket.create_connection((host, port), timeout=timeout)
         self._buf = bytearray()
         self._send_lock = threading.Lock()
@@ -105,12 +116,17 @@ class WebSocket:
         key = base64.b64encode(os.urandom(16)).decode()
         extra = "".join(f"{k}: {v}\r\n" for k, v in (headers or {}).items())
         self.sock.sendall(
-            (f"GET {path} HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
-             f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n{extra}\r\n").encode())
+            (
+                f"GET {path} HTTP/1.1\r\nHost: {host}:{port}\r\nUpgrade: websocket\r\nConnection: Upgrade\r\n"
+                f"Sec-WebSocket-Key: {key}\r\nSec-WebSocket-Version: 13\r\n{extra}\r\n"
+            ).encode()
+        )
         head = self._read_until(b"\r\n\r\n").decode("latin-1")
         status_line, *lines = head.split("\r\n")
         self.status = int(status_line.split()[1])
-        self.headers = {k.strip().lower(): v.strip() for k, v in (l.split(":", 1) for l in lines if ":" in l)}
+        self.headers = {
+            k.strip().lower(): v.strip() for k, v in (line.split(":", 1) for line in lines if ":" in line)
+        }
         if self.status != 101:
             body = bytes(self._buf)
             n = int(self.headers.get("content-length", "0") or 0)
@@ -129,7 +145,7 @@ class WebSocket:
             self.sock.close()
             raise WebSocketError("bad Sec-WebSocket-Accept", self.status)
 
-    def _read_until(self, marker):
+    def _read_until(self, marker: bytes) -> bytes:
         while marker not in self._buf:
             chunk = self.sock.recv(65536)
             if not chunk:
@@ -140,7 +156,7 @@ class WebSocket:
         del self._buf[:i]
         return out
 
-    def _read(self, n):
+    def _read(self, n: int) -> bytes:
         while len(self._buf) < n:
             chunk = self.sock.recv(max(65536, n - len(self._buf)))
             if not chunk:
@@ -150,7 +166,7 @@ class WebSocket:
         del self._buf[:n]
         return out
 
-    def send_frame(self, opcode, payload=b"", fin=True):
+    def send_frame(self, opcode: int, payload: bytes = b"", fin: bool = True) -> None:
         """One masked frame (opcode 1 text, 2 binary, 8 close, 9 ping, 10 pong)."""
         n = len(payload)
         b0 = (0x80 if fin else 0) | opcode
@@ -164,14 +180,15 @@ class WebSocket:
         with self._send_lock:
             self.sock.sendall(head + key + _ws_mask(payload, key))
 
-    def send_text(self, text):
+    def send_text(self, text: str) -> None:
         self.send_frame(0x1, text.encode())
 
-    def recv(self):
+    def recv(self) -> tuple[int, bytes]:
         """The next message: (opcode, payload) with opcode 1 (text), 2 (binary) or 8 (close:
         payload is the status code and reason). Pings are answered with pongs; pongs skipped.
         Raises EOFError when the connection ends without a close frame."""
-        op, parts = None, []
+        op: Optional[int] = None
+        parts: list[bytes] = []
         while True:
             b0, b1 = self._read(2)
             fin, opcode, n = b0 & 0x80, b0 & 0x0F, b1 & 0x7F
@@ -198,7 +215,7 @@ class WebSocket:
             if fin and op is not None and opcode in (0x0, 0x1, 0x2):
                 return op, b"".join(parts)
 
-    def close(self, code=1000, wait=True):
+    def close(self, code: int = 1000, wait: bool = True) -> None:
         """Sends a close frame, waits (when `wait`) for the peer's, and closes the socket."""
         if self.closed:
             return
@@ -213,11 +230,9 @@ class WebSocket:
         finally:
             self.abort()
 
-    def abort(self):
+    def abort(self) -> None:
         """Closes the socket at once (a thread blocked in `recv` wakes with an error)."""
         self.closed = True
-        try:
+        with contextlib.suppress(OSError):
             self.sock.shutdown(socket.SHUT_RDWR)
-        except OSError:
-            pass
         self.sock.close()

@@ -18,11 +18,19 @@ import json
 import math
 import struct
 import zlib
+from typing import Any, Callable, TypeVar
 
 import schemathesis
 from schemathesis.transport import register_serializer
 from schemathesis.transport.requests import REQUESTS_TRANSPORT
 from schemathesis.transport.serialization import Binary
+
+# Schemathesis is installed by run.sh, not by the lint venv (.ci/python_lint.sh), so mypy sees
+# its objects (cases, contexts, responses) as Any; these are the decorators' types as used here.
+_F = TypeVar("_F", bound=Callable[..., Any])
+_hook: Callable[[_F], _F] = schemathesis.hook
+_serializer: Callable[[str], Callable[[_F], _F]] = schemathesis.serializer
+_deserializer: Callable[[str], Callable[[_F], _F]] = schemathesis.deserializer
 
 # The server under test: run.sh starts it in aomsg mode with `--detector off` and these
 # limits (frames refused over them are 413/422 for reasons the schema leaves to `/info`).
@@ -31,31 +39,45 @@ MAX_BOXES = 16
 WIDTH, HEIGHT = 40, 30
 
 
-def _png(width, height):
+def _png(width: int, height: int) -> bytes:
     """An RGB PNG with a gradient, so frames differ from a blank image."""
 
-    def chunk(kind, data):
-        return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+    def chunk(kind: bytes, data: bytes) -> bytes:
+        return (
+            struct.pack(">I", len(data))
+            + kind
+            + data
+            + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+        )
 
     rows = b"".join(
         b"\x00" + bytes(v for x in range(width) for v in (x * 6 % 256, y * 8 % 256, (x + y) * 3 % 256))
         for y in range(height)
     )
     header = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
-    return b"\x89PNG\r\n\x1a\n" + chunk(b"IHDR", header) + chunk(b"IDAT", zlib.compress(rows)) + chunk(b"IEND", b"")
+    return (
+        b"\x89PNG\r\n\x1a\n"
+        + chunk(b"IHDR", header)
+        + chunk(b"IDAT", zlib.compress(rows))
+        + chunk(b"IEND", b"")
+    )
 
 
 PNG = _png(WIDTH, HEIGHT)
 PNG_BASE64 = base64.b64encode(PNG).decode()
 
 
-def _inside(value, limit):
+def _inside(value: float, limit: float) -> float:
     return min(max(float(value), 0.0), float(limit)) if math.isfinite(value) else 0.0
 
 
-def _box_inside(detection):
+def _box_inside(detection: Any) -> Any:
     """The same detection with its box moved inside the image (corners sorted)."""
-    if not isinstance(detection, dict) or not isinstance(detection.get("bbox"), list) or len(detection["bbox"]) != 4:
+    if (
+        not isinstance(detection, dict)
+        or not isinstance(detection.get("bbox"), list)
+        or len(detection["bbox"]) != 4
+    ):
         return detection
     x1, y1, x2, y2 = detection["bbox"]
     xs = sorted((_inside(x1, WIDTH), _inside(x2, WIDTH)))
@@ -63,7 +85,7 @@ def _box_inside(detection):
     return {**detection, "bbox": [xs[0], ys[0], xs[1], ys[1]]}
 
 
-def _frame(frame):
+def _frame(frame: Any) -> Any:
     """A schema-valid frame (`FrameIn`) the server can decode: a real image, boxes inside it."""
     if not isinstance(frame, dict):
         return frame
@@ -73,22 +95,24 @@ def _frame(frame):
     return out
 
 
-def _localize(body):
+def _localize(body: dict[str, Any]) -> dict[str, Any]:
     out = {**body, "image_base64": PNG_BASE64}
     if isinstance(out.get("detections"), list):
         out["detections"] = [_box_inside(d) for d in out["detections"][:MAX_BOXES]]
     return out
 
 
-def _multipart(body):
+def _multipart(body: dict[str, Any]) -> dict[str, Any]:
     """The form's image part gets real bytes; `detections` becomes JSON for that part."""
     out = {name: (Binary(PNG) if name != "detections" else value) for name, value in body.items()}
     if "detections" in out:
-        out["detections"] = json.dumps({"frame_id": [{"bbox": [1.0, 2.0, WIDTH - 1.0, HEIGHT - 2.0], "label": 3}]})
+        out["detections"] = json.dumps(
+            {"frame_id": [{"bbox": [1.0, 2.0, WIDTH - 1.0, HEIGHT - 2.0], "label": 3}]}
+        )
     return out
 
 
-def _session(body):
+def _session(body: dict[str, Any]) -> dict[str, Any]:
     """Settings this server takes: its own mode, and client boxes (it runs no detector)."""
     out = {key: value for key, value in body.items() if key != "model_boxes"}
     if out.get("mode") is not None:
@@ -96,13 +120,13 @@ def _session(body):
     return out
 
 
-def _positive(case):
+def _positive(case: Any) -> bool:
     meta = case.meta
-    return meta is not None and meta.generation.mode.is_positive
+    return meta is not None and bool(meta.generation.mode.is_positive)
 
 
-@schemathesis.hook
-def map_case(context, case):
+@_hook
+def map_case(context: Any, case: Any) -> Any:
     if not _positive(case) or not isinstance(case.body, dict):
         return case
     route = (case.operation.method.upper(), case.operation.path)
@@ -128,8 +152,12 @@ def map_case(context, case):
 _multipart_form = REQUESTS_TRANSPORT.get_first_matching_media_type("multipart/form-data")[1]
 
 
-def multipart_with_image(ctx, value):
-    if _positive(ctx.case) and isinstance(value, dict) and ctx.case.operation.path == "/v1/sessions/{id}/frames":
+def multipart_with_image(ctx: Any, value: Any) -> Any:
+    if (
+        _positive(ctx.case)
+        and isinstance(value, dict)
+        and ctx.case.operation.path == "/v1/sessions/{id}/frames"
+    ):
         value = _multipart(value)
     return _multipart_form(ctx, value)
 
@@ -139,16 +167,16 @@ def multipart_with_image(ctx, value):
 register_serializer(multipart_with_image, "multipart/form-data")
 
 
-@schemathesis.serializer("application/x-ndjson")
-def ndjson(ctx, value):
+@_serializer("application/x-ndjson")
+def ndjson(ctx: Any, value: Any) -> bytes:
     """One generated value, one line (the server answers each line with one line)."""
     if isinstance(value, bytes):
         return value
     return (json.dumps(value) + "\n").encode()
 
 
-@schemathesis.deserializer("application/x-ndjson")
-def ndjson_lines(ctx, response):
+@_deserializer("application/x-ndjson")
+def ndjson_lines(ctx: Any, response: Any) -> Any:
     """The reply's single line (one line was sent); more lines come back as a list, which the
     line schema then rejects."""
     lines = [json.loads(line) for line in response.content.decode().splitlines() if line.strip()]
