@@ -334,6 +334,9 @@ pub struct LimitsOut {
     pub max_boxes: usize,
     pub max_sessions: usize,
     pub event_buffer: usize,
+    /// Most frames one request may carry (`--max-request-frames`, never more than
+    /// `queue_capacity`): 413 `too_many_frames` beyond.
+    pub max_request_frames: usize,
 }
 
 #[derive(Debug, Serialize, Deserialize, ToSchema)]
@@ -350,6 +353,9 @@ pub struct Info {
     pub limits: LimitsOut,
     pub device: String,
     pub detector: DetectorOut,
+    /// Stored sessions quarantined as damaged (not served; as under `unreadable` in
+    /// `GET /v1/sessions`): an operator's cue to run `msg-server store check`.
+    pub damaged_sessions: Vec<UnreadableSession>,
 }
 
 /// The loaded detector's dimensions.

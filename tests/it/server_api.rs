@@ -26,6 +26,10 @@ async fn system_routes_report_health_readiness_info_and_openapi() {
     assert_eq!(info["model"]["decoder_heads"], tiny.num_heads);
     assert_eq!(info["default_pp_threshold"].as_f64().unwrap() as f32, 0.3);
     assert_eq!(info["version"], env!("CARGO_PKG_VERSION"));
+    let per_request =
+        srv.state.service.limits().max_request_frames.min(info["limits"]["queue_capacity"].as_u64().unwrap() as usize);
+    assert_eq!(info["limits"]["max_request_frames"], per_request);
+    assert_eq!(info["damaged_sessions"], json!([]));
 
     let doc = srv.http.get(srv.url("/v1/openapi.json")).send().await.unwrap();
     assert_eq!(doc.status(), 200);

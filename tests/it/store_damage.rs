@@ -541,6 +541,8 @@ async fn a_server_on_a_damaged_file_serves_the_rest_and_quarantines_the_damaged_
             assert_eq!(d["key_hex"].is_string(), d["id"].as_str().unwrap().starts_with("key:"), "{d}");
         }
         assert_eq!(metric(&srv, "msg_sessions_damaged").await, listed_as.len() as f64, "{what}");
+        let (_, info) = get_json(&srv, "/info").await;
+        assert_eq!(info["damaged_sessions"], list["unreadable"], "{what}: /info lists them too");
         for id in &served {
             let (status, info) = get_json(&srv, &format!("/v1/sessions/{id}")).await;
             assert_eq!(status, 200, "{what}: {id}");

@@ -131,8 +131,13 @@ pub async fn create_session(
 /// List sessions, oldest first, and the damaged ones (quarantined, by id).
 #[utoipa::path(get, path = "/v1/sessions", tag = "sessions", responses((status = 200, body = SessionList)))]
 pub async fn list_sessions(State(state): State<SharedState>) -> Json<SessionList> {
-    let unreadable = state
-        .service
+    let unreadable = damaged_sessions(&state.service);
+    Json(SessionList { sessions: state.service.sessions().iter().map(|e| session_info(e)).collect(), unreadable })
+}
+
+/// The quarantined sessions as listed (`GET /v1/sessions`, `/info`).
+pub fn damaged_sessions(service: &Service) -> Vec<UnreadableSession> {
+    service
         .damaged_sessions()
         .into_iter()
         .map(|d| UnreadableSession {
@@ -142,8 +147,7 @@ pub async fn list_sessions(State(state): State<SharedState>) -> Json<SessionList
             damage: d.damage,
             key_hex: d.key_hex,
         })
-        .collect();
-    Json(SessionList { sessions: state.service.sessions().iter().map(|e| session_info(e)).collect(), unreadable })
+        .collect()
 }
 
 /// A session's config, counts and timings. A damaged session (listed under `unreadable`)

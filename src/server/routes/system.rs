@@ -10,7 +10,9 @@ use crate::engine::DetectorStatus;
 use crate::engine::EngineStatus;
 use crate::server::dto::{DetectorModelOut, DetectorOut, Health, Info, LimitsOut, ModelOut, Ready};
 use crate::server::metrics;
+use crate::server::routes::sessions::damaged_sessions;
 use crate::server::state::SharedState;
+use crate::service::ingest;
 
 /// Liveness: 200 while the process serves HTTP (also while the model loads).
 #[utoipa::path(get, path = "/health", tag = "system", responses((status = 200, body = Health)))]
@@ -69,6 +71,7 @@ pub async fn info(State(state): State<SharedState>) -> Json<Info> {
             max_boxes: limits.max_boxes,
             max_sessions: limits.max_sessions,
             event_buffer: limits.event_buffer,
+            max_request_frames: ingest::request_frame_limit(&state.service),
         },
         device: state.specs.device.clone(),
         detector: DetectorOut {
@@ -98,6 +101,7 @@ pub async fn info(State(state): State<SharedState>) -> Json<Info> {
             default_box_threshold: limits.detector.box_threshold,
             default_text_threshold: limits.detector.text_threshold,
         },
+        damaged_sessions: damaged_sessions(&state.service),
     })
 }
 
