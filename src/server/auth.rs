@@ -59,11 +59,17 @@ pub fn presented_key(headers: &HeaderMap) -> Option<&str> {
     bearer.or_else(|| headers.get("x-api-key").and_then(|v| v.to_str().ok()).map(str::trim))
 }
 
+/// Liveness and readiness answer without the key: orchestrators' probes (Kubernetes, compose,
+/// a balancer's health check) carry none, and the two say nothing but "up" and "model loaded".
+fn is_probe(path: &str) -> bool {
+    path == "/health" || path == "/ready"
+}
+
 /// Middleware (state: the configured key, if any): 401 with the JSON error body unless
 /// the request presents the key, or is a viewer read with a valid viewer token.
 pub async fn require_key(State(key): State<Option<ApiKey>>, req: Request, next: Next) -> Response {
     let Some(key) = &key else { return next.run(req).await };
-    if req.uri().path() == "/health" || presented_key(req.headers()).is_some_and(|k| key.matches(k)) {
+    if is_probe(req.uri().path()) || presented_key(req.headers()).is_some_and(|k| key.matches(k)) {
         return next.run(req).await;
     }
     if viewer_token::is_viewer_read(req.method(), req.uri().path()) {

@@ -1,6 +1,6 @@
 //! The server over a durable store: sessions survive a restart and continue exactly, DELETE
 //! and the TTL remove data from the database, a store failure acknowledges nothing, and the
-//! optional API key guards every route but /health.
+//! optional API key guards every route but the probes (/health, /ready).
 
 use crate::server_harness;
 
@@ -198,14 +198,15 @@ async fn a_failing_store_acknowledges_nothing_and_the_session_recovers() {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn the_api_key_guards_every_route_but_health() {
+async fn the_api_key_guards_every_route_but_the_probes() {
     let mut opts = Options::tiny();
     opts.server.api_key = Some(ApiKey::new("s3cret"));
     let srv = TestServer::start(opts).await;
     assert_eq!(srv.http.get(srv.url("/health")).send().await.unwrap().status(), 200);
-    for path in
-        ["/ready", "/info", "/metrics", "/v1/openapi.json", "/v1/sessions", "/v1/sessions/x/graph", "/no/such/route"]
-    {
+    let ready = srv.http.get(srv.url("/ready")).send().await.unwrap();
+    assert_eq!(ready.status(), 200, "readiness probes carry no key");
+    assert_eq!(ready.json::<serde_json::Value>().await.unwrap()["ready"], true);
+    for path in ["/info", "/metrics", "/v1/openapi.json", "/v1/sessions", "/v1/sessions/x/graph", "/no/such/route"] {
         for headers in [
             vec![],
             vec![("authorization", "Bearer wrong")],

@@ -2,7 +2,7 @@
 //! add headers to a page load, an EventSource or an <img>, so `POST /v1/viewer-token`
 //! (with the key) mints a short-lived token; `?token=` on the viewer URL swaps it for an
 //! HttpOnly cookie (redirecting the token out of the address bar), and the cookie opens the
-//! viewer's read routes only. No route but /health is open without key or token.
+//! viewer's read routes only. No route but the probes (/health, /ready) is open without key or token.
 
 use std::time::Duration;
 
