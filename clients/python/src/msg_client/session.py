@@ -301,9 +301,10 @@ class Session:
         as soon as its frame is applied. Iterate the result for one :class:`Ack` per frame;
         ``.stats`` counts what happened.
 
-        Back-pressure: the window is at most the server's queue capacity (``/info``); a frame
-        refused for a full queue (``overloaded``, the queue being shared with other clients)
-        stops the sending; once every frame sent before has been answered the refused ones are
+        Back-pressure: the window is at most the server's queue capacity (``/info``), and the
+        server stops reading while its queue is full. A frame refused as ``overloaded`` (by a
+        server that refuses stream frames on a full queue instead of waiting) stops the
+        sending; once every frame sent before has been answered the refused ones are
         sent again, first and in order, after a backoff, with one frame in flight (the window
         grows back by one per ``2 * window`` frames applied). A frame that was already in flight
         behind a refused one may have been taken, and so applied before it
