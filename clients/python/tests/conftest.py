@@ -182,15 +182,13 @@ class Server:
             cmd += ["--detector", "off"]
         with open(self.log_path, "ab") as log:
             self.proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=server_env())
-        headers = {}
-        if "--api-key" in self.extra:  # /ready needs the key too (only /health does not)
-            headers["Authorization"] = f"Bearer {self.extra[self.extra.index('--api-key') + 1]}"
         deadline = time.monotonic() + timeout
         while True:
             if self.proc.poll() is not None:
                 raise RuntimeError(f"server exited with {self.proc.returncode}: {self.tail()}")
             try:
-                if httpx.get(f"{self.url}/ready", headers=headers, timeout=2).status_code == 200:
+                # A probe: no API key needed, even under --api-key.
+                if httpx.get(f"{self.url}/ready", timeout=2).status_code == 200:
                     return self
             except httpx.TransportError:
                 pass
