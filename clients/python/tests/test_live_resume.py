@@ -18,7 +18,27 @@ from msg_client import Client, Frame, RetryPolicy
 from conftest import VIDEO, Live, Server, compare_results, link_frames
 
 N = 48
-N_CLI = 100  # enough that the CLI is still streaming when it gets the Ctrl-C
+N_CLI = 100
+# The interrupted CLI run reads its folder at most 20 frames a second, so it is still
+# streaming when the Ctrl-C comes however fast the machine (unpaced, a fast CPU sent all 100
+# frames before the signal landed). Only the source is slowed; the CLI, its stream and its
+# Ctrl-C handling are the real ones.
+PACED_CLI = """
+import sys, time
+from msg_client import sources
+from msg_client.cli import main
+
+unpaced = sources.FolderSource.__iter__
+
+def paced(self):
+    for frame in unpaced(self):
+        time.sleep(0.05)
+        yield frame
+
+sources.FolderSource.__iter__ = paced
+sys.argv[0] = "msg-client"
+raise SystemExit(main())
+"""
 
 
 def test_stream_survives_a_server_restart(
@@ -72,7 +92,7 @@ def test_cli_interrupted_resumes_with_session(
         "--object-threshold", str(run["object_threshold"]), "--window", "2", "--no-progress",
     ]  # fmt: skip
     proc = subprocess.Popen(
-        [sys.executable, "-m", "msg_client", *args], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True
+        [sys.executable, "-c", PACED_CLI, *args], stderr=subprocess.PIPE, stdout=subprocess.PIPE, text=True
     )
     deadline = time.monotonic() + 120
     while True:
