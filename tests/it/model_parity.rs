@@ -95,10 +95,11 @@ fn dinov2_tokens_match_reference() {
                 continue; // the direct-mode fixture covers one video
             }
             let fx = fixture(&shared, kind, v);
-            let model = load_dinov2(&fx.dir.join("dinov2-tiny"), &Device::Cpu, DType::F32).unwrap();
+            let device = common::test_device();
+            let model = load_dinov2(&fx.dir.join("dinov2-tiny"), &device, DType::F32).unwrap();
             let expected = flat(&fx.expected("dinov2.safetensors")["last_hidden_state"]);
             let px: Vec<f32> = fx.frames.iter().take(8).flat_map(|id| fx.pixels(id)).collect();
-            let input = Tensor::from_vec(px, (8, 3, 224, 224), &Device::Cpu).unwrap();
+            let input = Tensor::from_vec(px, (8, 3, 224, 224), &device).unwrap();
             let tokens = flat(&model.forward(&input).unwrap());
             let (max, mean) = errors(&tokens, &expected);
             eprintln!("{kind}/{v} dinov2: max abs {max:.3e}, mean abs {mean:.3e}");
@@ -154,8 +155,9 @@ fn aomsg_vectors_match_reference_for_every_frame() {
     let shared = require_shared!();
     for v in VIDEOS {
         let fx = fixture(&shared, "reference", v);
-        let backbone = load_dinov2(&fx.dir.join("dinov2-tiny"), &Device::Cpu, DType::F32).unwrap();
-        let decoder = load_aomsg(&fx.dir.join("aomsg-tiny/aomsg-tiny.pth"), &Device::Cpu, DType::F32).unwrap();
+        let device = common::test_device();
+        let backbone = load_dinov2(&fx.dir.join("dinov2-tiny"), &device, DType::F32).unwrap();
+        let decoder = load_aomsg(&fx.dir.join("aomsg-tiny/aomsg-tiny.pth"), &device, DType::F32).unwrap();
         let embedder = Embedder::assemble(backbone, Head::Aomsg(decoder)).unwrap();
         check_vectors("reference", v, &embedder, &fx, 8);
     }
@@ -165,7 +167,7 @@ fn aomsg_vectors_match_reference_for_every_frame() {
 fn direct_mode_vectors_match_reference() {
     let shared = require_shared!();
     let fx = fixture(&shared, "reference-direct", "41069025");
-    let backbone = load_dinov2(&fx.dir.join("dinov2-tiny"), &Device::Cpu, DType::F32).unwrap();
+    let backbone = load_dinov2(&fx.dir.join("dinov2-tiny"), &common::test_device(), DType::F32).unwrap();
     let embedder = Embedder::assemble(backbone, Head::Direct).unwrap();
     check_vectors("reference-direct", "41069025", &embedder, &fx, 8);
 }

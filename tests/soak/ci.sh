@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # The soak test in 3 minutes (bench/soak.sh, same clients and checks) on the fixture's tiny
-# weights: RSS growth under 5% from the end of the 1-minute warm-up to the end, p99 of the
-# last 30 s interval within 1.5x of the first's, no 5xx, every acknowledged frame in its
-# session exactly once, SSE without gaps. About 4 minutes in all (calibration included).
+# weights at 60% of the calibrated rate: RSS growth under 5% from the end of the 1-minute
+# warm-up to the end, p99 of the last 30 s interval within 1.5x of the first's, no 5xx, every
+# acknowledged frame in its session exactly once, SSE without gaps. About 4 minutes in all
+# (calibration included).
 #
 #   MSG_SERVER_BIN=target/debug/msg-server bash tests/soak/ci.sh
 #
@@ -20,6 +21,12 @@ export MSG_SERVER_BIN="${MSG_SERVER_BIN:-$ROOT/target/debug/msg-server}"
 # can starve the server for tens of seconds and double one interval's p99 (the table's
 # other-CPU and model-ms columns show it); when that hits the last interval, up to two more
 # are run and the last of them is judged. A server that really slows down fails them too.
+# --rate-fraction 0.6: here the server shares two cores with its ~70 client threads, and the
+# unpaced calibration overstates what it sustains once SSE, viewer and churn run beside the
+# paced uploaders: at 0.8 it only just kept up (49-50 acknowledged frames/s against 52.9),
+# where latency is queueing that wanders by 2x between 30 s intervals whatever the server
+# does. With headroom, p99 is the server's own time per frame, which is what a slowdown or a
+# leak moves. The hour-long run keeps the 0.8 on real-size weights.
 exec bash "$ROOT/bench/soak.sh" --tiny --minutes 3 --interval 30 --calibrate-seconds 30 \
-    --serve-arg=--detector-size=256 --session-frames 60 --p99-extra-intervals 2 \
+    --serve-arg=--detector-size=256 --session-frames 60 --p99-extra-intervals 2 --rate-fraction 0.6 \
     --out "${MSG_SOAK_OUT:-$ROOT/target/soak/ci.json}" "$@"

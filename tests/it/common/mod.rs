@@ -26,6 +26,15 @@ pub fn shared_dir() -> Option<PathBuf> {
     None
 }
 
+/// The device the model parity tests (`model_parity`, `detector::end_to_end`) run on:
+/// `MSG_TEST_DEVICE` (`cpu`, `cuda:N`; default `cpu`), parsed and opened as `--device` is.
+/// `bench/gpu_check.sh` sets it to run the same tests, tolerances included, on a GPU.
+pub fn test_device() -> candle_core::Device {
+    let spec = std::env::var("MSG_TEST_DEVICE").unwrap_or_else(|_| "cpu".into());
+    let spec: msg_server::model::spec::DeviceSpec = spec.parse().unwrap_or_else(|e| panic!("MSG_TEST_DEVICE: {e}"));
+    spec.open().unwrap_or_else(|e| panic!("MSG_TEST_DEVICE={spec}: {e:#}"))
+}
+
 /// Returns early from a test when `../shared` is not available.
 #[macro_export]
 macro_rules! require_shared {

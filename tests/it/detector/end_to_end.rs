@@ -69,7 +69,7 @@ pub(super) fn load_rgb(path: &Path) -> Rgb8 {
 }
 
 fn model() -> GroundingDino {
-    GroundingDino::load(&common::model_dir(), &Device::Cpu, GemmPrecision::F32).expect("load")
+    GroundingDino::load(&common::model_dir(), &crate::common::test_device(), GemmPrecision::F32).expect("load")
 }
 
 fn check(name: &str, got: &Tensor, want: &Tensor, failures: &mut Vec<String>) {
@@ -322,7 +322,7 @@ fn run_case(case: &str, tight: Option<(f32, f32)>) {
     assert_eq!(mask, want_mask, "{case}: pixel_mask");
 
     let prompt = model.prompt(run["prompt"].as_str().expect("prompt")).expect("prompt");
-    let text = TextBatch::new(vec![prompt.clone(); images.len()], &Device::Cpu).expect("text batch");
+    let text = TextBatch::new(vec![prompt.clone(); images.len()], model.device()).expect("text batch");
     let ids: Vec<Vec<i64>> = text.input_ids.to_vec2().unwrap();
     assert_eq!(ids, exp["input_ids"].to_vec2::<i64>().unwrap(), "{case}: input_ids");
 
@@ -499,7 +499,7 @@ fn detect_api_matches_pipeline_and_detections_json() {
     assert_eq!(frames.len(), 1);
     let pixels = model.preprocess(std::slice::from_ref(&img)).unwrap();
     let prompt = model.prompt(prompt_text).unwrap();
-    let text = TextBatch::new(vec![prompt.clone()], &Device::Cpu).unwrap();
+    let text = TextBatch::new(vec![prompt.clone()], model.device()).unwrap();
     let out = model.forward(&pixels.pixel_values, &pixels.pixel_mask, &text).unwrap();
     let steps = model
         .postprocess(&out.detection.logits, &out.detection.pred_boxes, &prompt, &pixels.original_sizes, th)
@@ -604,7 +604,8 @@ fn box_head_layouts_and_int64_buffers_load_identically() {
     if crate::common::shared_dir().is_none() {
         return;
     }
-    let reference = model();
+    // A loading test: on the CPU whatever MSG_TEST_DEVICE says, like the layouts it loads.
+    let reference = GroundingDino::load(&common::model_dir(), &Device::Cpu, GemmPrecision::F32).expect("load");
     // The same random pixels (224x288: enough cells for 900 queries) for every model.
     let seed_pixels = Tensor::randn(0f32, 1.0, (1, 3, 224, 288), &Device::Cpu).unwrap();
     let run = |m: &GroundingDino| {
