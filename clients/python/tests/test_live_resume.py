@@ -19,12 +19,16 @@ from conftest import VIDEO, Live, Server, compare_results, link_frames
 
 N = 48
 N_CLI = 100
-# The interrupted CLI run reads its folder at most 20 frames a second, so it is still
-# streaming when the Ctrl-C comes however fast the machine (unpaced, a fast CPU sent all 100
-# frames before the signal landed). Only the source is slowed; the CLI, its stream and its
-# Ctrl-C handling are the real ones.
+# The interrupted CLI run takes SIGINT as a terminal's Ctrl-C gives it, and reads its folder
+# at most 20 frames a second, so it is still streaming when the signal comes however fast the
+# machine. SIGINT's default is restored first: a non-interactive shell starts background jobs
+# with SIGINT ignored, children inherit that, and Python then never raises KeyboardInterrupt
+# (a CI run started in the background streamed all 100 frames and exited 0). Only the signal
+# disposition and the source's pace are set here; the CLI, its stream and its Ctrl-C
+# handling are the real ones.
 PACED_CLI = """
-import sys, time
+import signal, sys, time
+signal.signal(signal.SIGINT, signal.default_int_handler)
 from msg_client import sources
 from msg_client.cli import main
 
