@@ -27,18 +27,16 @@ command -v nvcc >/dev/null || { echo "gpu_check: no nvcc on PATH (see build/cuda
 export CUDA_COMPUTE_CAP="${CUDA_COMPUTE_CAP:-$(echo "$gpu" | cut -d, -f2 | tr -d ' .')}"
 echo "gpu_check: $gpu; CUDA_COMPUTE_CAP=$CUDA_COMPUTE_CAP; $(nvcc --version | tail -n 2 | head -n 1)" >&2
 
-# step NAME COMMAND...: runs it, keeping its status, seconds and output for the summary.
-steps=()
+# step NAME COMMAND...: runs it, keeping its status, seconds, stdout and stderr for the summary.
 step() {
     local name="$1" start rc
     shift
     echo "gpu_check: $name" >&2
     start=$(date +%s)
-    "$@" >"$WORK/$name.out" 2>&1
+    "$@" >"$WORK/$name.out" 2>"$WORK/$name.err"
     rc=$?
     printf '%s\t%s\t%s\n' "$name" "$rc" "$(($(date +%s) - start))" >>"$WORK/steps.tsv"
-    [ "$rc" = 0 ] || { echo "gpu_check: $name FAILED (exit $rc):" >&2; tail -n 20 "$WORK/$name.out" >&2; }
-    steps+=("$name")
+    [ "$rc" = 0 ] || { echo "gpu_check: $name FAILED (exit $rc):" >&2; tail -n 20 "$WORK/$name.out" "$WORK/$name.err" >&2; }
 }
 
 step build cargo build --release --locked --features cuda --bin msg-server
@@ -55,7 +53,7 @@ done
 
 python3 - "$WORK" "$OUT" "$gpu" "$DEVICE" <<'PY'
 import json, os, subprocess, sys
-work, out, gpu, device = sys.argv[1:5]
+work, summary_path, gpu, device = sys.argv[1:5]
 name, cap, driver = (x.strip() for x in gpu.split(","))
 summary = {
     "gpu": name, "compute_cap": cap, "driver": driver, "device": device,
@@ -64,15 +62,15 @@ summary = {
 }
 for line in open(os.path.join(work, "steps.tsv")):
     step, rc, secs = line.rstrip("\n").split("\t")
-    text = open(os.path.join(work, f"{step}.out"), errors="replace").read()
-    entry = {"ok": rc == "0", "exit": int(rc), "seconds": round(float(secs), 1)}
+    stdout, stderr = (open(os.path.join(work, f"{step}.{k}"), errors="replace").read() for k in ("out", "err"))
+    entry = {"ok": rc == "0", "exit": int(rc), "seconds": int(secs)}
     if step.startswith("bench_") and rc == "0":
-        entry["report"] = json.loads(text[text.index("{"):])
+        entry["report"] = json.loads(stdout)  # bench prints one JSON report on stdout, logs on stderr
     else:
-        entry["tail"] = text.splitlines()[-15:]
+        entry["tail"] = (stdout + stderr).splitlines()[-15:]
     summary["steps"][step] = entry
 summary["ok"] = all(s["ok"] for s in summary["steps"].values())
-json.dump(summary, open(out, "w"), indent=2)
-print(f"gpu_check: {'PASS' if summary['ok'] else 'FAIL'}; summary in {out}", file=sys.stderr)
+json.dump(summary, open(summary_path, "w"), indent=2)
+print(f"gpu_check: {'PASS' if summary['ok'] else 'FAIL'}; summary in {summary_path}", file=sys.stderr)
 sys.exit(0 if summary["ok"] else 1)
 PY
