@@ -9,22 +9,15 @@
 #   eval "$(bash build/cuda_toolkit.sh)"
 #   bash tests/cuda_build.sh target/cuda-check/msg-server [reference binary]
 #
-# The reference binary defaults to target/debug/msg-server. Needs ../shared (MSG_SHARED_DIR);
-# skips without it unless MSG_REQUIRE_SHARED=1 (checks 1 and 2 run either way).
+# The reference binary defaults to target/debug/msg-server (MSG_SERVER_BIN). Needs ../shared
+# (MSG_SHARED_DIR); check 3 skips without it unless MSG_REQUIRE_SHARED=1.
 set -euo pipefail
-ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 CUDA_BIN="${1:?usage: tests/cuda_build.sh CUDA_BINARY [REFERENCE_BINARY]}"
-REF_BIN="${2:-$ROOT/target/debug/msg-server}"
-SHARED="${MSG_SHARED_DIR:-$ROOT/../shared}"
-VIDEO=41069025
+[ -z "${2:-}" ] || export MSG_SERVER_BIN="$2"
 : "${CUDA_PATH:?run eval \"\$(bash build/cuda_toolkit.sh)\" first}"
-WORK="$(mktemp -d)"
-trap 'rm -rf "$WORK"' EXIT
-fail() {
-    echo "FAIL [cuda_build.sh]: $*" >&2
-    exit 1
-}
-log() { echo "[cuda_build.sh] $*" >&2; }
+# The curl tests' helpers: ../shared, the fixture's weights, the reference binary ($BIN),
+# a work folder removed at exit, log, fail, require_shared.
+source "$(dirname "${BASH_SOURCE[0]}")/curl/lib.sh"
 
 # 1. Linked against the CUDA libraries.
 needed="$(readelf -d "$CUDA_BIN" | sed -n 's/.*Shared library: \[\(.*\)\]/\1/p' | tr '\n' ' ')"
@@ -48,24 +41,18 @@ fi
 log "ok: --device cuda:0 refused: $(head -n 1 "$WORK/cuda.log")"
 
 # 3. The CPU path of the CUDA build is the CPU build's.
-if [ ! -d "$SHARED/fixtures" ]; then
-    [ -z "${MSG_REQUIRE_SHARED:-}" ] || fail "MSG_REQUIRE_SHARED is set but $SHARED has no fixtures/"
-    log "skipping the CPU comparison: needs the shared fixtures and data at $SHARED"
-    exit 0
-fi
-[ -x "$REF_BIN" ] || fail "no reference binary at $REF_BIN (cargo build first)"
-FIXTURE="$SHARED/fixtures/reference/$VIDEO"
-mkdir -p "$WORK/dataset"
-ln -s "$SHARED/data/arkitscenes-minival/$VIDEO" "$WORK/dataset/$VIDEO"
-for which in cuda ref; do
-    bin="$CUDA_BIN"
-    [ "$which" = cuda ] || bin="$REF_BIN"
+require_shared
+infer_cpu() { # infer_cpu NAME BINARY: the video's graph into $WORK/NAME
+    local start
     start=$(date +%s)
-    MSG_DETECTOR=off "$bin" infer --device cpu --dataset "$WORK/dataset" --dinov2 "$FIXTURE/dinov2-tiny" \
-        --aomsg "$FIXTURE/aomsg-tiny/aomsg-tiny.pth" --out "$WORK/$which" >"$WORK/$which.log" 2>&1 ||
-        fail "$which build's infer failed: $(tail -n 20 "$WORK/$which.log")"
-    log "$which build's infer: $(($(date +%s) - start)) s"
-done
+    "$2" infer --device cpu --dataset "$WORK/dataset" --dinov2 "$DINOV2" --aomsg "$AOMSG" --out "$WORK/$1" \
+        >"$WORK/$1.log" 2>&1 || fail "$1 build's infer failed: $(tail -n 20 "$WORK/$1.log")"
+    log "$1 build's infer: $(($(date +%s) - start)) s"
+}
+mkdir -p "$WORK/dataset"
+ln -s "$DATA" "$WORK/dataset/$VIDEO"
+infer_cpu cuda "$CUDA_BIN"
+infer_cpu ref "$BIN"
 cmp -s "$WORK/cuda/$VIDEO/results.json" "$WORK/ref/$VIDEO/results.json" ||
     fail "the CUDA build's CPU graph differs from the test build's"
 log "PASS: the CUDA build's CPU graph of $VIDEO equals the test build's ($(wc -c <"$WORK/ref/$VIDEO/results.json") bytes)"

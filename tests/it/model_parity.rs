@@ -89,13 +89,13 @@ fn pixels_match_the_published_preprocessing_exactly() {
 #[test]
 fn dinov2_tokens_match_reference() {
     let shared = require_shared!();
+    let device = common::test_device();
     for kind in ["reference", "reference-direct"] {
         for v in VIDEOS {
             if !shared.join("fixtures").join(kind).join(v).is_dir() {
                 continue; // the direct-mode fixture covers one video
             }
             let fx = fixture(&shared, kind, v);
-            let device = common::test_device();
             let model = load_dinov2(&fx.dir.join("dinov2-tiny"), &device, DType::F32).unwrap();
             let expected = flat(&fx.expected("dinov2.safetensors")["last_hidden_state"]);
             let px: Vec<f32> = fx.frames.iter().take(8).flat_map(|id| fx.pixels(id)).collect();
@@ -153,9 +153,9 @@ fn check_vectors(kind: &str, v: &str, embedder: &Embedder, fx: &Fixture, batch: 
 #[test]
 fn aomsg_vectors_match_reference_for_every_frame() {
     let shared = require_shared!();
+    let device = common::test_device();
     for v in VIDEOS {
         let fx = fixture(&shared, "reference", v);
-        let device = common::test_device();
         let backbone = load_dinov2(&fx.dir.join("dinov2-tiny"), &device, DType::F32).unwrap();
         let decoder = load_aomsg(&fx.dir.join("aomsg-tiny/aomsg-tiny.pth"), &device, DType::F32).unwrap();
         let embedder = Embedder::assemble(backbone, Head::Aomsg(decoder)).unwrap();
