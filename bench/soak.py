@@ -26,7 +26,9 @@ paced rate, then the measured soak of `--minutes`. Per interval (`--interval`, d
 client boxes; model-boxes frames are reported apart), 5xx count; also 429s, SSE events, the CPU
 the server, this client and the machine's other processes used (100 = one core), the load
 average, and the p99 of each part of a frame's latency as the server reports it (queue wait,
-model batch, the rest: store commit, apply, HTTP).
+model batch, the rest: store commit, apply, HTTP). To tell a slower model from a longer queue
+and a slower machine: the model's own time per frame and its mean batch size (from /metrics),
+the CPU time of a fixed SHA-256 probe in this process, and the CPU the hypervisor stole.
 
 Checks (exit status 1 when one fails; the JSON summary goes to --out):
   * RSS growth after the warm-up: under 1% per 10 minutes (runs of 30 minutes or more, warm-up
@@ -63,6 +65,7 @@ import sys
 import tempfile
 import threading
 import time
+import urllib.request
 from typing import Any, Callable, Iterator, Optional, TypedDict, Union
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -1479,6 +1482,8 @@ def main() -> None:
     # (t, rss MiB, fds, server CPU s, this process's CPU s, load average, host busy CPU s)
     samples: list[tuple[float, float, int, float, float, float, float]] = []
     db_sizes: list[tuple[float, float]] = []  # (t, MiB of the data dir)
+    # Every 30 s: (t, CPU ms of the fixed probe, stolen CPU s so far, the model's counters).
+    probes: list[tuple[float, float, float, dict[str, float]]] = []
     summary: dict[str, Any] = {
         "command": "bench/soak.py",
         "minutes": args.minutes,
@@ -1536,6 +1541,8 @@ def main() -> None:
                 )
                 if len(samples) % 10 == 1:
                     db_sizes.append((time.time(), dir_mib(os.path.join(work, "data"))))
+                if len(samples) % 30 == 1:
+                    probes.append((time.time(), cpu_probe_ms(), host_steal_seconds(), model_counters(base)))
                 soak.stop.wait(1.0)
 
         def guarded(target: Callable[..., None], *a: Any) -> None:
@@ -1629,12 +1636,12 @@ def main() -> None:
                 time.sleep(min(1.0, max(0.0, end - time.time())))
             if soak.stop.is_set():
                 break
-            row = interval_row(stats, samples, i, t0, interval, duration)
+            row = interval_row(stats, samples, i, t0, interval, duration, probes)
             print(row_line(row), flush=True)
             i += 1
             if i < n_intervals:
                 continue
-            first = interval_row(stats, samples, 0, t0, interval, duration)
+            first = interval_row(stats, samples, 0, t0, interval, duration, probes)
             if (
                 len(extra) < args.p99_extra_intervals
                 and None not in (first["p99_ms"], row["p99_ms"])
@@ -1685,7 +1692,7 @@ def main() -> None:
         code = stop_server(proc)
     summary["server"]["exit"] = code
 
-    rows = [interval_row(stats, samples, i, t0, interval, duration) for i in range(n_intervals)]
+    rows = [interval_row(stats, samples, i, t0, interval, duration, probes) for i in range(n_intervals)]
     summary["p99_extra_intervals"] = extra
     for r in rows:
         a, z = t0 + r["start_s"], t0 + r["end_s"]
@@ -1905,6 +1912,54 @@ def host_busy_seconds() -> float:
         return 0.0
 
 
+def host_steal_seconds() -> float:
+    """CPU seconds the hypervisor has taken from this machine's cores (0 outside a VM)."""
+    try:
+        with open("/proc/stat") as f:
+            v = [int(x) for x in f.readline().split()[1:]]
+        return (v + [0] * 8)[7] / os.sysconf("SC_CLK_TCK")
+    except (OSError, ValueError):
+        return 0.0
+
+
+_PROBE_DATA = bytes(range(256)) * (4 << 12)  # 4 MiB
+
+
+def cpu_probe_ms() -> float:
+    """CPU time (this thread's, so neither waiting for a core nor stolen time counts) of a
+    fixed piece of work: it only grows when the cores themselves got slower (clock, cache
+    or memory bandwidth shared with other tenants), which separates a slower machine from a
+    server that does more work per frame."""
+    import hashlib
+
+    best = math.inf
+    for _ in range(3):
+        t = time.thread_time()
+        for _ in range(8):
+            hashlib.sha256(_PROBE_DATA).digest()
+        best = min(best, 1000 * (time.thread_time() - t))
+    return best
+
+
+def model_counters(base: str) -> dict[str, float]:
+    """The engine's cumulative batch counters from /metrics ({} when unreadable)."""
+    wanted = {
+        "msg_batch_duration_seconds_sum": "batch_s",
+        "msg_batch_duration_seconds_count": "batches",
+        "msg_batch_size_sum": "frames",
+    }
+    out: dict[str, float] = {}
+    try:
+        with urllib.request.urlopen(base + "/metrics", timeout=30) as r:
+            for line in r.read().decode().splitlines():
+                name, _, value = line.partition(" ")
+                if name in wanted:
+                    out[wanted[name]] = float(value)
+    except (OSError, ValueError):
+        pass
+    return out
+
+
 def cpu_name() -> Optional[str]:
     try:
         with open("/proc/cpuinfo") as f:
@@ -1935,6 +1990,7 @@ def interval_row(
     t0: float,
     interval: float,
     duration: float,
+    probes: list[tuple[float, float, float, dict[str, float]]],
 ) -> dict[str, Any]:
     a, z = t0 + i * interval, t0 + min(duration, (i + 1) * interval)
     with stats.lock:
@@ -1980,6 +2036,22 @@ def interval_row(
         row["others_cpu_pct"] = max(0, round(host - row["server_cpu_pct"] - row["client_cpu_pct"]))
     else:
         row["server_cpu_pct"] = row["client_cpu_pct"] = row["loadavg"] = row["others_cpu_pct"] = None
+    # Whether the model itself got slower per frame (not the queue in front of it), and
+    # whether the machine did: the probe's CPU time and the time the hypervisor stole.
+    near = [x for x in probes if a <= x[0] <= z]
+    row["probe_ms"] = round(statistics.median(x[1] for x in near), 2) if near else None
+    if len(near) >= 2:
+        dt = near[-1][0] - near[0][0]
+        row["steal_pct"] = round(100 * (near[-1][2] - near[0][2]) / dt, 1)
+        c0, c1 = near[0][3], near[-1][3]
+        if all(k in c0 and k in c1 for k in ("batch_s", "batches", "frames")) and c1["frames"] > c0["frames"]:
+            batched = c1["frames"] - c0["frames"]
+            row["model_ms_per_frame"] = round(1000 * (c1["batch_s"] - c0["batch_s"]) / batched, 1)
+            row["mean_batch"] = round(batched / max(1.0, c1["batches"] - c0["batches"]), 2)
+        else:
+            row["model_ms_per_frame"] = row["mean_batch"] = None
+    else:
+        row["steal_pct"] = row["model_ms_per_frame"] = row["mean_batch"] = None
     for k in (
         "p50_ms",
         "p99_ms",
@@ -1999,7 +2071,8 @@ def header_line() -> str:
     return (
         f"{'interval':>9} {'RSS MiB':>8} {'fds':>5} {'frames/s':>9} {'p50 ms':>7} {'p99 ms':>7} {'5xx':>4} "
         f"{'429':>4} {'err':>4} {'SSE ev':>7} {'mbox p50':>9} {'mp/nd/ws/mb frames':>20} "
-        f"{'srv/cli/other CPU%':>18} {'load':>5} {'p99 q/model/rest':>17}"
+        f"{'srv/cli/other CPU%':>18} {'load':>5} {'p99 q/model/rest':>17} {'model ms/fr':>11} "
+        f"{'batch':>5} {'probe ms':>8} {'steal%':>6}"
     )
 
 
@@ -2018,7 +2091,8 @@ def row_line(r: dict[str, Any]) -> str:
         f"{r['start_s']:>4}-{r['end_s']:<4} {fmt(r['rss_mib'], '.1f'):>8} {fmt(r['fds'], 'd'):>5} "
         f"{r['frames_per_s']:>9.2f} {fmt(r['p50_ms']):>7} {fmt(r['p99_ms']):>7} {r['5xx']:>4} {r['429']:>4} "
         f"{r['errors']:>4} {r['sse_events']:>7} {fmt(r['model_boxes_p50_ms']):>9} {kinds:>20} "
-        f"{cpu:>18} {fmt(r['loadavg'], '.1f'):>5} {parts:>17}"
+        f"{cpu:>18} {fmt(r['loadavg'], '.1f'):>5} {parts:>17} {fmt(r['model_ms_per_frame'], '.1f'):>11} "
+        f"{fmt(r['mean_batch'], '.2f'):>5} {fmt(r['probe_ms'], '.2f'):>8} {fmt(r['steal_pct'], '.1f'):>6}"
     )
 
 
