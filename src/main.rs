@@ -14,7 +14,7 @@ struct Cli {
 enum Command {
     /// Serve the HTTP API: sessions, frame upload, streaming, incremental graph JSON.
     /// Boxed: its many flags make it far larger than the other commands' arguments.
-    Serve(Box<msg_server::server::ServeArgs>),
+    Serve(Box<cli::serve::ServeArgs>),
     /// Run the published inference over an MSG dataset folder; writes results.json and
     /// embeddings.safetensors per video.
     Infer(cli::infer::InferArgs),
@@ -33,18 +33,6 @@ enum Command {
     Store(cli::store::StoreArgs),
 }
 
-/// `bench --what server`: the server layer's bench, with the model `cli::bench` builds.
-fn bench_server(
-    loader: Box<dyn FnOnce() -> anyhow::Result<msg_server::model::embedder::Embedder> + Send>,
-    a: &cli::bench::BenchArgs,
-) -> anyhow::Result<serde_json::Value> {
-    use msg_server::server::bench::{run, ServerBench};
-    run(
-        loader,
-        ServerBench { sessions: a.sessions, frames: a.server_frames, warmup: 16, workers: a.workers, width: 320 },
-    )
-}
-
 fn main() {
     tracing_subscriber::fmt()
         .with_env_filter(tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| "info".into()))
@@ -56,11 +44,11 @@ fn main() {
             .enable_all()
             .build()
             .map_err(anyhow::Error::from)
-            .and_then(|rt| rt.block_on(msg_server::server::run(*a))),
+            .and_then(|rt| rt.block_on(async move { msg_server::server::run(a.into_config()?).await })),
         Command::Infer(a) => cli::infer::run(a),
         Command::Eval(a) => cli::eval::run(a),
         Command::Embed(a) => cli::embed::run(a),
-        Command::Bench(a) => cli::bench::run_with(a, &bench_server),
+        Command::Bench(a) => cli::bench::run(a),
         Command::Detect(a) => cli::detect::run(a),
         Command::Calibrate(a) => cli::calibrate::run(a),
         // Damaged sessions remain: the report is printed, the status says so.

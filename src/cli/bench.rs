@@ -8,12 +8,12 @@ use candle_nn::VarBuilder;
 use std::collections::HashMap;
 use std::time::Instant;
 
+use super::args::ComputeArgs;
 use crate::engine::Loader;
 use crate::graph::mapper::{DetectionInput, FrameInput, Mapper, MapperConfig};
 use crate::model::aomsg::{self, Aomsg, AomsgConfig};
 use crate::model::dinov2::{self, Dinov2, Dinov2Config};
 use crate::model::embedder::{Embedder, Head, PreparedFrame};
-use crate::model::spec::ComputeArgs;
 
 #[derive(clap::Args, Clone, Debug)]
 pub struct BenchArgs {
@@ -287,13 +287,9 @@ fn bench_gemm(args: &BenchArgs) -> Result<serde_json::Value> {
     )
 }
 
-/// Runs the live server for `--what server` (it lives above this layer): given the model
-/// loader and the arguments, its report.
-pub type ServerBench<'a> = &'a dyn Fn(Loader, &BenchArgs) -> Result<serde_json::Value>;
-
 /// `model` at batch 8, the server, `model` at batch 8 again: the server's frames/s against
 /// the mean of the two model runs.
-fn bench_server(args: &BenchArgs, server: ServerBench<'_>) -> Result<serde_json::Value> {
+fn bench_server(args: &BenchArgs) -> Result<serde_json::Value> {
     let model_args = |a: &BenchArgs| BenchArgs { batches: vec![8], ..a.clone() };
     let model_fps = |a: &BenchArgs| -> Result<f64> {
         let report = bench_model(&model_args(a), false)?;
@@ -302,7 +298,16 @@ fn bench_server(args: &BenchArgs, server: ServerBench<'_>) -> Result<serde_json:
     let before = model_fps(args)?;
     let (compute, backbone) = (args.compute.clone(), args.backbone.clone());
     let loader: Loader = Box::new(move || random_embedder(&compute, &backbone));
-    let served = server(loader, args)?;
+    let served = crate::server::bench::run(
+        loader,
+        crate::server::bench::ServerBench {
+            sessions: args.sessions,
+            frames: args.server_frames,
+            warmup: 16,
+            workers: args.workers,
+            width: 320,
+        },
+    )?;
     let after = model_fps(args)?;
     let model = (before + after) / 2.0;
     let fps = served["frames_per_s"].as_f64().unwrap_or(0.0);
@@ -315,10 +320,10 @@ fn bench_server(args: &BenchArgs, server: ServerBench<'_>) -> Result<serde_json:
     }))
 }
 
-/// `msg-server bench`; `server` runs `--what server`.
-pub fn run_with(args: BenchArgs, server: ServerBench<'_>) -> Result<()> {
+/// `msg-server bench`.
+pub fn run(args: BenchArgs) -> Result<()> {
     let report = match args.what {
-        BenchTarget::Server => bench_server(&args, server)?,
+        BenchTarget::Server => bench_server(&args)?,
         BenchTarget::Model => bench_model(&args, false)?,
         BenchTarget::Backbone => bench_model(&args, true)?,
         BenchTarget::Mapper => bench_mapper(&args)?,

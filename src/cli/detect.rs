@@ -7,9 +7,10 @@ use std::path::{Path, PathBuf};
 use anyhow::{Context, Result};
 use serde::Serialize;
 
+use super::args::{ComputeArgs, PromptArgs};
 use crate::model::detector::{Detector, DetectorSettings, FrameDetections};
 use crate::model::preprocess::{decode_image, RgbFrame};
-use crate::model::spec::{load_detector, ComputeArgs, PromptArgs};
+use crate::model::spec::load_detector;
 use crate::model::weights::hub::DEFAULT_DETECTOR;
 
 /// Largest image `detect` decodes, in pixels (the service's default limit).

@@ -5,10 +5,10 @@ use anyhow::{Context, Result};
 use std::collections::HashMap;
 use std::path::PathBuf;
 
+use super::args::ModelArgs;
 use super::infer::mapper_config;
 use super::video::{run_video, DetectionSource};
 use crate::eval::dataset::GtVideo;
-use crate::model::spec::ModelArgs;
 
 #[derive(clap::Args, Debug)]
 pub struct EmbedArgs {

@@ -4,13 +4,14 @@
 use anyhow::{Context, Result};
 use std::path::PathBuf;
 
+use super::args::{ModelArgs, PromptArgs};
 use super::video::{read_detections_file, run_video, DetectionSource};
 use crate::eval::dataset::{video_dirs, GtVideo};
 use crate::graph::mapper::MapperConfig;
 use crate::graph::scene_graph::ResultsExport;
 use crate::model::detector::{Detector, DetectorSettings};
 use crate::model::embedder::Mode;
-use crate::model::spec::{load_detector, ModelArgs, PromptArgs};
+use crate::model::spec::load_detector;
 use crate::pipeline::Detection;
 
 #[derive(clap::Args, Debug)]
@@ -63,7 +64,7 @@ pub fn prediction_file(dir: &std::path::Path, video: &str) -> Result<PathBuf> {
 
 pub fn run(args: InferArgs) -> Result<()> {
     let (device, numerics) = args.model.compute.resolve()?;
-    let embedder = args.model.load(&device, numerics)?;
+    let embedder = args.model.spec().load(&device, numerics)?;
     let settings = args.prompt.settings();
     let detector = match &args.detector {
         Some(spec) => {

@@ -1,6 +1,7 @@
 //! Command-line front ends over the library: each subcommand's arguments and its run
 //! function. `main.rs` only dispatches.
 
+pub mod args;
 pub mod bench;
 pub mod bench_detector;
 pub mod calibrate;
@@ -8,5 +9,6 @@ pub mod detect;
 pub mod embed;
 pub mod eval;
 pub mod infer;
+pub mod serve;
 pub mod store;
 pub mod video;

@@ -1,17 +1,17 @@
 //! Which model to run and how: the weights (local path or Hugging Face id), the mode, the
-//! precision and the device. One clap struct, [`ModelArgs`], is flattened into every command
-//! that loads the model (`serve`, `infer`, `embed`, `calibrate`), and [`ComputeArgs`] into
-//! `bench`, so each flag and its `MSG_*` environment twin mean the same thing everywhere.
+//! precision and the device, as plain values. The command line's flags for them
+//! (`cli::args`) parse into these types, so each flag and its `MSG_*` environment twin mean
+//! the same thing in every command, and this layer knows nothing of clap.
 
 use candle_core::{DType, Device};
 
-use super::detector::{self, Detector, DetectorSettings};
+use super::detector::Detector;
 use super::embedder::{Embedder, Mode};
 use super::kernels::gemm::{self, GemmPrecision, Numerics};
 use super::weights::hub::{self, DEFAULT_AOMSG, DEFAULT_DINOV2};
 
 /// Numeric precision of the model weights and activations.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum, serde::Serialize, serde::Deserialize)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
     /// f32 throughout: the published numerics (parity-tested).
@@ -24,6 +24,9 @@ pub enum Precision {
 }
 
 impl Precision {
+    /// Every precision's name, as `FromStr` reads it (the command line lists them).
+    pub const NAMES: [&'static str; 2] = ["f32", "bf16"];
+
     /// What to run in on `device`; a bf16 request this build or CPU cannot serve is refused
     /// up front rather than failing at the first matmul.
     pub fn numerics_on(self, device: &Device) -> anyhow::Result<Numerics> {
@@ -38,7 +41,27 @@ impl Precision {
     }
 }
 
-/// `cpu`, `cuda` (the first GPU) or `cuda:N`, parsed once by clap.
+impl std::str::FromStr for Precision {
+    type Err = String;
+    fn from_str(s: &str) -> Result<Self, String> {
+        match s {
+            "f32" => Ok(Precision::F32),
+            "bf16" => Ok(Precision::Bf16),
+            _ => Err(format!("{s:?}: expected f32 or bf16")),
+        }
+    }
+}
+
+impl std::fmt::Display for Precision {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        })
+    }
+}
+
+/// `cpu`, `cuda` (the first GPU) or `cuda:N`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum DeviceSpec {
     Cpu,
@@ -80,17 +103,16 @@ impl DeviceSpec {
 }
 
 /// Where the model runs and in which precision.
-#[derive(clap::Args, Clone, Debug)]
-pub struct ComputeArgs {
-    /// `f32` (published numerics) or `bf16` (bf16 GEMMs: on the CPU needs an mkl build).
-    #[arg(long, env = "MSG_PRECISION", value_enum, default_value = "f32")]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct ComputeSpec {
     pub precision: Precision,
-    /// `cpu`, `cuda` or `cuda:N` (CUDA needs the `cuda` build feature).
-    #[arg(long, env = "MSG_DEVICE", default_value = "cpu")]
     pub device: DeviceSpec,
 }
 
-impl ComputeArgs {
+impl ComputeSpec {
+    /// f32 on the CPU: the published numerics.
+    pub const CPU_F32: ComputeSpec = ComputeSpec { precision: Precision::F32, device: DeviceSpec::Cpu };
+
     /// The device and the numerics on it; refuses a precision the device cannot run.
     pub fn resolve(&self) -> anyhow::Result<(Device, Numerics)> {
         let device = self.device.open()?;
@@ -99,26 +121,20 @@ impl ComputeArgs {
     }
 }
 
-/// The model a command loads. `--dinov2` and `--aomsg` take a local path or a Hugging Face
-/// id for every command; ids are fetched into the Hugging Face cache once.
-#[derive(clap::Args, Clone, Debug)]
-pub struct ModelArgs {
-    /// DINOv2 backbone: a local folder (config.json + model.safetensors) or a Hugging Face
-    /// model id. dinov2-base for AoMSG, dinov2-small for the direct baseline.
-    #[arg(long, env = "MSG_DINOV2", default_value = DEFAULT_DINOV2)]
+/// The model a command or the server loads: `dinov2` and `aomsg` are local paths or
+/// Hugging Face ids (fetched into the Hugging Face cache once).
+#[derive(Clone, Debug, PartialEq)]
+pub struct ModelSpec {
+    /// A local folder (config.json + model.safetensors) or a Hugging Face model id.
     pub dinov2: String,
-    /// AoMSG checkpoint: a local file (.pth as published, or .safetensors) or a hub file
-    /// spec (`hf://datasets/owner/name/path`). Unused in direct mode.
-    #[arg(long, env = "MSG_AOMSG", default_value = DEFAULT_AOMSG)]
+    /// A local file (.pth as published, or .safetensors) or a hub file spec
+    /// (`hf://datasets/owner/name/path`). Unused in direct mode.
     pub aomsg: String,
-    /// `aomsg` (the published model) or `direct` (the SepMSG-Direct baseline).
-    #[arg(long, env = "MSG_MODE", default_value = "aomsg")]
     pub mode: Mode,
-    #[command(flatten)]
-    pub compute: ComputeArgs,
+    pub compute: ComputeSpec,
 }
 
-impl ModelArgs {
+impl ModelSpec {
     /// Resolves the weights (local, cached or downloaded) and loads them through
     /// [`Embedder::load`], the one loader: `serve` calls this on its engine thread, the
     /// other commands before they start.
@@ -138,42 +154,22 @@ impl ModelArgs {
     }
 
     /// A model spec for local weights (tests, tools that have already resolved paths).
-    pub fn local(mode: Mode, dinov2_dir: &std::path::Path, aomsg_file: Option<&std::path::Path>) -> ModelArgs {
-        ModelArgs {
+    pub fn local(mode: Mode, dinov2_dir: &std::path::Path, aomsg_file: Option<&std::path::Path>) -> ModelSpec {
+        ModelSpec {
             dinov2: dinov2_dir.display().to_string(),
             aomsg: aomsg_file.map_or_else(|| DEFAULT_AOMSG.to_string(), |p| p.display().to_string()),
             mode,
-            compute: ComputeArgs { precision: Precision::F32, device: DeviceSpec::Cpu },
+            compute: ComputeSpec::CPU_F32,
         }
     }
-}
 
-/// What the detector looks for: shared by `detect`, `infer --detector` and `serve` (the
-/// default of sessions that ask for model boxes).
-#[derive(clap::Args, Clone, Debug)]
-pub struct PromptArgs {
-    /// Class names separated by ` . ` (GroundingDINO's caption); default the paper's
-    /// ARKitScenes classes.
-    #[arg(long, env = "MSG_PROMPT", default_value = detector::DEFAULT_PROMPT)]
-    pub prompt: String,
-    /// Keep a box when its best token's probability is above this (strict), in (0, 1).
-    #[arg(long, env = "MSG_BOX_THRESHOLD", default_value_t = detector::DEFAULT_BOX_THRESHOLD)]
-    pub box_threshold: f32,
-    /// A token joins a box's `text` when its probability is above this, in (0, 1).
-    #[arg(long, env = "MSG_TEXT_THRESHOLD", default_value_t = detector::DEFAULT_TEXT_THRESHOLD)]
-    pub text_threshold: f32,
-    /// Shortest image edge the detector resizes to (published 800; the longest stays under
-    /// 1333): smaller is faster and finds fewer small objects.
-    #[arg(long, env = "MSG_DETECTOR_SIZE", default_value_t = detector::DEFAULT_SHORTEST_EDGE)]
-    pub detector_size: usize,
-}
-
-impl PromptArgs {
-    pub fn settings(&self) -> DetectorSettings {
-        DetectorSettings {
-            prompt: self.prompt.clone(),
-            box_threshold: self.box_threshold,
-            text_threshold: self.text_threshold,
+    /// The published weights from the Hugging Face hub, f32 on the CPU.
+    pub fn published() -> ModelSpec {
+        ModelSpec {
+            dinov2: DEFAULT_DINOV2.to_string(),
+            aomsg: DEFAULT_AOMSG.to_string(),
+            mode: Mode::Aomsg,
+            compute: ComputeSpec::CPU_F32,
         }
     }
 }
@@ -203,13 +199,6 @@ pub fn load_detector(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use clap::Parser;
-
-    #[derive(Parser)]
-    struct Cli {
-        #[command(flatten)]
-        model: ModelArgs,
-    }
 
     #[test]
     fn device_specs_parse() {
@@ -218,21 +207,24 @@ mod tests {
         assert_eq!("cuda:3".parse::<DeviceSpec>(), Ok(DeviceSpec::Cuda(3)));
         assert!("gpu".parse::<DeviceSpec>().unwrap_err().contains("expected cpu, cuda or cuda:N"));
         assert!("cuda:x".parse::<DeviceSpec>().is_err());
+        for spec in [DeviceSpec::Cpu, DeviceSpec::Cuda(0), DeviceSpec::Cuda(2)] {
+            assert_eq!(spec.to_string().parse::<DeviceSpec>(), Ok(spec));
+        }
     }
 
     #[test]
-    fn model_flags_default_to_the_published_weights() {
-        let cli = Cli::try_parse_from(["x"]).unwrap();
-        assert_eq!(cli.model.dinov2, DEFAULT_DINOV2);
-        assert_eq!(cli.model.aomsg, DEFAULT_AOMSG);
-        assert_eq!(cli.model.mode, Mode::Aomsg);
-        assert_eq!(cli.model.compute.precision, Precision::F32);
-        assert_eq!(cli.model.compute.device, DeviceSpec::Cpu);
-        let cli = Cli::try_parse_from(["x", "--mode", "direct", "--device", "cuda:1", "--precision", "bf16"]).unwrap();
-        assert_eq!(
-            (cli.model.mode, cli.model.compute.device, cli.model.compute.precision),
-            (Mode::Direct, DeviceSpec::Cuda(1), Precision::Bf16)
-        );
+    fn precisions_parse_and_print_their_names() {
+        for name in Precision::NAMES {
+            assert_eq!(name.parse::<Precision>().unwrap().to_string(), name);
+        }
+        assert!("fp16".parse::<Precision>().unwrap_err().contains("expected f32 or bf16"));
+    }
+
+    #[test]
+    fn the_published_spec_is_f32_on_the_cpu() {
+        let spec = ModelSpec::published();
+        assert_eq!((spec.dinov2.as_str(), spec.aomsg.as_str()), (DEFAULT_DINOV2, DEFAULT_AOMSG));
+        assert_eq!((spec.mode, spec.compute), (Mode::Aomsg, ComputeSpec::CPU_F32));
     }
 
     #[test]

@@ -24,35 +24,35 @@ use std::sync::Arc;
 use anyhow::Context;
 use tokio::net::TcpListener;
 
-pub use config::ServeArgs;
+pub use config::{ServeConfig, StoreChoice};
 pub use router::router;
 pub use state::{AppState, HttpLimits, ModelSpecs, ServerOptions, SharedState};
 
-use crate::engine::{DetectorLoader, Engine, EngineConfig, Loader};
+use crate::engine::{DetectorLoader, Engine, Loader};
 use crate::model::embedder::Mode;
-use crate::model::spec::{load_detector, ModelArgs};
+use crate::model::spec::{load_detector, ModelSpec};
 use crate::service::ServiceOptions;
 use crate::store::postgres::LeaseOptions;
-use crate::store::{MemoryStore, PostgresStore, RedbStore, SessionStore, SnapshotPolicy};
+use crate::store::{MemoryStore, PostgresStore, RedbStore, SessionStore};
 
 /// The engine's loader for a model spec: resolving (local path or Hugging Face id;
 /// downloads happen on the engine thread, while /health already answers) and loading
-/// through the one loader, [`ModelArgs::load`].
-pub fn model_loader(model: ModelArgs) -> anyhow::Result<Loader> {
+/// through the one loader, [`ModelSpec::load`].
+pub fn model_loader(model: ModelSpec) -> anyhow::Result<Loader> {
     // Refused here, before listening, rather than after the weights are fetched.
     let (device, numerics) = model.compute.resolve()?;
     Ok(Box::new(move || model.load(&device, numerics)))
 }
 
-/// The engine's detector loader for `--detector` (None with `off`): resolving and loading
-/// run on a thread of their own, so a first-start download does not hold up `/ready`.
-pub fn detector_loader(args: &ServeArgs) -> anyhow::Result<Option<DetectorLoader>> {
-    let Some(spec) = args.detector_spec() else { return Ok(None) };
-    let settings = args.prompt.settings();
+/// The engine's detector loader (None without a detector): resolving and loading run on a
+/// thread of their own, so a first-start download does not hold up `/ready`.
+pub fn detector_loader(config: &ServeConfig) -> anyhow::Result<Option<DetectorLoader>> {
+    let Some(choice) = &config.detector else { return Ok(None) };
+    let settings = config.limits.detector.clone();
     crate::model::detector::model::check_thresholds(&settings.thresholds())
         .map_err(|e| anyhow::anyhow!("--box-threshold / --text-threshold: {e}"))?;
-    let (device, numerics) = args.model.compute.resolve()?;
-    let (spec, size) = (spec.to_string(), args.prompt.detector_size);
+    let (device, numerics) = config.model.compute.resolve()?;
+    let (spec, size) = (choice.spec.clone(), choice.shortest_edge);
     Ok(Some(Box::new(move || {
         let detector = load_detector(&spec, &device, size, numerics)?;
         // The sessions' default prompt must be usable: refused here, not at their first frame.
@@ -61,39 +61,29 @@ pub fn detector_loader(args: &ServeArgs) -> anyhow::Result<Option<DetectorLoader
     })))
 }
 
-/// The store, snapshot policy, TTL, HTTP limits and API key from the flags; opens (and
-/// after a crash, repairs) the database.
-pub fn server_options(args: &ServeArgs) -> anyhow::Result<ServerOptions> {
-    let store: Arc<dyn SessionStore> = if let Some(url) = &args.store {
-        if !(url.starts_with("postgres://") || url.starts_with("postgresql://")) {
-            anyhow::bail!("--store / MSG_STORE: only postgres://USER@HOST:PORT/DB is supported (unset: the embedded database under --data-dir)");
+/// Opens (and after a crash, repairs) the store; with the snapshot policy, TTL, HTTP
+/// limits and API key of `config`.
+pub fn server_options(config: &ServeConfig) -> anyhow::Result<ServerOptions> {
+    let store: Arc<dyn SessionStore> = match &config.store {
+        StoreChoice::Shared { url, advertise_url, lease_ttl } => {
+            // The owner URL is final once the listener is bound (see `run`).
+            let owner_url = config::advertised_url(advertise_url.as_deref(), config.listen);
+            Arc::new(PostgresStore::connect(url, LeaseOptions { owner_url, ttl: *lease_ttl }).context("--store")?)
         }
-        // The owner URL is final once the listener is bound (see `run`).
-        let leases = LeaseOptions { owner_url: args.advertised_url(args.addr()?), ttl: args.lease_ttl };
-        Arc::new(PostgresStore::connect(url, leases).context("--store")?)
-    } else if args.in_memory {
-        tracing::warn!("--in-memory: sessions are lost when the server stops");
-        Arc::new(MemoryStore::new())
-    } else {
-        let store =
-            RedbStore::open(&args.data_dir).with_context(|| format!("--data-dir {}", args.data_dir.display()))?;
-        tracing::info!(path = %store.path().display(), "session store open");
-        Arc::new(store)
-    };
-    let api_key = match args.api_key.as_deref() {
-        // An empty key would be a typo that opens everything; refuse it.
-        Some("") => anyhow::bail!("--api-key / MSG_API_KEY is set but empty"),
-        Some(k) => Some(auth::ApiKey::new(k).with_token_ttl(args.viewer_token_ttl)),
-        None => None,
+        StoreChoice::InMemory => {
+            tracing::warn!("--in-memory: sessions are lost when the server stops");
+            Arc::new(MemoryStore::new())
+        }
+        StoreChoice::Embedded { data_dir } => {
+            let store = RedbStore::open(data_dir).with_context(|| format!("--data-dir {}", data_dir.display()))?;
+            tracing::info!(path = %store.path().display(), "session store open");
+            Arc::new(store)
+        }
     };
     Ok(ServerOptions {
-        service: ServiceOptions {
-            store,
-            snapshots: SnapshotPolicy { every: args.snapshot_every },
-            session_ttl: args.session_ttl.0,
-        },
-        http: args.http_limits(),
-        api_key,
+        service: ServiceOptions { store, snapshots: config.snapshots, session_ttl: config.session_ttl },
+        http: config.http,
+        api_key: config.api_key.clone(),
     })
 }
 
@@ -145,37 +135,39 @@ pub async fn shutdown_signal() {
 /// `msg-server serve`: listen at once (so /health answers while weights load), load and
 /// warm up the model on the engine thread, flip /ready, serve until SIGTERM/Ctrl-C.
 /// Fails if the model cannot be loaded.
-pub async fn run(args: ServeArgs) -> anyhow::Result<()> {
-    let limits = args.limits();
+pub async fn run(config: ServeConfig) -> anyhow::Result<()> {
     // The store first: a damaged database must stop the start before any weights are
     // fetched or loaded, with its one error line.
-    let options = server_options(&args)?;
-    let engine_config =
-        EngineConfig { max_batch: args.max_batch, queue_capacity: args.queue_capacity, workers: args.workers };
+    let options = server_options(&config)?;
     let engine = Arc::new(Engine::start_with_detector(
-        model_loader(args.model.clone())?,
-        detector_loader(&args)?,
-        engine_config,
+        model_loader(config.model.clone())?,
+        detector_loader(&config)?,
+        config.engine,
     )?);
-    let model = &args.model;
+    let model = &config.model;
     let specs = ModelSpecs {
         dinov2: model.dinov2.clone(),
         aomsg: (model.mode == Mode::Aomsg).then(|| model.aomsg.clone()),
         device: model.compute.device.to_string(),
-        detector: args.detector_spec().map(str::to_string),
+        detector: config.detector.as_ref().map(|d| d.spec.clone()),
     };
-    let state = AppState::with_options(limits, engine.clone(), specs, options);
+    let state = AppState::with_options(config.limits.clone(), engine.clone(), specs, options);
     state.service.restore_at_start().await?;
     tokio::spawn(state.service.clone().expire_idle_sessions());
-    let addr = args.addr()?;
+    let addr = config.listen;
     let listener = TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
     if let Some(leases) = state.service.store().leases() {
-        let url = args.advertised_url(listener.local_addr()?);
+        let configured = match &config.store {
+            StoreChoice::Shared { advertise_url, .. } => advertise_url.as_deref(),
+            _ => None,
+        };
+        let url = config::advertised_url(configured, listener.local_addr()?);
         tracing::info!(url = %url, lease_ttl_ms = leases.ttl().as_millis() as u64, "replica of a shared store");
         leases.advertise(&url);
     }
     tokio::spawn(state.service.clone().renew_leases());
-    tracing::info!(addr = %listener.local_addr()?, mode = %args.model.mode, max_batch = args.max_batch, queue_capacity = args.queue_capacity, workers = args.workers, "listening; loading the model");
+    let engine_config = config.engine;
+    tracing::info!(addr = %listener.local_addr()?, mode = %config.model.mode, max_batch = engine_config.max_batch, queue_capacity = engine_config.queue_capacity, workers = engine_config.workers, "listening; loading the model");
     let state_for_report = state.clone();
     let service = state.service.clone();
     let mut server = tokio::spawn(serve_on(listener, state, shutdown_signal()));

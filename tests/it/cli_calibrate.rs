@@ -6,7 +6,7 @@ use crate::common;
 
 use msg_server::cli::calibrate::{run, CalibrateArgs, PLOT_SIZE};
 use msg_server::model::embedder::Mode;
-use msg_server::model::spec::ModelArgs;
+use msg_server::model::spec::ModelSpec;
 use serde_json::Value;
 
 const VIDEO: &str = "41069025";
@@ -48,7 +48,8 @@ fn calibrate_sweeps_both_thresholds_on_the_fixture() {
     let grid = |t: f64| format!("{}:{}:0.1", t - 0.2, t + 0.2).parse().unwrap();
     run(CalibrateArgs {
         dataset: dataset.path().to_path_buf(),
-        model: ModelArgs::local(Mode::Aomsg, &fx.join("dinov2-tiny"), Some(&fx.join("aomsg-tiny/aomsg-tiny.pth"))),
+        model: ModelSpec::local(Mode::Aomsg, &fx.join("dinov2-tiny"), Some(&fx.join("aomsg-tiny/aomsg-tiny.pth")))
+            .into(),
         detections: None,
         pp_thresholds: grid(pp_t),
         object_thresholds: grid(obj_t),

@@ -9,7 +9,8 @@ use std::path::{Path, PathBuf};
 /// What each top-level module may import.
 const ALLOWED: &[(&str, &[&str])] = &[
     ("main", &["cli", "server", "model"]),
-    ("cli", &["eval", "graph", "model", "pipeline", "engine", "store"]),
+    // The command line's flags parse into the server's and the model's plain configuration.
+    ("cli", &["server", "service", "eval", "graph", "model", "pipeline", "engine", "store"]),
     ("server", &["viewer", "service", "engine", "model", "graph", "store", "pipeline"]),
     ("viewer", &["service", "graph", "model", "pipeline"]),
     ("service", &["engine", "model", "graph", "store", "pipeline"]),
@@ -185,6 +186,21 @@ fn top_level_modules_import_only_the_layers_below() {
     }
     assert!(seen_tops.contains("service") && seen_tops.contains("server"), "found {seen_tops:?}");
     assert!(bad.is_empty(), "layering broken:\n{}", bad.join("\n"));
+}
+
+/// Flags are the command line's business: the layers under it take plain values, so a
+/// library user or a test builds a configuration without a parser.
+#[test]
+fn only_the_command_line_knows_clap() {
+    let mut bad: Vec<String> = sources()
+        .into_iter()
+        .filter(|s| s.top != "cli" && s.top != "main")
+        .filter(|s| s.code.contains("clap::") || s.code.contains("#[arg(") || s.code.contains("#[command("))
+        .map(|s| format!("src/{} ({:?})", s.top, s.sub))
+        .collect();
+    bad.dedup();
+    assert!(bad.is_empty(), "clap outside src/cli and src/main.rs:\n{}", bad.join("\n"));
+    assert!(sources().iter().any(|s| s.top == "cli" && s.code.contains("#[arg(")), "the check sees cli's flags");
 }
 
 /// A cycle in `edges`, if any (depth-first search).

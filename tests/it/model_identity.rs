@@ -140,7 +140,7 @@ async fn the_same_files_anywhere_are_the_same_model() {
         std::fs::copy(&sidecar, aomsg_dir.join("config.json")).unwrap();
     }
     let load = |d: &std::path::Path, a: &std::path::Path| {
-        let args = msg_server::model::spec::ModelArgs::local(msg_server::model::embedder::Mode::Aomsg, d, Some(a));
+        let args = msg_server::model::spec::ModelSpec::local(msg_server::model::embedder::Mode::Aomsg, d, Some(a));
         let (embedder, _) = args.load_on_device().unwrap();
         embedder.identity()
     };

@@ -19,7 +19,7 @@ use msg_server::engine::{Engine, EngineConfig};
 use msg_server::eval::dataset::GtVideo;
 use msg_server::model::embedder::Mode;
 use msg_server::model::preprocess::decode_image;
-use msg_server::model::spec::ModelArgs;
+use msg_server::model::spec::ModelSpec;
 use msg_server::server::{self, AppState, ModelSpecs};
 use msg_server::service::Limits;
 use serde_json::{json, Value};
@@ -171,7 +171,7 @@ impl Listening {
 /// The real server (its router carries the viewer routes), on the fixture's tiny weights.
 async fn start_server(shared: &Path) -> Served {
     let fx = shared.join("fixtures/reference").join(VIDEO);
-    let model = ModelArgs::local(Mode::Aomsg, &fx.join("dinov2-tiny"), Some(&fx.join("aomsg-tiny/aomsg-tiny.pth")));
+    let model = ModelSpec::local(Mode::Aomsg, &fx.join("dinov2-tiny"), Some(&fx.join("aomsg-tiny/aomsg-tiny.pth")));
     let engine = Arc::new(Engine::start(server::model_loader(model).unwrap(), EngineConfig::new(8, 256)).unwrap());
     let specs = ModelSpecs {
         dinov2: "dinov2-tiny".into(),

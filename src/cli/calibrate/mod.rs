@@ -19,10 +19,10 @@ use self::plot::{LineChart, Series};
 use self::replay::{frame_inputs, score, ReplayVideo, Scores};
 use super::infer::{mapper_config, prediction_file};
 use super::video::{read_detections_file, run_video, DetectionSource};
+use crate::cli::args::ModelArgs;
 use crate::eval::dataset::{video_dirs, GtVideo};
 use crate::graph::mapper::MapperConfig;
 use crate::model::embedder::Mode;
-use crate::model::spec::ModelArgs;
 
 /// Width and height of calibration.png.
 pub const PLOT_SIZE: (u32, u32) = (800, 500);

@@ -9,7 +9,7 @@ use std::sync::{Arc, OnceLock};
 use base64::Engine as _;
 use msg_server::engine::{Engine, EngineConfig, Loader};
 use msg_server::model::embedder::Mode;
-use msg_server::model::spec::ModelArgs;
+use msg_server::model::spec::ModelSpec;
 use msg_server::server::{self, AppState, ModelSpecs, ServerOptions, SharedState};
 use msg_server::service::Limits;
 use serde_json::{json, Value};
@@ -60,8 +60,8 @@ impl Options {
     }
 
     /// The model these options load, as the `serve` flags would name it.
-    pub fn model(&self) -> ModelArgs {
-        ModelArgs::local(self.mode, &self.dinov2_dir, Some(&self.aomsg_file))
+    pub fn model(&self) -> ModelSpec {
+        ModelSpec::local(self.mode, &self.dinov2_dir, Some(&self.aomsg_file))
     }
 }
 
