@@ -1482,8 +1482,10 @@ def main() -> None:
     # (t, rss MiB, fds, server CPU s, this process's CPU s, load average, host busy CPU s)
     samples: list[tuple[float, float, int, float, float, float, float]] = []
     db_sizes: list[tuple[float, float]] = []  # (t, MiB of the data dir)
-    # Every 30 s: (t, CPU ms of the fixed probe, stolen CPU s so far, the model's counters).
+    # (t, CPU ms of the fixed probe, stolen CPU s so far, the model's counters), every 30 s
+    # or often enough for four in an interval.
     probes: list[tuple[float, float, float, dict[str, float]]] = []
+    probe_every = max(5, min(30, int(interval // 4)))
     summary: dict[str, Any] = {
         "command": "bench/soak.py",
         "minutes": args.minutes,
@@ -1541,7 +1543,7 @@ def main() -> None:
                 )
                 if len(samples) % 10 == 1:
                     db_sizes.append((time.time(), dir_mib(os.path.join(work, "data"))))
-                if len(samples) % 30 == 1:
+                if len(samples) % probe_every == 1:
                     probes.append((time.time(), cpu_probe_ms(), host_steal_seconds(), model_counters(base)))
                 soak.stop.wait(1.0)
 
