@@ -19,7 +19,7 @@ export MSG_SERVER_BIN="${MSG_SERVER_BIN:-$ROOT/target/debug/msg-server}"
 # and the per-frame work of a steady state are reached before the first interval.
 # --interval 60: a 30 s interval's p99 is its top 30 or so frames, which one scheduling
 # hiccup of the ~70 client threads moves by 2x (one CI run: 74, 128, 123, 136, 112, 176 ms at
-# the same rate and server CPU); a minute's is steadier, and three of them still fit.
+# the same frame rate); a minute's is steadier, and three of them still fit.
 # --p99-extra-intervals 2: on a shared machine another job's burst (a build, a test suite)
 # can starve the server for tens of seconds and double one interval's p99 (the table's
 # other-CPU and model-ms columns show it); when that hits the last interval, up to two more
