@@ -50,6 +50,7 @@ import argparse
 import base64
 import collections
 import contextlib
+import hashlib
 import http.client as httpclient
 import json
 import math
@@ -1903,25 +1904,26 @@ def cpu_seconds(pid: int) -> float:
         return 0.0
 
 
-def host_busy_seconds() -> float:
-    """CPU seconds the whole machine has spent busy (all cores; not idle or iowait)."""
+def host_cpu_seconds() -> list[float]:
+    """The machine's CPU seconds (all cores) by state, /proc/stat's first line: user, nice,
+    system, idle, iowait, irq, softirq, steal (zeros when unreadable)."""
     try:
         with open("/proc/stat") as f:
             v = [int(x) for x in f.readline().split()[1:]]
-        user, nice, system, _idle, _iowait, irq, softirq, steal = (v + [0] * 8)[:8]
-        return (user + nice + system + irq + softirq + steal) / os.sysconf("SC_CLK_TCK")
     except (OSError, ValueError):
-        return 0.0
+        v = []
+    return [x / os.sysconf("SC_CLK_TCK") for x in (v + [0] * 8)[:8]]
+
+
+def host_busy_seconds() -> float:
+    """CPU seconds the whole machine has spent busy (all cores; not idle or iowait)."""
+    user, nice, system, _idle, _iowait, irq, softirq, steal = host_cpu_seconds()
+    return user + nice + system + irq + softirq + steal
 
 
 def host_steal_seconds() -> float:
     """CPU seconds the hypervisor has taken from this machine's cores (0 outside a VM)."""
-    try:
-        with open("/proc/stat") as f:
-            v = [int(x) for x in f.readline().split()[1:]]
-        return (v + [0] * 8)[7] / os.sysconf("SC_CLK_TCK")
-    except (OSError, ValueError):
-        return 0.0
+    return host_cpu_seconds()[7]
 
 
 _PROBE_DATA = bytes(range(256)) * (4 << 12)  # 4 MiB
@@ -1932,8 +1934,6 @@ def cpu_probe_ms() -> float:
     fixed piece of work: it only grows when the cores themselves got slower (clock, cache
     or memory bandwidth shared with other tenants), which separates a slower machine from a
     server that does more work per frame."""
-    import hashlib
-
     best = math.inf
     for _ in range(3):
         t = time.thread_time()

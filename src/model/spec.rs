@@ -24,8 +24,17 @@ pub enum Precision {
 }
 
 impl Precision {
-    /// Every precision's name, as `FromStr` reads it (the command line lists them).
-    pub const NAMES: [&'static str; 2] = ["f32", "bf16"];
+    /// Every precision, in the order the command line lists them.
+    pub const ALL: [Precision; 2] = [Precision::F32, Precision::Bf16];
+    /// Their names, as `FromStr` reads and `Display` prints them.
+    pub const NAMES: [&'static str; 2] = [Precision::F32.name(), Precision::Bf16.name()];
+
+    pub const fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        }
+    }
 
     /// What to run in on `device`; a bf16 request this build or CPU cannot serve is refused
     /// up front rather than failing at the first matmul.
@@ -44,20 +53,16 @@ impl Precision {
 impl std::str::FromStr for Precision {
     type Err = String;
     fn from_str(s: &str) -> Result<Self, String> {
-        match s {
-            "f32" => Ok(Precision::F32),
-            "bf16" => Ok(Precision::Bf16),
-            _ => Err(format!("{s:?}: expected f32 or bf16")),
-        }
+        Precision::ALL
+            .into_iter()
+            .find(|p| p.name() == s)
+            .ok_or_else(|| format!("{s:?}: expected {}", Precision::NAMES.join(" or ")))
     }
 }
 
 impl std::fmt::Display for Precision {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.write_str(match self {
-            Precision::F32 => "f32",
-            Precision::Bf16 => "bf16",
-        })
+        f.write_str(self.name())
     }
 }
 

@@ -35,6 +35,17 @@ pub struct ServeConfig {
     pub api_key: Option<ApiKey>,
 }
 
+impl ServeConfig {
+    /// Where other replicas reach this one once it listens on `bound` (see [`advertised_url`]).
+    pub fn advertised_url(&self, bound: SocketAddr) -> String {
+        let configured = match &self.store {
+            StoreChoice::Shared { advertise_url, .. } => advertise_url.as_deref(),
+            StoreChoice::InMemory | StoreChoice::Embedded { .. } => None,
+        };
+        advertised_url(configured, bound)
+    }
+}
+
 /// The detector to load in the background at start.
 #[derive(Clone, Debug, PartialEq, Eq)]
 pub struct DetectorChoice {

@@ -65,9 +65,9 @@ pub fn detector_loader(config: &ServeConfig) -> anyhow::Result<Option<DetectorLo
 /// limits and API key of `config`.
 pub fn server_options(config: &ServeConfig) -> anyhow::Result<ServerOptions> {
     let store: Arc<dyn SessionStore> = match &config.store {
-        StoreChoice::Shared { url, advertise_url, lease_ttl } => {
+        StoreChoice::Shared { url, lease_ttl, .. } => {
             // The owner URL is final once the listener is bound (see `run`).
-            let owner_url = config::advertised_url(advertise_url.as_deref(), config.listen);
+            let owner_url = config.advertised_url(config.listen);
             Arc::new(PostgresStore::connect(url, LeaseOptions { owner_url, ttl: *lease_ttl }).context("--store")?)
         }
         StoreChoice::InMemory => {
@@ -157,11 +157,7 @@ pub async fn run(config: ServeConfig) -> anyhow::Result<()> {
     let addr = config.listen;
     let listener = TcpListener::bind(addr).await.with_context(|| format!("binding {addr}"))?;
     if let Some(leases) = state.service.store().leases() {
-        let configured = match &config.store {
-            StoreChoice::Shared { advertise_url, .. } => advertise_url.as_deref(),
-            _ => None,
-        };
-        let url = config::advertised_url(configured, listener.local_addr()?);
+        let url = config.advertised_url(listener.local_addr()?);
         tracing::info!(url = %url, lease_ttl_ms = leases.ttl().as_millis() as u64, "replica of a shared store");
         leases.advertise(&url);
     }
