@@ -59,8 +59,9 @@ pub(crate) struct ApplyContext<'a> {
     pub engine: &'a Engine,
     /// Frames applied since start, all sessions.
     pub frames_applied: &'a AtomicU64,
-    /// Unloads a session (one that cannot be rebuilt from the store).
-    pub forget: &'a dyn Fn(&str) -> bool,
+    /// Unloads a copy of a session (one that cannot be rebuilt from the store, or that may
+    /// differ from it), unless a newer copy has replaced it.
+    pub forget: &'a dyn Fn(&SessionEntry) -> bool,
 }
 
 /// Group commits: how many, how many frames, how long (for `/metrics`).
@@ -128,7 +129,7 @@ impl Applier {
                 Ok(()) => apply(state, &mut job, &mut reloaded),
                 Err(e) => {
                     tracing::error!(session = %job.entry.id, error = %e, "storing frames failed; nothing was applied");
-                    forget_if_shared(state, &job.entry.id);
+                    forget_if_shared(state, &job.entry);
                     Err(ServiceError::Store(e))
                 }
             };
@@ -142,9 +143,9 @@ impl Applier {
 /// outcome is unknown: this copy may now differ from the store, so it is dropped, and the
 /// next request restores the session from the store (or finds its new owner). The embedded
 /// store keeps the session served, unchanged, while it recovers.
-fn forget_if_shared(state: &ApplyContext<'_>, id: &str) {
+fn forget_if_shared(state: &ApplyContext<'_>, copy: &SessionEntry) {
     if state.store.leases().is_some() {
-        (state.forget)(id);
+        (state.forget)(copy);
     }
 }
 
@@ -204,7 +205,7 @@ fn stage(state: &ApplyContext<'_>, job: Parked, prior: &[FrameInput]) -> Result<
     }
     if let Err(e) = record_model(state, &entry.id, &mut live.session) {
         drop(live);
-        forget_if_shared(state, &entry.id);
+        forget_if_shared(state, &entry);
         return Err((reply, e));
     }
     drop(live);
@@ -252,7 +253,14 @@ fn commit(store: &dyn SessionStore, stats: &CommitStats, staged: &[Staged]) -> V
     let appends: Vec<Append<'_>> = staged
         .iter()
         .zip(&thumbnails)
-        .map(|(s, t)| Append { id: &s.entry.id, first_seq: s.first_seq, frames: &s.inputs, thumbnails: t, now_ms: now })
+        .map(|(s, t)| Append {
+            id: &s.entry.id,
+            first_seq: s.first_seq,
+            frames: &s.inputs,
+            thumbnails: t,
+            now_ms: now,
+            fence: s.entry.fence,
+        })
         .collect();
     if appends.is_empty() {
         return Vec::new();
@@ -278,7 +286,7 @@ fn apply(state: &ApplyContext<'_>, job: &mut Staged, reloaded: &mut Vec<Arc<Sess
                 Ok(session) => live.session = session,
                 Err(reload) => {
                     tracing::error!(session = %entry.id, error = %reload, "cannot reload the session from the store; unloading it");
-                    (state.forget)(&entry.id);
+                    (state.forget)(entry);
                 }
             }
             reloaded.push(entry.clone());

@@ -7,6 +7,7 @@ use std::sync::{Arc, Mutex, MutexGuard};
 
 use crate::service::events::EventLog;
 use crate::service::session::Session;
+use crate::store::FenceToken;
 
 /// The mutable part of a session: its graph and the frame ids accepted but not yet applied
 /// (so a duplicate is refused at submission, before any model work).
@@ -21,6 +22,9 @@ pub struct SessionEntry {
     pub events: EventLog,
     /// Set while a snapshot of this session is being written.
     pub snapshot_busy: Arc<AtomicBool>,
+    /// Shared store: the lease token this copy was loaded under, which its frames are
+    /// written with (so a copy dropped and loaded again cannot write as the new one).
+    pub fence: Option<FenceToken>,
     /// Woken whenever reserved ids are released ([`SessionEntry::release`]): a re-sent
     /// frame whose first copy is still queued waits on it (`ingest::submit`).
     released: tokio::sync::Notify,
@@ -28,7 +32,12 @@ pub struct SessionEntry {
 
 impl SessionEntry {
     /// `session` with the ids in `pending` reserved; event ids continue from its frames.
-    pub fn new(session: Session, pending: HashSet<String>, event_buffer: usize) -> SessionEntry {
+    pub fn new(
+        session: Session,
+        pending: HashSet<String>,
+        event_buffer: usize,
+        fence: Option<FenceToken>,
+    ) -> SessionEntry {
         let applied = session.stats.frames;
         SessionEntry {
             id: session.id.clone(),
@@ -36,6 +45,7 @@ impl SessionEntry {
             // Event ids continue from the stored frames, so Last-Event-ID survives a restart.
             events: EventLog::resume(event_buffer, applied),
             snapshot_busy: Arc::new(AtomicBool::new(false)),
+            fence,
             released: tokio::sync::Notify::new(),
         }
     }

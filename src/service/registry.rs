@@ -252,8 +252,10 @@ impl Service {
         self.quarantine.read().unwrap_or_else(|e| e.into_inner()).len()
     }
 
+    /// A copy of `session` to serve, with a shared store under the lease token held now.
     fn entry(&self, session: Session, pending: HashSet<String>) -> Arc<SessionEntry> {
-        Arc::new(SessionEntry::new(session, pending, self.limits.event_buffer))
+        let fence = self.store.leases().and_then(|l| l.token(&session.id));
+        Arc::new(SessionEntry::new(session, pending, self.limits.event_buffer, fence))
     }
 
     /// The settings a session gets for `req`: the server's mode (another is refused),
@@ -343,6 +345,16 @@ impl Service {
     pub fn forget(&self, id: &str) -> bool {
         let entry = self.sessions.write().unwrap_or_else(|e| e.into_inner()).remove(id);
         entry.map(|e| e.events.close()).is_some()
+    }
+
+    /// Drops `copy` if it is still the one served; a newer copy of the session (loaded
+    /// again meanwhile) stays. False if `copy` was not served.
+    pub fn forget_copy(&self, copy: &SessionEntry) -> bool {
+        let mut sessions = self.sessions.write().unwrap_or_else(|e| e.into_inner());
+        if !sessions.get(&copy.id).is_some_and(|e| std::ptr::eq(Arc::as_ptr(e), copy)) {
+            return false;
+        }
+        sessions.remove(&copy.id).map(|e| e.events.close()).is_some()
     }
 
     /// Where `id` is served. With a shared store, a session not in memory is taken over
@@ -587,7 +599,7 @@ impl Service {
 
     /// The batch hook: stores and applies the batch's parked results.
     fn flush_batch(&self) {
-        let forget = |id: &str| self.forget(id);
+        let forget = |copy: &SessionEntry| self.forget_copy(copy);
         self.applier.flush(&ApplyContext {
             store: &self.store,
             snapshots: self.snapshots,

@@ -175,7 +175,17 @@ pub struct Append<'a> {
     pub frames: &'a [FrameInput],
     pub thumbnails: &'a [Option<&'a [u8]>],
     pub now_ms: u64,
+    /// Shared stores: the lease token the writing copy of the session was loaded under. A
+    /// copy this replica dropped and loaded again holds a newer one, so the old copy's
+    /// frames are refused ([`StoreError::LeaseLost`]) instead of landing with the new
+    /// token. None: the token this replica holds now (and any store without leases).
+    pub fence: Option<FenceToken>,
 }
+
+/// A session lease's fencing token in a shared store: every claim of the lease, by any
+/// replica, takes a higher one, and a write is accepted only under the current one.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct FenceToken(pub i64);
 
 /// A stored session that could not be rebuilt, and why. The id is the session's, or
 /// [`keys::damaged_key_id`] for a stored key that names no session.
@@ -261,7 +271,7 @@ pub trait SessionStore: Send + Sync + 'static {
         thumbnails: &[Option<&[u8]>],
         now_ms: u64,
     ) -> Result<(), StoreError> {
-        let append = Append { id, first_seq, frames, thumbnails, now_ms };
+        let append = Append { id, first_seq, frames, thumbnails, now_ms, fence: None };
         self.append_many(std::slice::from_ref(&append)).pop().unwrap_or(Ok(()))
     }
 
@@ -344,6 +354,9 @@ pub trait Leases: Send + Sync {
     /// replica whose renewals fail or hang must stop serving its copy once the lease may
     /// have run out, as another replica may have taken the session over by then).
     fn holds(&self, id: &str) -> bool;
+    /// The token this replica holds `id`'s lease with, if it holds it (for a copy loaded
+    /// now to write under: [`Append::fence`]).
+    fn token(&self, id: &str) -> Option<FenceToken>;
     /// How long a lease lasts unless renewed.
     fn ttl(&self) -> std::time::Duration;
     /// Sets the address other replicas forward this one's sessions to (known once bound).

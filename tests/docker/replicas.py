@@ -6,12 +6,15 @@ each streaming its own session through nginx and keeping the README's retry rule
 1. kill: the owner of the first session is `docker kill -s KILL`ed mid-stream; the sessions
    go on on the other replica (takeover once the 2 s lease expires).
 2. partition: the owner of the first session is `docker network disconnect`ed with frames
-   flowing. While cut off it is probed from inside its container (docker exec curl on its
-   loopback) with frames of its session: it must acknowledge none (it cannot renew its lease
-   nor commit); the other replica takes over; after `docker network connect` the old owner
-   rejoins and the probe frames it had queued must never land (they carry its stale fencing
-   token). Takeover time: disconnect -> the first frame of that session stored by the other.
-3. every session: each acknowledged frame present, in order, none twice, no probe frame;
+   flowing. The other replica takes over its sessions; the cut-off owner's queued writes carry
+   its stale fencing token and never land (every acknowledged frame once, below). While cut
+   off it is probed from inside its container (docker exec curl on its loopback) with frames
+   of a probe session it holds, which no client streams into: it must acknowledge none while
+   cut off (it can neither renew its lease nor commit). After `docker network connect` it
+   rejoins; a probe it still had queued may then be acknowledged (it claims the expired lease
+   again, with a new token), and each acknowledged probe must then be stored, once.
+   Takeover time: disconnect -> the first frame of that session stored by the other.
+3. every session: each acknowledged frame present, in order, none twice;
    graph == `msg-server infer` of the same frames (run inside the image).
 The sessions' graphs are written to --save for the `compose down`/`up` check.
 """
@@ -327,6 +330,27 @@ def main() -> None:
         )
         or []
     )
+    # The probe session: made on the owner itself, so that it holds its lease at the cut.
+    made = docker(
+        "exec",
+        "-i",
+        replicas[cut],
+        "curl",
+        "-s",
+        "--max-time",
+        "30",
+        "-w",
+        "\n%{http_code}",
+        "-H",
+        "Content-Type: application/json",
+        "--data-binary",
+        json.dumps(fx.settings()),
+        "http://127.0.0.1:8080/v1/sessions",
+    )
+    made_body, _, made_code = made.rpartition("\n")
+    assert made_code == "201", f"probe session on {cut}: {made}"
+    probe_sid = json.loads(made_body)["id"]
+    assert owner(replicas, probe_sid) == [cut], f"probe session {probe_sid}: {owner(replicas, probe_sid)}"
     resume(clients)
     time.sleep(0.1)  # frames in flight
     docker("network", "disconnect", args.network, replicas[cut])
@@ -337,11 +361,13 @@ def main() -> None:
         f"from {args.network}",
     )
 
-    # Probes: frames of the first session sent straight to the cut-off owner, one a second
+    # Probes: frames of the probe session sent straight to the cut-off owner, one every 1.5 s
     # while it is cut off; curl gives up after 45 s, the server may still hold them queued.
     probes: list[str] = []
     probe_answers: list[str] = []
     probe_procs: list[tuple[str, float, subprocess.Popen[str]]] = []
+    # fid -> (HTTP status or "none", error type, seconds after the cut it was answered)
+    probe_done: dict[str, tuple[str, str, float]] = {}
     probe_dir = os.path.join(args.work, "probes")
     os.makedirs(probe_dir, exist_ok=True)
 
@@ -372,7 +398,7 @@ def main() -> None:
                     "Content-Type: application/json",
                     "--data-binary",
                     "@-",
-                    f"http://127.0.0.1:8080/v1/sessions/{clients[0].sid}/frames",
+                    f"http://127.0.0.1:8080/v1/sessions/{probe_sid}/frames",
                 ],
                 stdin=stdin,
                 stdout=subprocess.PIPE,
@@ -381,6 +407,21 @@ def main() -> None:
             )
         probes.append(fid)
         probe_procs.append((fid, time.time(), proc))
+
+    def probe_answered(fid: str, out: str) -> None:
+        lines = out.strip().rsplit("\n", 1)
+        code = lines[-1] if lines else ""
+        body = lines[0] if len(lines) > 1 else ""
+        etype = ""
+        with contextlib.suppress(ValueError):
+            etype = json.loads(body).get("error_type", "")
+        probe_done[fid] = (code or "none", etype, time.time() - cut_at)
+
+    def poll_probes() -> None:
+        for fid, _, proc in probe_procs:
+            if fid not in probe_done and proc.poll() is not None:
+                out, _ = proc.communicate()
+                probe_answered(fid, out)
 
     # The partition lasts until the other replica has stored frames of every session the cut-off
     # one held, and at least the lease's renewal has failed a few times (10 s).
@@ -400,11 +441,15 @@ def main() -> None:
             break
         errors = [c.error for c in clients if c.error]
         assert not errors, errors
+        poll_probes()
         time.sleep(0.05)
     assert len(took_over) == len(owned), (
         f"no takeover within 120 s of the partition: {took_over}; "
         f"clients at {[len(c.acked) for c in clients]}, answers {[dict(c.answers) for c in clients]}"
     )
+    poll_probes()
+    cut_off_acks = [f"{fid} at +{t:.1f} s" for fid, (code, _, t) in probe_done.items() if code == "200"]
+    assert not cut_off_acks, f"the cut-off owner acknowledged probes while cut off: {cut_off_acks}"
     reconnect_at = time.time()
     docker("network", "connect", *[x for a in aliases for x in ("--alias", a)], args.network, replicas[cut])
     ip_after = docker("inspect", "-f", on_network(args.network, "{{NET.IPAddress}}"), replicas[cut])
@@ -414,21 +459,29 @@ def main() -> None:
         f"(address {ip_before} -> {ip_after})",
     )
     for fid, t0, proc in probe_procs:
+        if fid in probe_done:
+            continue
         try:
             out, _ = proc.communicate(timeout=max(5, 60 - (time.time() - t0)))
         except subprocess.TimeoutExpired:
             proc.kill()
             out, _ = proc.communicate()
-        lines = out.strip().rsplit("\n", 1)
-        code = lines[-1] if lines else ""
-        body = lines[0] if len(lines) > 1 else ""
-        etype = ""
-        with contextlib.suppress(ValueError):
-            etype = json.loads(body).get("error_type", "")
-        probe_answers.append(f"{fid}: {code or 'none'} {etype}".strip())
-        assert code != "200", f"the cut-off owner acknowledged {fid}: {body}"
-    # Frames flow on; the stale probes queued on the old owner must fail their fence, and the
-    # rejoined owner serves again (or passes requests on).
+        probe_answered(fid, out)
+    for fid in probes:
+        code, etype, t = probe_done[fid]
+        probe_answers.append(f"{fid}: {code} {etype} +{t:.1f} s".replace("  ", " "))
+    acked_probes = [fid for fid in probes if probe_done[fid][0] == "200"]
+    # Refusals while cut off, and of a copy dropped meanwhile, are 503s with the retry rule's
+    # meaning (re-send), never a 500 (a copy loaded before the session's lease was claimed
+    # again once wrote under the new token and failed the next copy's frames that way).
+    faults = [
+        a
+        for fid, a in zip(probes, probe_answers)
+        if probe_done[fid][0].startswith("5") and probe_done[fid][0] != "503"
+    ]
+    assert not faults, f"probes answered with a server fault: {faults}"
+    # Frames flow on; the old owner's queued writes of the clients' sessions must fail their
+    # fence, and the rejoined owner serves again (or passes requests on).
     finish(clients)
     done_at = time.time()
     # Until the replicas agree (one serves each session, with every acknowledged frame), what
@@ -483,9 +536,14 @@ def main() -> None:
             f"{stale_s} s after the reconnect (clients done {done_at - reconnect_at:.1f} s after it)",
         )
     assert settled, f"the replicas did not agree within 90 s of the clients finishing: {views[-1]}"
-    # Let the old owner's queued probes reach the database (they fail) before checking.
+    # Let the old owner's queued writes reach the database (they fail) before checking.
     time.sleep(2)
     graphs, flips = check_sessions(base, clients, expected, fx, "after the partition", probes=set(probes))
+    _, probe_places = graph(base, probe_sid)
+    assert len(probe_places) == len(set(probe_places)), f"a probe stored twice: {probe_places}"
+    assert set(probe_places) <= set(probes), f"probe session holds frames never sent: {probe_places}"
+    unstored = [fid for fid in acked_probes if fid not in probe_places]
+    assert not unstored, f"probes acknowledged after the reconnect, not stored: {unstored} ({probe_places})"
     saved.update(graphs)
     holders = owner(replicas, clients[0].sid)
     answers = sum((c.answers for c in clients), Counter())
@@ -500,6 +558,7 @@ def main() -> None:
         "stored_before_409": dup,
         "answers": dict(answers),
         "probes": probe_answers,
+        "probes_stored": probe_places,
         "address": [ip_before, ip_after],
         "owner_after": holders,
         "stale_reads_until_s_after_reconnect": stale_s,
@@ -508,9 +567,10 @@ def main() -> None:
     log(
         TAG,
         f"ok: partition: takeover {', '.join(f'{t:.2f}' for t in took_over.values())} s after the "
-        f"disconnect; probes to the cut-off owner: {probe_answers}; none landed; {len(clients)} sessions "
-        f"x {args.frames} frames each once and in order, graph == infer; {retried} re-sends "
-        f"({dup} 409 duplicate_frame); answers {dict(answers)}",
+        f"disconnect; probes to the cut-off owner: {probe_answers}; none acknowledged while cut off, "
+        f"{len(acked_probes)} after the reconnect, stored once ({len(probe_places)} stored); "
+        f"{len(clients)} sessions x {args.frames} frames each once and in order, graph == infer; "
+        f"{retried} re-sends ({dup} 409 duplicate_frame); answers {dict(answers)}",
     )
     with open(args.save, "w") as f:
         json.dump(saved, f)

@@ -161,11 +161,11 @@ fn check_append_many(store: &dyn SessionStore) {
     let jpeg: &[u8] = b"\xff\xd8preview";
     let previews = [Some(jpeg), None];
     let batch = [
-        Append { id: "a", first_seq: 0, frames: &frames[..2], thumbnails: &previews, now_ms: 10 },
-        Append { id: "b", first_seq: 3, frames: &frames[2..3], thumbnails: &[], now_ms: 10 },
-        Append { id: "a", first_seq: 2, frames: &frames[2..4], thumbnails: &[], now_ms: 20 },
-        Append { id: "gone", first_seq: 0, frames: &frames[..1], thumbnails: &[], now_ms: 10 },
-        Append { id: "b", first_seq: 0, frames: &frames[4..6], thumbnails: &[], now_ms: 30 },
+        Append { id: "a", first_seq: 0, frames: &frames[..2], thumbnails: &previews, now_ms: 10, fence: None },
+        Append { id: "b", first_seq: 3, frames: &frames[2..3], thumbnails: &[], now_ms: 10, fence: None },
+        Append { id: "a", first_seq: 2, frames: &frames[2..4], thumbnails: &[], now_ms: 20, fence: None },
+        Append { id: "gone", first_seq: 0, frames: &frames[..1], thumbnails: &[], now_ms: 10, fence: None },
+        Append { id: "b", first_seq: 0, frames: &frames[4..6], thumbnails: &[], now_ms: 30, fence: None },
     ];
     let results = store.append_many(&batch);
     assert_eq!(results.len(), batch.len());

@@ -10,7 +10,7 @@ use std::time::{Duration, Instant};
 
 use msg_server::graph::mapper::Mapper;
 use msg_server::store::postgres::{LeaseOptions, PostgresStore};
-use msg_server::store::{Claim, SessionStore, SnapshotPolicy, StoreError};
+use msg_server::store::{Append, Claim, FenceToken, SessionStore, SnapshotPolicy, StoreError};
 
 use crate::common;
 use crate::common::pg::Postgres;
@@ -116,6 +116,39 @@ fn a_paused_former_owner_cannot_write_after_losing_its_lease() {
     assert_eq!(a.leases().unwrap().claim("s").unwrap(), Claim::Acquired);
     assert!(b.leases().unwrap().renew().unwrap().is_empty(), "B released everything");
     assert!(a.leases().unwrap().renew().unwrap().is_empty(), "A holds its lease again");
+}
+
+/// A replica that dropped its copy of a session (renewals hung: the lease may have run out)
+/// and claimed the session again holds a newer token; frames of the old copy still queued
+/// must not land under it (they were computed on a graph the new copy may have moved past).
+#[test]
+fn a_copy_loaded_before_the_lease_was_claimed_again_cannot_write() {
+    let (bin, _) = require_postgres!();
+    let pg = Postgres::start(&bin);
+    let url = pg.database("copies");
+    let store = open(&url, "a", Duration::from_secs(30));
+    let leases = store.leases().unwrap();
+    let frames = Scene::new(24, 12).frames(0..3, 3);
+    store.create(&meta("s", 1)).unwrap();
+    let old = leases.token("s").unwrap();
+    let append = |first_seq: u64, k: usize, fence: Option<FenceToken>| {
+        let a = Append { id: "s", first_seq, frames: &frames[k..k + 1], thumbnails: &[], now_ms: 5, fence };
+        store.append_many(std::slice::from_ref(&a)).pop().unwrap()
+    };
+    append(0, 0, Some(old)).unwrap();
+    // Claimed again by the same replica (the old copy was dropped): a higher token.
+    leases.release("s").unwrap();
+    assert_eq!(leases.claim("s").unwrap(), Claim::Acquired);
+    let new = leases.token("s").unwrap();
+    assert!(new.0 > old.0, "{new:?} after {old:?}");
+    // The old copy's next frame is refused, and the new lease stays held.
+    assert!(matches!(append(1, 1, Some(old)), Err(StoreError::LeaseLost(_))));
+    assert_eq!(leases.token("s"), Some(new));
+    assert!(leases.holds("s"));
+    // The new copy continues the log; so does a write under the token held now.
+    append(1, 1, Some(new)).unwrap();
+    append(2, 2, None).unwrap();
+    assert_eq!(store.load("s").unwrap().unwrap().frames, 3);
 }
 
 #[test]

@@ -84,6 +84,14 @@ impl LeaseState {
         self.held().remove(id);
     }
 
+    /// Drops `id`'s lease if it is still held with `token` (a newer claim stays).
+    pub fn drop_lease_if(&self, id: &str, token: i64) {
+        let mut held = self.held();
+        if held.get(id).is_some_and(|h| h.token == token) {
+            held.remove(id);
+        }
+    }
+
     /// The tokens held, by session.
     pub fn held_snapshot(&self) -> HashMap<String, i64> {
         self.held().iter().map(|(id, h)| (id.clone(), h.token)).collect()
@@ -226,5 +234,12 @@ mod tests {
         assert!(!state.holds("moved"), "another token's renewal is not this one's");
         state.drop_lease("fresh");
         assert!(!state.holds("fresh"));
+
+        // A refused older token does not drop the lease claimed again since.
+        state.hold("again", 8, Instant::now());
+        state.drop_lease_if("again", 7);
+        assert_eq!(state.token("again").unwrap(), 8);
+        state.drop_lease_if("again", 8);
+        assert!(!state.holds("again"));
     }
 }

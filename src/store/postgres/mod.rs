@@ -26,7 +26,7 @@ use std::time::Duration;
 use deadpool_postgres::{Manager, ManagerConfig, Object, Pool, RecyclingMethod};
 use tokio_postgres::NoTls;
 
-use crate::store::{Claim, Leases, StoreError};
+use crate::store::{Claim, FenceToken, Leases, StoreError};
 use lease::LeaseState;
 
 /// Longest any one store operation may take (waiting for a connection included) before it
@@ -166,15 +166,32 @@ impl PostgresStore {
         T: Send + 'static,
         Fut: Future<Output = Result<T, StoreError>> + Send + 'static,
     {
-        let token = match self.lease.token(id) {
-            Ok(token) => token,
+        self.write_fenced(id, None, f)
+    }
+
+    /// [`PostgresStore::write`] under `fence` (the writing copy's token) when given, else
+    /// under the token held now. A refused older token leaves the lease held now alone.
+    fn write_fenced<T, Fut>(
+        &self,
+        id: &str,
+        fence: Option<FenceToken>,
+        f: impl FnOnce(Pool, String, i64) -> Fut,
+    ) -> Result<T, StoreError>
+    where
+        T: Send + 'static,
+        Fut: Future<Output = Result<T, StoreError>> + Send + 'static,
+    {
+        let token = match (fence, self.lease.token(id)) {
+            (Some(FenceToken(token)), _) | (None, Ok(token)) => token,
             // Not held here: a session that does not exist is reported as such.
-            Err(lost) => return Err(if self.exists(id)? { lost } else { StoreError::SessionNotFound(id.to_string()) }),
+            (None, Err(lost)) => {
+                return Err(if self.exists(id)? { lost } else { StoreError::SessionNotFound(id.to_string()) })
+            }
         };
         let owner = self.lease.owner_id.clone();
         let out = self.run(|pool| f(pool, owner, token));
         if let Err(StoreError::LeaseLost(_)) = &out {
-            self.lease.drop_lease(id);
+            self.lease.drop_lease_if(id, token);
         }
         out
     }
@@ -241,6 +258,10 @@ impl Leases for PostgresStore {
 
     fn holds(&self, id: &str) -> bool {
         self.lease.holds(id)
+    }
+
+    fn token(&self, id: &str) -> Option<FenceToken> {
+        self.lease.token(id).ok().map(FenceToken)
     }
 
     fn ttl(&self) -> Duration {

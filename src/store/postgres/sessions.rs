@@ -380,7 +380,7 @@ impl SessionStore for PostgresStore {
 impl PostgresStore {
     /// One append: the frames, their previews and the new count in one transaction.
     fn append_one(&self, append: &Append<'_>) -> Result<(), StoreError> {
-        let Append { id, first_seq, frames, thumbnails, now_ms } = *append;
+        let Append { id, first_seq, frames, thumbnails, now_ms, fence } = *append;
         let records = (first_seq..)
             .zip(frames)
             .map(|(seq, f)| encode_at(FRAME, &keys::numbered(id, seq), f))
@@ -399,7 +399,7 @@ impl PostgresStore {
             })
             .unzip();
         let id_owned = id.to_string();
-        self.write(id, |pool, owner, token| async move {
+        self.write_fenced(id, fence, |pool, owner, token| async move {
             let id = id_owned;
             let mut client = connection(&pool).await?;
             let tx = begin_fenced(&mut client, &id, &owner, token).await?;
