@@ -65,8 +65,8 @@ def fps(kind):
         for row in json.load(open(f))["results"]:
             out.setdefault(row["batch"], []).append(row["frames_per_s"])
     return {b: statistics.median(v) for b, v in out.items()}
-# The issue's targets: msg-server / other, median frames/s.
-rows = [("model", "PyTorch", "f32", 1.0), ("model", "PyTorch", "bf16", 1.5),
+# The targets of the issues (model f32 >= 1.2x PyTorch: issue 30): msg-server / other, median frames/s.
+rows = [("model", "PyTorch", "f32", 1.2), ("model", "PyTorch", "bf16", 1.5),
         ("backbone", "OpenVINO", "f32", 1.05), ("backbone", "OpenVINO", "bf16", 1.1)]
 if ours_bf16 != "bf16":
     print(f"bf16 rows: msg-server runs {ours_bf16}, the other side bf16")
