@@ -181,12 +181,16 @@ impl PostgresStore {
         T: Send + 'static,
         Fut: Future<Output = Result<T, StoreError>> + Send + 'static,
     {
-        let token = match (fence, self.lease.token(id)) {
-            (Some(FenceToken(token)), _) | (None, Ok(token)) => token,
-            // Not held here: a session that does not exist is reported as such.
-            (None, Err(lost)) => {
-                return Err(if self.exists(id)? { lost } else { StoreError::SessionNotFound(id.to_string()) })
-            }
+        // The held lease is looked up only for a write that brings no token of its own.
+        let token = match fence {
+            Some(FenceToken(token)) => token,
+            None => match self.lease.token(id) {
+                Ok(token) => token,
+                // Not held here: a session that does not exist is reported as such.
+                Err(lost) => {
+                    return Err(if self.exists(id)? { lost } else { StoreError::SessionNotFound(id.to_string()) })
+                }
+            },
         };
         let owner = self.lease.owner_id.clone();
         let out = self.run(|pool| f(pool, owner, token));
