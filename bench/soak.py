@@ -19,8 +19,12 @@ Clients (all at once):
     one frame every `--model-boxes-period` seconds, recreated every `--model-boxes-frames`.
 
 Phases: server start (own copy of the binary, fresh data dir), calibration (the same clients
-unpaced for `--calibrate-seconds`, throughput over its second half), a short settle at the
-paced rate, then the measured soak of `--minutes`. Per interval (`--interval`, default 300 s,
+unpaced for `--calibrate-seconds`, throughput over its second half; with `--calibrate
+sustained`, the default for runs of 30 minutes or more, then up to `--sustain-steps` paced
+steps that set the rate at which the model is busy `--rate-fraction` of the time, from its own
+batch time in /metrics), a short settle at the paced rate (with `--steady-window`, until two
+windows in a row acknowledge 95% of the target with a median queue wait that does not grow),
+then the measured soak of `--minutes`. Per interval (`--interval`, default 300 s,
 30 s for runs under 30 minutes): server RSS (/proc/PID/status VmRSS), open fds
 (/proc/PID/fd), acknowledged frames/s, p50/p99 latency of acknowledged frames (uploads with
 client boxes; model-boxes frames are reported apart), 5xx count; also 429s, SSE events, the CPU
@@ -37,6 +41,8 @@ Checks (exit status 1 when one fails; the JSON summary goes to --out):
   * p99 of the last interval within `--p99-ratio` (1.5) x the first interval's (with
     `--p99-extra-intervals N`, a last interval over the limit is followed by up to N more and
     the last of them is judged: for machines whose other load comes in bursts);
+  * with `--steady-window`: the queue became steady before the soak (the first interval is
+    the p99 reference, so it must not be one of a growing queue);
   * no 5xx (HTTP statuses and in-band error lines of a 5xx kind), no other unexpected answer;
   * no acknowledged frame lost or present twice, nothing present that was not acknowledged;
   * SSE: no gap, repeat or missing delta.
@@ -1372,7 +1378,32 @@ def main() -> None:
     )
     p.add_argument("--rate", type=float, help="target frames/s of the uploaders (skips the calibration)")
     p.add_argument(
+        "--calibrate",
+        choices=("unpaced", "sustained"),
+        help="unpaced: the target is --rate-fraction of the unpaced throughput; sustained: from there, "
+        "paced steps of --sustain-seconds each set the rate at which the model is busy --rate-fraction "
+        "of the time, from the model's own time in /metrics (default: sustained for runs of 30 minutes "
+        "or more, unpaced for shorter ones)",
+    )
+    p.add_argument(
+        "--sustain-seconds",
+        type=float,
+        default=120,
+        help="one paced calibration step (its last 2/3 measured)",
+    )
+    p.add_argument("--sustain-steps", type=int, default=3, help="at most this many paced calibration steps")
+    p.add_argument(
         "--settle-seconds", type=float, default=15, help="paced, unmeasured, between calibration and soak"
+    )
+    p.add_argument(
+        "--steady-window",
+        type=float,
+        help="the soak starts once two windows of this many seconds in a row were steady: uploads "
+        "acknowledged at >= 95%% of the target and the median queue wait not growing (default 60 for "
+        "runs of 30 minutes or more; 0, the default for shorter runs, starts after the settle)",
+    )
+    p.add_argument(
+        "--steady-max-seconds", type=float, default=600, help="give up waiting for a steady queue after this"
     )
     p.add_argument("--multipart", type=int, default=4, help="multipart uploaders")
     p.add_argument("--ndjson", type=int, default=2, help="NDJSON /stream uploaders")
@@ -1434,6 +1465,9 @@ def main() -> None:
     )
     warmup = min(warmup, duration * 0.75)
     calibrate = args.calibrate_seconds if args.calibrate_seconds is not None else (30.0 if short else 60.0)
+    calibrate_mode = args.calibrate or ("unpaced" if short else "sustained")
+    steady_window = args.steady_window if args.steady_window is not None else (0.0 if short else 60.0)
+    workers = serve_workers(args.serve_arg)
     if args.rss_growth_pct is not None:
         rss_budget = args.rss_growth_pct
     elif short:
@@ -1608,12 +1642,16 @@ def main() -> None:
             )
             if n_plain == 0:
                 raise SystemExit("calibration acknowledged no frame")
+            summary["calibration"]["mode"] = calibrate_mode
+            if calibrate_mode == "sustained":
+                target, steps = sustained_rate(soak, stats, base, target, n_uploaders, workers)
+                summary["calibration"]["sustained_steps"] = steps
         summary["target_frames_per_s"] = round(target, 3)
         with stats.lock:
             stats.phase = "settle"
         soak.rate = target / n_uploaders
         # Settle: paced, unmeasured, at least --settle-seconds and until every frame sent
-        # during the unpaced calibration is answered (its queue has drained).
+        # during the calibration is answered (its queue has drained).
         t_cal = time.time()
         time.sleep(args.settle_seconds)
         while (
@@ -1621,6 +1659,8 @@ def main() -> None:
         ):
             time.sleep(0.5)
         summary["settle_s"] = round(time.time() - t_cal, 1)
+        if steady_window > 0:
+            summary["steady"] = wait_steady(soak, stats, target, steady_window, args.steady_max_seconds)
 
         t0 = time.time()
         with stats.lock:
@@ -1704,9 +1744,7 @@ def main() -> None:
     summary["intervals"] = rows
     summary["rss_series"] = [[round(x[0] - t0), round(x[1], 1), x[2]] for x in samples[::10]]
     summary["phases"] = {
-        ph: phase_summary(stats.buckets[ph])
-        for ph in ("cal", "cal2", "settle", "drain")
-        if ph in stats.buckets
+        str(ph): phase_summary(b) for ph, b in list(stats.buckets.items()) if isinstance(ph, str)
     }
     bin_s = max(5.0, interval / 6)
     bins: collections.defaultdict[int, list[float]] = collections.defaultdict(list)
@@ -1755,6 +1793,10 @@ def main() -> None:
         }
     else:
         checks["p99"] = {"ok": False, "why": "an interval acknowledged no frame"}
+    if "steady" in summary:
+        # At --rate-fraction of the sustained rate the queue must settle; if it never did,
+        # the first interval is no reference and the target was more than the server sustains.
+        checks["steady"] = {"ok": summary["steady"]["reached"], "seconds": summary["steady"]["seconds"]}
     checks["5xx"] = {"ok": stats.counts["5xx"] == 0, "count": stats.counts["5xx"]}
     lost = sum(max(0, r.get("lost", 0)) for r in soak.results)
     doubled = sum(max(0, r.get("doubled", 0)) for r in soak.results)
@@ -1941,6 +1983,118 @@ def cpu_probe_ms() -> float:
             hashlib.sha256(_PROBE_DATA).digest()
         best = min(best, 1000 * (time.thread_time() - t))
     return best
+
+
+def serve_workers(serve_args: list[str]) -> int:
+    """The server's model threads (`--workers N` among the serve arguments; 1 by default)."""
+    for i, a in enumerate(serve_args):
+        if a.startswith("--workers="):
+            return max(1, int(a.split("=", 1)[1]))
+        if a == "--workers" and i + 1 < len(serve_args):
+            return max(1, int(serve_args[i + 1]))
+    return 1
+
+
+def plain_frames(b: Bucket) -> int:
+    return sum(b["frames"][kind] for kind in PLAIN_KINDS)
+
+
+def sustained_rate(
+    soak: "Soak", stats: Stats, base: str, start: float, n_uploaders: int, workers: int
+) -> tuple[float, list[dict[str, Any]]]:
+    """Paced calibration steps from `start` frames/s. An unpaced minute overstates what the
+    server sustains once batches, sessions and the machine settle (one hour at 80% of it did
+    not keep up), so each step measures, at a paced rate, how busy the model is (its own
+    batch time from /metrics over the wall time) and sets the next rate to the one at which
+    it would be busy --rate-fraction of the time: rate x fraction / busy. The model's cost per
+    frame moves with the batch size and so with the rate, hence more than one step; it stops
+    when a step moves the rate by under 5%."""
+    args = soak.args
+    steps: list[dict[str, Any]] = []
+    rate = start
+    for n in range(max(1, args.sustain_steps)):
+        with stats.lock:
+            stats.phase = f"sustain{n}"
+        soak.rate = rate / n_uploaders
+        # The first third lets the last step's queue and batch sizes follow the new rate.
+        time.sleep(args.sustain_seconds / 3)
+        c0, t_a = model_counters(base), time.time()
+        with stats.lock:
+            stats.phase = f"sustain{n}m"
+        time.sleep(args.sustain_seconds * 2 / 3)
+        c1, t_b = model_counters(base), time.time()
+        b = stats.buckets[f"sustain{n}m"]
+        wall = t_b - t_a
+        acked = plain_frames(b) / wall
+        busy_s = c1.get("batch_s", 0.0) - c0.get("batch_s", 0.0)
+        model_frames = c1.get("frames", 0.0) - c0.get("frames", 0.0)
+        busy = busy_s / wall / workers
+        if busy <= 0 or acked <= 0:
+            raise SystemExit(f"sustained calibration step {n}: no model time or no frame acknowledged")
+        nxt = args.rate_fraction * acked / min(busy, 1.0)
+        step = {
+            "rate": round(rate, 3),
+            "acknowledged_per_s": round(acked, 3),
+            "model_busy": round(busy, 3),
+            "model_ms_per_frame": round(busy_s * 1e3 / model_frames, 1) if model_frames else None,
+            "frames_per_batch": round(model_frames / max(1.0, c1["batches"] - c0["batches"]), 2)
+            if "batches" in c1 and "batches" in c0
+            else None,
+            "p50_ms": percentile([x for k in PLAIN_KINDS for x in b["lat"][k]], 0.5),
+            "next_rate": round(nxt, 3),
+        }
+        steps.append(step)
+        print(
+            f"soak: sustained step {n}: paced at {rate:.2f} frames/s, {acked:.2f} acknowledged, model busy "
+            f"{100 * busy:.0f}% at {fmt(step['model_ms_per_frame'], '.1f')} ms a frame "
+            f"({fmt(step['frames_per_batch'], '.2f')} a batch) -> {nxt:.2f} frames/s",
+            flush=True,
+        )
+        moved = abs(nxt - rate) / rate
+        rate = nxt
+        if moved < 0.05:
+            break
+    return rate, steps
+
+
+def wait_steady(
+    soak: "Soak", stats: Stats, target: float, window: float, max_seconds: float
+) -> dict[str, Any]:
+    """Waits, paced at the target, until two windows in a row are steady: the uploads
+    acknowledged at >= 95% of the target and the median queue wait no more than 1.25x (+20 ms)
+    the window before's. The soak's first interval is the p99 reference, so it must not start
+    on a queue that is still growing or draining."""
+    t_start = time.time()
+    windows: list[dict[str, Any]] = []
+    ok_run = 0
+    while not soak.stop.is_set():
+        name = f"steady{len(windows)}"
+        with stats.lock:
+            stats.phase = name
+        time.sleep(window)
+        b = stats.buckets[name]
+        acked = plain_frames(b) / window
+        q50 = percentile([x[0] for x in b["split"]], 0.5)
+        prev = windows[-1]["queue_p50_ms"] if windows else None
+        ok = acked >= 0.95 * target and (prev is None or q50 is None or q50 <= 1.25 * prev + 20)
+        windows.append({"acknowledged_per_s": round(acked, 3), "queue_p50_ms": q50, "steady": ok})
+        ok_run = ok_run + 1 if ok else 0
+        print(
+            f"soak: steady? {acked:.2f} of {target:.2f} frames/s acknowledged, median queue wait "
+            f"{fmt(q50)} ms -> {'yes' if ok else 'no'}",
+            flush=True,
+        )
+        if ok_run >= 2 or time.time() - t_start >= max_seconds:
+            break
+    reached = ok_run >= 2
+    if not reached:
+        print(f"soak: the queue was not steady within {max_seconds:.0f} s; starting anyway", flush=True)
+    return {
+        "reached": reached,
+        "window_s": window,
+        "seconds": round(time.time() - t_start, 1),
+        "windows": windows,
+    }
 
 
 def model_counters(base: str) -> dict[str, float]:
