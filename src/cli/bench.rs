@@ -57,7 +57,8 @@ pub enum BenchTarget {
     /// Mapper updates of a long synthetic session: per-frame time and memory.
     Mapper,
     /// The GEMM kernels alone at the ViT-B projection shapes (batch 8): GFLOP/s of
-    /// candle's f32 matmul and, in an mkl build, MKL f32 and bf16. The machine's peak.
+    /// candle's f32 matmul and, in an mkl build, MKL (or oneDNN) f32 and MKL bf16, each
+    /// beside the CPU's f32 FMA peak (timed before and after them, the faster kept).
     Gemm,
     /// GroundingDINO at the grounding-dino-tiny shapes: seconds per frame at `--sizes`.
     Detector,
@@ -252,6 +253,9 @@ fn bench_gemm(args: &BenchArgs) -> Result<serde_json::Value> {
             precisions.push(("mkl-bf16".to_string(), GemmPrecision::Bf16));
         }
     }
+    // The limit every rate below is read against: timed before and after them (the machine's
+    // other load comes and goes), the faster kept.
+    let before = crate::model::kernels::fma_peak::measure(1.0);
     let mut rows = Vec::new();
     for (k, n) in [(768, 2304), (768, 3072), (3072, 768)] {
         let mut rng = Lcg(7);
@@ -263,7 +267,8 @@ fn bench_gemm(args: &BenchArgs) -> Result<serde_json::Value> {
             Ok(())
         };
         let secs = median_secs(args.iters, candle)?;
-        rows.push(serde_json::json!({"kernel": "candle-f32", "m": m, "n": n, "k": k, "ms": secs * 1e3, "gflop_per_s": 2.0 * (m * n * k) as f64 / secs / 1e9}));
+        let gflops = 2.0 * (m * n * k) as f64 / secs / 1e9;
+        rows.push(serde_json::json!({"kernel": "candle-f32", "m": m, "n": n, "k": k, "ms": secs * 1e3, "gflop_per_s": gflops}));
         for (name, p) in &precisions {
             let (name, p) = (name.as_str(), *p);
             let dense = Dense::new(&w, None, p)?;
@@ -278,12 +283,29 @@ fn bench_gemm(args: &BenchArgs) -> Result<serde_json::Value> {
             );
         }
     }
+    let after = crate::model::kernels::fma_peak::measure(1.0);
+    let before_gflops = before.gflop_per_s;
+    let peak = if after.gflop_per_s > before_gflops { after } else { before };
+    tracing::info!(
+        isa = peak.isa.name(),
+        threads = peak.threads,
+        lanes = peak.isa.lanes(),
+        nominal_ghz = peak.nominal_ghz,
+        fma_per_cycle_at_nominal = peak.fma_per_cycle(),
+        gflops = peak.gflop_per_s,
+        before = before_gflops,
+        "f32 FMA peak: threads x lanes x 2 flops x FMAs a cycle x clock"
+    );
+    for row in &mut rows {
+        let gflops = row["gflop_per_s"].as_f64().unwrap_or(0.0);
+        row["of_f32_peak"] = serde_json::json!(gflops / peak.gflop_per_s);
+    }
     #[cfg(msg_mkl)]
     let amx = gemm::mkl::request_amx();
     #[cfg(not(msg_mkl))]
     let amx = false;
     Ok(
-        serde_json::json!({"target": "gemm", "threads": rayon::current_num_threads(), "amx_granted": amx, "f32_kernel": gemm::f32_kernel().name(), "results": rows}),
+        serde_json::json!({"target": "gemm", "threads": rayon::current_num_threads(), "amx_granted": amx, "f32_kernel": gemm::f32_kernel().name(), "f32_peak": peak.to_json(), "results": rows}),
     )
 }
 

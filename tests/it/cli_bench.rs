@@ -1,5 +1,6 @@
 //! `msg-server bench --what gemm`: the GEMM peak report lists every kernel this build has
-//! at every projection shape, with a time and a GFLOP/s figure consistent with it.
+//! at every projection shape, with a time and a GFLOP/s figure consistent with it, each
+//! beside the CPU's f32 FMA peak.
 
 use serde_json::Value;
 use std::process::Command;
@@ -26,6 +27,24 @@ fn gemm_bench_reports_each_kernel_and_shape() {
             kernels.push("mkl-bf16".into());
         }
     }
+    let peak = &report["f32_peak"];
+    let peak_gflops = peak["gflop_per_s"].as_f64().unwrap();
+    assert!(peak_gflops > 0.0, "{peak}");
+    assert_eq!(peak["threads"], report["threads"], "{peak}");
+    let lanes = match peak["isa"].as_str().unwrap() {
+        "avx512" => 16,
+        "avx2" => 8,
+        "scalar" => 1,
+        other => panic!("isa {other}"),
+    };
+    assert_eq!(peak["lanes"], lanes, "{peak}");
+    if let Some(ghz) = peak["nominal_ghz"].as_f64() {
+        // The decomposition multiplies back to the rate: threads x lanes x 2 x FMAs x clock.
+        let per_cycle = peak["fma_per_cycle_at_nominal"].as_f64().unwrap();
+        let threads = peak["threads"].as_f64().unwrap();
+        let rebuilt = threads * lanes as f64 * 2.0 * per_cycle * ghz;
+        assert!((rebuilt - peak_gflops).abs() <= 1e-6 * peak_gflops, "{peak}");
+    }
     assert_eq!(rows.len(), 3 * kernels.len(), "{rows:?}");
     for row in rows {
         assert!(kernels.iter().any(|k| k == row["kernel"].as_str().unwrap()), "{row}");
@@ -33,5 +52,7 @@ fn gemm_bench_reports_each_kernel_and_shape() {
         let (ms, gflops) = (row["ms"].as_f64().unwrap(), row["gflop_per_s"].as_f64().unwrap());
         assert!(ms > 0.0 && gflops > 0.0);
         assert!((2.0 * m * n * k / (ms * 1e-3) / 1e9 - gflops).abs() <= 1e-6 * gflops, "{row}");
+        let of_peak = row["of_f32_peak"].as_f64().unwrap();
+        assert!((of_peak * peak_gflops - gflops).abs() <= 1e-6 * gflops, "{row}");
     }
 }

@@ -5,6 +5,7 @@
 pub mod alloc;
 pub mod cpu;
 pub mod dense;
+pub mod fma_peak;
 #[cfg(msg_mkl)]
 pub mod fused_layer;
 pub mod gemm;
