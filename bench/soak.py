@@ -38,7 +38,8 @@ Checks (exit status 1 when one fails; the JSON summary goes to --out):
   * RSS growth after the warm-up: under 1% per 10 minutes (runs of 30 minutes or more, warm-up
     `--warmup-minutes`, default 10), or under 5% from the end of the warm-up (the first third
     of the run) to the end for shorter runs (`--rss-growth-pct` overrides the budget);
-  * p99 of the last interval within `--p99-ratio` (1.5) x the first interval's (with
+  * p99 of the last interval within `--p99-ratio` (1.5) x the first interval's (reported
+    beside it, not judged: the first and last quarter of the run pooled, `p99_pooled`) (with
     `--p99-extra-intervals N`, a last interval over the limit is followed by up to N more and
     the last of them is judged: for machines whose other load comes in bursts);
   * with `--steady-window`: the queue became steady before the soak (the first interval is
@@ -1793,6 +1794,20 @@ def main() -> None:
         }
     else:
         checks["p99"] = {"ok": False, "why": "an interval acknowledged no frame"}
+    # Reported, not judged: the same comparison with a quarter of the run pooled at each end.
+    # One interval's p99 is its 10th-slowest frame or so, and moves by 2x between intervals
+    # of the same load on a shared machine; pooling more frames says whether the tail drifted.
+    quarter = max(interval, (t_end - t0) / 4)
+    head = [ms for t, ms in stats.acks if t0 <= t < t0 + quarter]
+    tail = [ms for t, ms in stats.acks if t_end - quarter <= t < t_end]
+    if head and tail:
+        summary["p99_pooled"] = {
+            "seconds": round(quarter),
+            "first_ms": round(_pct(head, 0.99), 1),
+            "last_ms": round(_pct(tail, 0.99), 1),
+            "ratio": round(_pct(tail, 0.99) / max(_pct(head, 0.99), 1e-9), 3),
+            "frames": [len(head), len(tail)],
+        }
     if "steady" in summary:
         # At --rate-fraction of the sustained rate the queue must settle; if it never did,
         # the first interval is no reference and the target was more than the server sustains.
@@ -1867,6 +1882,13 @@ def main() -> None:
         print(
             f"p99: first interval {c['p99']['first_ms']:.0f} ms, last {c['p99']['last_ms']:.0f} ms, "
             f"x{c['p99']['ratio']:.2f} (limit x{args.p99_ratio}) -> {'ok' if c['p99']['ok'] else 'FAIL'}"
+        )
+    if "p99_pooled" in summary:
+        pp = summary["p99_pooled"]
+        print(
+            f"p99 pooled (reported, not judged): first {pp['seconds']} s {pp['first_ms']:.0f} ms, "
+            f"last {pp['seconds']} s {pp['last_ms']:.0f} ms, x{pp['ratio']:.2f} ({pp['frames'][0]} and "
+            f"{pp['frames'][1]} frames)"
         )
     if extra:
         print(
