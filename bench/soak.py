@@ -1624,9 +1624,9 @@ def main() -> None:
                 stats.phase = "cal2"
             time.sleep(calibrate / 2)
             b = stats.buckets["cal2"]
-            n_plain = sum(b["frames"][kind] for kind in PLAIN_KINDS)
+            n_plain = plain_frames(b)
             measured = n_plain / (calibrate / 2)
-            lat = [x for kind in PLAIN_KINDS for x in b["lat"][kind]]
+            lat = plain_latencies(b)
             target = args.rate_fraction * measured
             summary["calibration"] = {
                 "seconds": calibrate,
@@ -2018,7 +2018,13 @@ def serve_workers(serve_args: list[str]) -> int:
 
 
 def plain_frames(b: Bucket) -> int:
+    """Frames acknowledged in the bucket by the uploaders with client boxes."""
     return sum(b["frames"][kind] for kind in PLAIN_KINDS)
+
+
+def plain_latencies(b: Bucket) -> list[float]:
+    """Latencies (ms) of those frames; the model-boxes session's are reported apart."""
+    return [x for kind in PLAIN_KINDS for x in b["lat"][kind]]
 
 
 def sustained_rate(
@@ -2062,7 +2068,7 @@ def sustained_rate(
             "frames_per_batch": round(model_frames / max(1.0, c1["batches"] - c0["batches"]), 2)
             if "batches" in c1 and "batches" in c0
             else None,
-            "p50_ms": percentile([x for k in PLAIN_KINDS for x in b["lat"][k]], 0.5),
+            "p50_ms": percentile(plain_latencies(b), 0.5),
             "next_rate": round(nxt, 3),
         }
         steps.append(step)
@@ -2150,7 +2156,7 @@ def cpu_name() -> Optional[str]:
 
 
 def phase_summary(b: Bucket) -> dict[str, Any]:
-    lat = [x for kind in PLAIN_KINDS for x in b["lat"][kind]]
+    lat = plain_latencies(b)
     return {
         "frames": dict(b["frames"]),
         "p50_ms": percentile(lat, 0.5),
@@ -2173,7 +2179,7 @@ def interval_row(
     a, z = t0 + i * interval, t0 + min(duration, (i + 1) * interval)
     with stats.lock:
         b = stats.buckets.get(i) or Stats._new()
-        lat = [x for kind in PLAIN_KINDS for x in b["lat"][kind]]
+        lat = plain_latencies(b)
         mb = list(b["lat"]["model_boxes"])
         frames = sum(b["frames"].values())
         row: dict[str, Any] = {
