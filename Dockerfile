@@ -10,11 +10,11 @@
 
 FROM rust:1-bookworm AS build
 WORKDIR /src
-# build.rs fetches Intel MKL from PyPI with python3 (build/fetch_mkl.py) into $CARGO_HOME, in
-# its own layer below, so code changes neither fetch nor rebuild it again. The image
-# is the MKL build: a build that cannot get MKL fails here instead of shipping the slow one.
-# oneDNN (Debian's libdnnl-dev) runs the f32 GEMMs where MKL would not use AVX-512 (AMD CPUs).
-RUN apt-get update && apt-get install -y --no-install-recommends python3 libdnnl-dev \
+# build.rs fetches Intel MKL and oneDNN (libdnnl.so.3, which runs the f32 GEMMs where MKL would
+# not use AVX-512: AMD CPUs) from PyPI with python3 (build/fetch_wheel.py) into $CARGO_HOME, in
+# its own layer below, so code changes neither fetch nor rebuild them again. A build that
+# cannot get either fails here instead of shipping the slow kernels.
+RUN apt-get update && apt-get install -y --no-install-recommends python3 \
     && rm -rf /var/lib/apt/lists/*
 ENV MSG_REQUIRE_MKL=1 MSG_REQUIRE_DNNL=1
 # Dependencies first, with placeholder sources and build script, so neither code nor
@@ -24,7 +24,7 @@ RUN mkdir src && echo 'fn main() {}' > src/main.rs && touch src/lib.rs && echo '
     && cargo build --release --locked \
     && rm -rf src build.rs target/release/msg-server target/release/deps/msg_server* target/release/deps/libmsg_server* \
         target/release/.fingerprint/msg-server-* target/release/build/msg-server-*
-# The build script, which fetches MKL (once per build.rs change) and checks oneDNN.
+# The build script, which fetches MKL and oneDNN (once per build.rs change).
 COPY build.rs ./
 COPY build ./build
 RUN mkdir src && echo 'fn main() {}' > src/main.rs && touch src/lib.rs \
@@ -34,15 +34,20 @@ RUN mkdir src && echo 'fn main() {}' > src/main.rs && touch src/lib.rs \
 COPY src ./src
 COPY weights ./weights
 COPY assets ./assets
-RUN cargo build --release --locked
+# The shared library the binary links (its rpath names the cache here, not in the image).
+RUN cargo build --release --locked \
+    && mkdir -p /out/lib && cp "$(ldd target/release/msg-server | awk '/libdnnl/ {print $3}')" /out/lib/
 
 FROM debian:bookworm-slim
 RUN apt-get update \
-    && apt-get install -y --no-install-recommends ca-certificates curl libdnnl2 \
+    && apt-get install -y --no-install-recommends ca-certificates curl libgomp1 \
     && rm -rf /var/lib/apt/lists/* \
     && groupadd --system --gid 10001 msg && useradd --system --create-home --uid 10001 --gid msg msg \
     && mkdir -p /data/hf /data/sessions && chown msg /data/hf /data/sessions
+COPY --from=build /out/lib/ /usr/local/lib/
 COPY --from=build /src/target/release/msg-server /usr/local/bin/msg-server
+# An image whose binary cannot find a library fails here, not at `docker run`.
+RUN ldconfig && ! ldd /usr/local/bin/msg-server | grep "not found"
 ENV HF_HOME=/data/hf \
     MSG_DATA_DIR=/data/sessions \
     MSG_HOST=0.0.0.0 \

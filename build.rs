@@ -7,17 +7,22 @@
 //! 1. `MKLROOT` naming an install with `lib/libmkl_{intel_lp64,sequential,core}.a`;
 //! 2. the cache, `MSG_MKL_CACHE` or `$CARGO_HOME/msg-server-mkl/<version>` (outside
 //!    `target/`, so `cargo clean` and clean clones on one machine do not fetch again);
-//! 3. PyPI: `build/fetch_mkl.py` downloads the pinned mkl-static wheel (about 250 MB), checks
+//! 3. PyPI: `build/fetch_wheel.py` downloads the pinned mkl-static wheel (about 250 MB), checks
 //!    its sha256 and unpacks the three archives (about 650 MB) into the cache.
 //!
 //! When none works (offline, no python3, another OS or CPU), or `MSG_NO_MKL=1`, it prints a
 //! cargo warning and the build is the portable one (candle's gemm; bf16 refused on the CPU);
 //! with `MSG_REQUIRE_MKL=1` (CI, the Dockerfile) that is an error instead.
 //!
-//! With MKL it also links oneDNN where the system has it (Debian's libdnnl-dev, or
-//! `DNNL_ROOT`), setting `cfg(msg_dnnl)`: MKL keeps AVX-512 for Intel CPUs, oneDNN does not
-//! (see src/model/kernels/onednn.rs). `MSG_NO_DNNL=1` leaves it out; a build without it warns, or
-//! fails with `MSG_REQUIRE_DNNL=1` (CI, the Dockerfile).
+//! With MKL it also links oneDNN, setting `cfg(msg_dnnl)`: MKL keeps AVX-512 for Intel CPUs,
+//! oneDNN does not (see src/model/kernels/onednn.rs). Where oneDNN comes from, first found
+//! wins: `DNNL_ROOT`; the cache (`MSG_DNNL_CACHE` or `$CARGO_HOME/msg-server-dnnl/<version>`);
+//! PyPI's CPU-only build (the pinned onednn-cpu-gomp wheel, 39 MB, sha256-checked, its
+//! `libdnnl.so.3` kept in the cache), so a fresh machine needs no apt step; the system's
+//! (Debian's libdnnl-dev) when that fetch fails. The binary finds the library through its
+//! rpath: its own folder, then the cache. `MSG_NO_DNNL=1` leaves it out; a build without it
+//! warns, or fails with `MSG_REQUIRE_DNNL=1` (CI, the Dockerfile). `MSG_PYPI_INDEX` names
+//! another package index for both fetches.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -26,16 +31,21 @@ const MKL_VERSION: &str = "2026.2.0";
 /// sha256 of mkl_static-2026.2.0-py2.py3-none-manylinux_2_28_x86_64.whl, as PyPI lists it.
 const MKL_WHEEL_SHA256: &str = "090e439bf202b45579c75d2ba50ff7ead05752d553a06aba79c3ed2b5247921b";
 const ARCHIVES: [&str; 3] = ["libmkl_intel_lp64.a", "libmkl_sequential.a", "libmkl_core.a"];
+/// onednn-cpu-gomp 2023.2.0 is oneDNN 3.2, GNU OpenMP runtime, no SYCL device needed.
+const DNNL_VERSION: &str = "2023.2.0";
+/// sha256 of onednn_cpu_gomp-2023.2.0-py2.py3-none-manylinux1_x86_64.whl, as PyPI lists it.
+const DNNL_WHEEL_SHA256: &str = "2f22a54d6a890ed14bfa185d42a4be65d8b5b1df85dc1f0f3a9abe31620416fb";
+const DNNL_LIB: &str = "libdnnl.so.3";
 
 fn main() {
     println!("cargo::rustc-check-cfg=cfg(msg_mkl)");
     println!("cargo:rerun-if-changed=build.rs");
-    println!("cargo:rerun-if-changed=build/fetch_mkl.py");
-    for var in ["MSG_NO_MKL", "MSG_REQUIRE_MKL", "MKLROOT", "MSG_MKL_CACHE", "MSG_MKL_INDEX", "CARGO_HOME"] {
+    println!("cargo:rerun-if-changed=build/fetch_wheel.py");
+    for var in ["MSG_NO_MKL", "MSG_REQUIRE_MKL", "MKLROOT", "MSG_MKL_CACHE", "MSG_PYPI_INDEX", "CARGO_HOME"] {
         println!("cargo:rerun-if-env-changed={var}");
     }
     println!("cargo::rustc-check-cfg=cfg(msg_dnnl)");
-    for var in ["MSG_NO_DNNL", "MSG_REQUIRE_DNNL", "DNNL_ROOT"] {
+    for var in ["MSG_NO_DNNL", "MSG_REQUIRE_DNNL", "DNNL_ROOT", "MSG_DNNL_CACHE"] {
         println!("cargo:rerun-if-env-changed={var}");
     }
     match find_or_fetch() {
@@ -48,8 +58,8 @@ fn main() {
                 }
                 Err(why) => println!(
                     "cargo:warning=f32 GEMMs on MKL only ({why}): MKL runs its AVX-512 kernels on Intel \
-                     CPUs only, so on AMD CPUs with AVX-512 the f32 model is about 2x slower; `apt install \
-                     libdnnl-dev` (oneDNN) and rebuild; see docs/performance.md"
+                     CPUs only, so on AMD CPUs the f32 model is up to 2x slower; rebuild where PyPI is \
+                     reachable, or `apt install libdnnl-dev`; see docs/development.md"
                 ),
             }
         }
@@ -99,15 +109,20 @@ fn find_or_fetch() -> Result<PathBuf, String> {
 }
 
 fn cache_dir() -> Result<PathBuf, String> {
-    if let Some(dir) = std::env::var_os("MSG_MKL_CACHE").filter(|d| !d.is_empty()) {
-        return Ok(PathBuf::from(dir).join(MKL_VERSION));
+    cache_dir_of("MSG_MKL_CACHE", "msg-server-mkl", MKL_VERSION)
+}
+
+/// `$VAR/<version>` where VAR is set, else `$CARGO_HOME/<folder>/<version>`.
+fn cache_dir_of(var: &str, folder: &str, version: &str) -> Result<PathBuf, String> {
+    if let Some(dir) = std::env::var_os(var).filter(|d| !d.is_empty()) {
+        return Ok(PathBuf::from(dir).join(version));
     }
     let cargo_home = std::env::var_os("CARGO_HOME")
         .filter(|d| !d.is_empty())
         .map(PathBuf::from)
         .or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cargo")))
         .ok_or("neither CARGO_HOME nor HOME is set, so there is no cache directory")?;
-    Ok(cargo_home.join("msg-server-mkl").join(MKL_VERSION))
+    Ok(cargo_home.join(folder).join(version))
 }
 
 fn has_archives(lib: &Path) -> bool {
@@ -115,21 +130,28 @@ fn has_archives(lib: &Path) -> bool {
 }
 
 fn fetch(cache: &Path) -> Result<(), String> {
-    let script = Path::new(&std::env::var("CARGO_MANIFEST_DIR").map_err(|e| e.to_string())?).join("build/fetch_mkl.py");
-    let index = std::env::var("MSG_MKL_INDEX").unwrap_or_else(|_| "https://pypi.org".into());
+    fetch_wheel("mkl-static", MKL_VERSION, MKL_WHEEL_SHA256, cache, &ARCHIVES)
+}
+
+/// `build/fetch_wheel.py`: the pinned wheel's `files` into `dest/lib`, whole or not at all.
+fn fetch_wheel(project: &str, version: &str, sha256: &str, dest: &Path, files: &[&str]) -> Result<(), String> {
+    let script =
+        Path::new(&std::env::var("CARGO_MANIFEST_DIR").map_err(|e| e.to_string())?).join("build/fetch_wheel.py");
+    let index = std::env::var("MSG_PYPI_INDEX").unwrap_or_else(|_| "https://pypi.org".into());
     let out = Command::new("python3")
         .arg(&script)
-        .args([MKL_VERSION, MKL_WHEEL_SHA256])
-        .arg(cache)
+        .args([project, version, sha256])
+        .arg(dest)
         .arg(&index)
+        .args(files)
         .output()
-        .map_err(|e| format!("cannot run python3 to fetch mkl-static {MKL_VERSION} from PyPI: {e}"))?;
+        .map_err(|e| format!("cannot run python3 to fetch {project} {version} from PyPI: {e}"))?;
     if out.status.success() {
         return Ok(());
     }
     let stderr = String::from_utf8_lossy(&out.stderr);
     let why = stderr.lines().rev().find(|l| !l.trim().is_empty()).unwrap_or("no message");
-    Err(format!("fetching mkl-static {MKL_VERSION} from {index} failed: {why}"))
+    Err(format!("fetching {project} {version} from {index} failed: {why}"))
 }
 
 fn link(lib: &Path) {
@@ -149,26 +171,46 @@ fn link(lib: &Path) {
     }
 }
 
-/// Where oneDNN's shared library is: `DNNL_ROOT/lib`, else the system's library folders
-/// (Debian's libdnnl-dev). Only its `dnnl_sgemm` is used (see src/model/kernels/onednn.rs).
+/// Where oneDNN's shared library is, as (folder, file name): `DNNL_ROOT`, the cache, PyPI,
+/// else the system's library folders. Only its `dnnl_sgemm` and `dnnl_version` are used (see
+/// src/model/kernels/onednn.rs), which 2.x and 3.x share.
 fn find_dnnl() -> Result<(PathBuf, String), String> {
     if env_flag("MSG_NO_DNNL") {
         return Err("MSG_NO_DNNL is set".into());
     }
-    let mut dirs: Vec<PathBuf> = Vec::new();
+    const NAMES: [&str; 3] = ["libdnnl.so", "libdnnl.so.3", "libdnnl.so.2"];
     if let Some(root) = std::env::var_os("DNNL_ROOT").filter(|r| !r.is_empty()) {
-        dirs.push(Path::new(&root).join("lib"));
-        dirs.push(Path::new(&root).join("lib64"));
-    }
-    dirs.extend(["/usr/lib/x86_64-linux-gnu", "/usr/lib64", "/usr/lib", "/usr/local/lib"].map(PathBuf::from));
-    for dir in dirs {
-        for file in ["libdnnl.so", "libdnnl.so.3", "libdnnl.so.2"] {
-            if dir.join(file).exists() {
-                return Ok((dir, file.to_string()));
-            }
+        let root = PathBuf::from(root);
+        if let Some(found) = find_in(&[root.join("lib"), root.join("lib64")], &NAMES) {
+            return Ok(found);
         }
+        println!(
+            "cargo:warning=DNNL_ROOT={} has no lib/libdnnl.so*: using the cached, fetched or system oneDNN",
+            root.display()
+        );
     }
-    Err("oneDNN's libdnnl.so is neither under DNNL_ROOT nor in the system's library folders".into())
+    let cache = cache_dir_of("MSG_DNNL_CACHE", "msg-server-dnnl", DNNL_VERSION)?;
+    let lib = cache.join("lib");
+    if lib.join(DNNL_LIB).is_file() {
+        return Ok((lib, DNNL_LIB.into()));
+    }
+    let fetched = fetch_wheel("onednn-cpu-gomp", DNNL_VERSION, DNNL_WHEEL_SHA256, &cache, &[DNNL_LIB]);
+    if fetched.is_ok() && lib.join(DNNL_LIB).is_file() {
+        return Ok((lib, DNNL_LIB.into()));
+    }
+    let why = fetched.err().unwrap_or_else(|| format!("{} lacks {DNNL_LIB} after fetching", lib.display()));
+    let system = ["/usr/lib/x86_64-linux-gnu", "/usr/lib64", "/usr/lib", "/usr/local/lib"].map(PathBuf::from);
+    match find_in(&system, &NAMES) {
+        Some(found) => {
+            println!("cargo:warning=oneDNN from {} ({why})", found.0.join(&found.1).display());
+            Ok(found)
+        }
+        None => Err(format!("{why}; and no libdnnl.so in the system's library folders")),
+    }
+}
+
+fn find_in(dirs: &[PathBuf], names: &[&str]) -> Option<(PathBuf, String)> {
+    dirs.iter().find_map(|dir| names.iter().find(|n| dir.join(n).exists()).map(|n| (dir.clone(), n.to_string())))
 }
 
 fn link_dnnl((dir, file): &(PathBuf, String)) {
@@ -177,6 +219,8 @@ fn link_dnnl((dir, file): &(PathBuf, String)) {
     println!("cargo:rustc-link-search=native={}", dir.display());
     println!("cargo:rustc-link-arg=-l:{file}");
     if !dir.starts_with("/usr/lib") && !dir.starts_with("/lib") {
-        println!("cargo:rustc-link-arg=-Wl,-rpath,{}", dir.display());
+        // Its own folder first, so a binary shipped with libdnnl.so.3 beside it finds that
+        // one; then where the build found it (the cache), so `cargo run` needs no setup.
+        println!("cargo:rustc-link-arg=-Wl,-rpath,$ORIGIN:{}", dir.display());
     }
 }

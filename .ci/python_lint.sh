@@ -25,3 +25,5 @@ echo "python lint: ${#files[@]} files; $("$VENV/bin/ruff" --version), $("$VENV/b
 "$VENV/bin/ruff" format --check --config .ci/ruff.toml --no-cache "${files[@]}"
 # One run: the scripts' names do not clash, and mypy_path finds the helpers they import.
 "$VENV/bin/mypy" --config-file .ci/mypy.ini --cache-dir "$VENV/mypy-cache" "${files[@]}"
+# The bench scripts' docstring examples (e.g. soak.py's calibration step) are their unit tests.
+"$VENV/bin/python" -m doctest bench/soak.py

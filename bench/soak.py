@@ -2034,11 +2034,12 @@ def sustained_rate(
     server sustains once batches, sessions and the machine settle (one hour at 80% of it did
     not keep up), so each step measures, at a paced rate, how busy the model is (its own
     batch time from /metrics over the wall time) and sets the next rate to the one at which
-    it would be busy --rate-fraction of the time: rate x fraction / busy. The model's cost per
-    frame moves with the batch size and so with the rate, hence more than one step; it stops
-    when a step moves the rate by under 5%."""
+    it would be busy --rate-fraction of the time (next_rate). The model's cost per frame moves
+    with the batch size and so with the rate, hence more than one step; it stops when a step
+    moves the rate by under 5%."""
     args = soak.args
     steps: list[dict[str, Any]] = []
+    measured: list[tuple[float, float]] = []
     rate = start
     for n in range(max(1, args.sustain_steps)):
         with stats.lock:
@@ -2059,7 +2060,8 @@ def sustained_rate(
         busy = busy_s / wall / workers
         if busy <= 0 or acked <= 0:
             raise SystemExit(f"sustained calibration step {n}: no model time or no frame acknowledged")
-        nxt = args.rate_fraction * acked / min(busy, 1.0)
+        measured.append((acked, min(busy, 1.0)))
+        nxt = next_rate(measured, args.rate_fraction)
         step = {
             "rate": round(rate, 3),
             "acknowledged_per_s": round(acked, 3),
@@ -2083,6 +2085,29 @@ def sustained_rate(
         if moved < 0.05:
             break
     return rate, steps
+
+
+def next_rate(measured: list[tuple[float, float]], fraction: float) -> float:
+    """The rate at which the model would be busy `fraction` of the time, from the
+    (acknowledged frames/s, busy fraction) of the steps so far. Busy grows faster than the
+    rate (more frames a batch cost more each), so scaling the last step (rate x fraction /
+    busy) overshoots from below and undershoots from above, and steps on either side of the
+    fraction went back and forth (3.41 -> 3.86 -> 3.11 -> 3.44 frames/s in one hour's run).
+    Once steps lie on both sides, the answer is on the line through the nearest two, which
+    on a convex curve errs low: a queue that settles.
+
+    >>> round(next_rate([(3.41, 0.71)], 0.8), 2)
+    3.84
+    >>> round(next_rate([(3.41, 0.71), (3.85, 0.99), (3.10, 0.72)], 0.8), 2)
+    3.32
+    """
+    below = [m for m in measured if m[1] <= fraction]
+    above = [m for m in measured if m[1] > fraction]
+    if below and above:
+        (r0, b0), (r1, b1) = max(below, key=lambda m: m[1]), min(above, key=lambda m: m[1])
+        return r0 + (fraction - b0) * (r1 - r0) / (b1 - b0)
+    rate, busy = measured[-1]
+    return fraction * rate / busy
 
 
 def wait_steady(

@@ -305,7 +305,7 @@ fn bench_gemm(args: &BenchArgs) -> Result<serde_json::Value> {
     #[cfg(not(msg_mkl))]
     let amx = false;
     Ok(
-        serde_json::json!({"target": "gemm", "threads": rayon::current_num_threads(), "amx_granted": amx, "f32_kernel": gemm::f32_kernel().name(), "f32_peak": peak.to_json(), "results": rows}),
+        serde_json::json!({"target": "gemm", "threads": rayon::current_num_threads(), "amx_granted": amx, "f32_kernel": gemm::f32_kernel().name(), "onednn": gemm::onednn_version(), "f32_peak": peak.to_json(), "results": rows}),
     )
 }
 

@@ -27,6 +27,10 @@ fn gemm_bench_reports_each_kernel_and_shape() {
             kernels.push("mkl-bf16".into());
         }
     }
+    match msg_server::model::kernels::gemm::onednn_version() {
+        Some(v) => assert_eq!(report["onednn"], v.as_str()),
+        None => assert!(report["onednn"].is_null(), "{}", report["onednn"]),
+    }
     let peak = &report["f32_peak"];
     let peak_gflops = peak["gflop_per_s"].as_f64().unwrap();
     assert!(peak_gflops > 0.0, "{peak}");

@@ -9,6 +9,7 @@ mod server_harness;
 mod admission;
 mod bf16_agreement;
 mod big_exports;
+mod build_fetch;
 mod cli_bench;
 mod cli_calibrate;
 mod cli_detect;

@@ -70,6 +70,14 @@ pub const HAS_MKL: bool = cfg!(msg_mkl);
 /// True when build.rs linked oneDNN for the f32 products (see `onednn.rs`).
 pub const HAS_ONEDNN: bool = cfg!(msg_dnnl);
 
+/// The linked oneDNN's version ("3.2.0 (04b180b)"), or None in a build without it.
+pub fn onednn_version() -> Option<String> {
+    #[cfg(msg_dnnl)]
+    return Some(super::onednn::version());
+    #[cfg(not(msg_dnnl))]
+    None
+}
+
 /// The library that runs the f32 products of an MKL build.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum F32Kernel {
@@ -106,7 +114,8 @@ pub fn f32_kernel() -> F32Kernel {
             }
             _ => default_f32_kernel(),
         };
-        tracing::info!(kernel = kernel.name(), "f32 GEMM kernel");
+        let onednn = onednn_version().unwrap_or_else(|| "not linked".into());
+        tracing::info!(kernel = kernel.name(), onednn, "f32 GEMM kernel");
         kernel
     })
 }

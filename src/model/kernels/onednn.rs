@@ -4,9 +4,21 @@
 //! GFLOP/s per core on the 6400 x 2048 x 256 encoder FFN product). Which library runs the
 //! f32 products is chosen once per process by [`crate::model::kernels::gemm::f32_kernel`].
 
-use std::ffi::{c_char, c_void};
+use std::ffi::{c_char, c_int, c_uint, c_void, CStr};
+
+/// `dnnl_version_t`, the same in oneDNN 2.x and 3.x.
+#[repr(C)]
+struct DnnlVersion {
+    major: c_int,
+    minor: c_int,
+    patch: c_int,
+    hash: *const c_char,
+    cpu_runtime: c_uint,
+    gpu_runtime: c_uint,
+}
 
 extern "C" {
+    fn dnnl_version() -> *const DnnlVersion;
     fn dnnl_sgemm(
         transa: c_char,
         transb: c_char,
@@ -23,6 +35,20 @@ extern "C" {
         ldc: i64,
     ) -> i32;
     fn dlsym(handle: *mut c_void, symbol: *const c_char) -> *mut c_void;
+}
+
+/// The linked library's version and commit, e.g. "3.2.0 (04b180b)": which oneDNN build.rs
+/// found (fetched from PyPI, a `DNNL_ROOT` or the system's) is only known at run time.
+pub(crate) fn version() -> String {
+    // SAFETY: dnnl_version returns a pointer to a static struct, never null.
+    let v = unsafe { &*dnnl_version() };
+    let hash = if v.hash.is_null() {
+        String::new()
+    } else {
+        // SAFETY: a non-null hash is a static NUL-terminated string.
+        unsafe { CStr::from_ptr(v.hash) }.to_string_lossy().chars().take(7).collect()
+    };
+    format!("{}.{}.{} ({hash})", v.major, v.minor, v.patch)
 }
 
 /// The threading is ours (rayon splits the rows, each part one call), so an OpenMP build
@@ -83,6 +109,16 @@ pub(crate) unsafe fn sgemm(
 
 #[cfg(test)]
 mod tests {
+    /// 2.x (Debian's) and 3.x (PyPI's, the default) are the versions whose `dnnl_sgemm` and
+    /// `dnnl_version` this module declares.
+    #[test]
+    fn version_is_a_supported_major() {
+        let v = super::version();
+        let major: u32 = v.split('.').next().unwrap().parse().unwrap();
+        assert!((2..=3).contains(&major), "oneDNN {v}");
+        assert!(v.contains(" ("), "{v}");
+    }
+
     /// Against a naive triple loop, whichever kernel the process chose: both transposes,
     /// a beta that keeps C, strides wider than the rows, and from several rayon threads.
     #[test]
