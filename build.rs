@@ -189,16 +189,21 @@ fn find_dnnl() -> Result<(PathBuf, String), String> {
             root.display()
         );
     }
-    let cache = cache_dir_of("MSG_DNNL_CACHE", "msg-server-dnnl", DNNL_VERSION)?;
-    let lib = cache.join("lib");
-    if lib.join(DNNL_LIB).is_file() {
-        return Ok((lib, DNNL_LIB.into()));
-    }
-    let fetched = fetch_wheel("onednn-cpu-gomp", DNNL_VERSION, DNNL_WHEEL_SHA256, &cache, &[DNNL_LIB]);
-    if fetched.is_ok() && lib.join(DNNL_LIB).is_file() {
-        return Ok((lib, DNNL_LIB.into()));
-    }
-    let why = fetched.err().unwrap_or_else(|| format!("{} lacks {DNNL_LIB} after fetching", lib.display()));
+    // Why neither the cache nor PyPI gave it; the system's copy is the last resort.
+    let why = match cache_dir_of("MSG_DNNL_CACHE", "msg-server-dnnl", DNNL_VERSION) {
+        Ok(cache) => {
+            let lib = cache.join("lib");
+            if lib.join(DNNL_LIB).is_file() {
+                return Ok((lib, DNNL_LIB.into()));
+            }
+            match fetch_wheel("onednn-cpu-gomp", DNNL_VERSION, DNNL_WHEEL_SHA256, &cache, &[DNNL_LIB]) {
+                Ok(()) if lib.join(DNNL_LIB).is_file() => return Ok((lib, DNNL_LIB.into())),
+                Ok(()) => format!("{} lacks {DNNL_LIB} after fetching", lib.display()),
+                Err(why) => why,
+            }
+        }
+        Err(why) => why,
+    };
     let system = ["/usr/lib/x86_64-linux-gnu", "/usr/lib64", "/usr/lib", "/usr/local/lib"].map(PathBuf::from);
     match find_in(&system, &NAMES) {
         Some(found) => {
